@@ -1,0 +1,5 @@
+import sys
+
+from rltab.cli import main
+
+sys.exit(main())

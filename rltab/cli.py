@@ -1,0 +1,84 @@
+"""The ``rltab`` command: train, solve, eval. Heavy imports (torch, SB3, Rerun) happen inside the commands."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_BAD_INPUT, f"rltab: error: {message} (see '{self.prog} --help')\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="rltab",
+        description="Tabular reinforcement learning: train agents, solve MDPs exactly, record runs for Rerun.",
+        epilog="Open a run's recording with: rerun runs/<run>/recording.rrd",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
+
+    def common(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("config", metavar="CONFIG", help="YAML experiment config, e.g. configs/frozenlake.yaml")
+        sub.add_argument(
+            "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+            help="override a config value by its dotted key (repeatable), e.g. --set algo.learning_rate=0.05",
+        )
+        sub.add_argument("--out", metavar="DIR", help="run directory (must not exist); default runs/<config>-<time>")
+        sub.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
+        sub.add_argument("--spawn", action="store_true", help="also stream live to a Rerun viewer")
+
+    train = commands.add_parser("train", help="train a tabular agent and compare it with the exact optimum")
+    common(train)
+    train.add_argument("--seed", type=int, metavar="N", help="random seed (overrides train.seed)")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    solve = commands.add_parser("solve", help="solve the environment exactly (value or policy iteration)")
+    common(solve)
+
+    evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
+    evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
+    evaluate.add_argument("--episodes", type=int, default=1000, metavar="N", help="sampled episodes (default 1000)")
+    evaluate.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the sampled episodes")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from rltab.errors import RltabError
+
+    try:
+        if args.command == "solve":
+            from rltab.runner.solve import run_solve
+
+            run_solve(args.config, args.overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn)
+        elif args.command == "train":
+            from rltab.runner.train import run_train
+
+            overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
+            interrupted = run_train(
+                args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet
+            )
+            return EXIT_INTERRUPTED if interrupted else 0
+        else:
+            from rltab.runner.evaluate import run_eval
+
+            run_eval(args.run, args.episodes, args.seed)
+    except RltabError as exc:
+        print(f"rltab: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("rltab: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""Terminal output: policies as arrows in the map's shape, values as lists and heat maps."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+from rltab.model import TabularModel
+
+WALL = "■"
+# A blue-to-yellow ramp of 256-colour backgrounds for heat maps.
+RAMP = (17, 18, 19, 20, 26, 32, 38, 44, 78, 114, 150, 186, 220, 214)
+
+
+def use_color(stream: object = sys.stdout) -> bool:
+    """Colour only on a terminal, and never with NO_COLOR set."""
+    return "NO_COLOR" not in os.environ and bool(getattr(stream, "isatty", lambda: False)())
+
+
+def _cell_labels(model: TabularModel, policy: np.ndarray) -> np.ndarray | None:
+    if model.grid_shape is None:
+        return None
+    labels = np.array(model.arrows(policy), dtype=object).reshape(model.grid_shape)
+    if model.cells is not None:
+        labels[model.cells == "#"] = WALL
+    return labels
+
+
+def policy_lines(model: TabularModel, policy: np.ndarray, spaced: bool = True, indent: str = "") -> list[str]:
+    """The policy in the map's shape: ``' →  ↓  ↓'`` (spaced, the solve style) or ``'  ←↑↑↑'`` (compact)."""
+    labels = _cell_labels(model, policy)
+    if labels is None:
+        return [indent + " ".join(model.arrows(policy))]
+    if spaced:
+        return [indent + "".join(f" {label} " for label in row).rstrip() for row in labels]
+    return [indent + "".join(row) for row in labels]
+
+
+def value_list(values: np.ndarray) -> str:
+    """``[65.61, 72.90, ...]``: every value to two decimals."""
+    return "[" + ", ".join(f"{v:.2f}" for v in values) + "]"
+
+
+def heatmap_lines(model: TabularModel, values: np.ndarray, color: bool) -> list[str]:
+    """Values in the map's shape, each cell coloured by its value when ``color`` is on."""
+    assert model.grid_shape is not None
+    grid = np.asarray(values, dtype=float).reshape(model.grid_shape)
+    low, high = float(grid.min()), float(grid.max())
+    width = max(len(f"{v:.2f}") for v in grid.ravel())
+    lines = []
+    for r, row in enumerate(grid):
+        cells = []
+        for c, value in enumerate(row):
+            text = f"{value:{width}.2f}"
+            if model.cells is not None and model.cells[r, c] == "#":
+                text = WALL * width
+            if color:
+                level = 0 if high == low else int((value - low) / (high - low) * (len(RAMP) - 1))
+                fg = 16 if level >= len(RAMP) // 2 else 231
+                text = f"\x1b[48;5;{RAMP[level]}m\x1b[38;5;{fg}m{text}\x1b[0m"
+            cells.append(text)
+        lines.append(" ".join(cells))
+    return lines
+
+
+def side_by_side(left: list[str], right: list[str], gap: int = 4) -> list[str]:
+    """Two blocks of lines next to each other (widths measured without colour codes)."""
+    width = max((len(line) for line in left), default=0)
+    rows = max(len(left), len(right))
+    left = left + [""] * (rows - len(left))
+    right = right + [""] * (rows - len(right))
+    return [f"{a:<{width}}{' ' * gap}{b}".rstrip() for a, b in zip(left, right)]
+
+
+def policy_and_values(model: TabularModel, policy: np.ndarray, values: np.ndarray, color: bool) -> list[str]:
+    """Arrows beside a value heat map, for grids larger than the chapter's."""
+    return side_by_side(policy_lines(model, policy, spaced=True), heatmap_lines(model, values, color))

@@ -1,0 +1,50 @@
+"""From config to environment: build gymnasium envs and their TabularModel, with one-line errors."""
+
+from __future__ import annotations
+
+import difflib
+
+import gymnasium as gym
+
+import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
+from rltab.config import EnvConfig
+from rltab.errors import ConfigError, RltabError
+from rltab.model import TabularModel, check_tabular, from_env
+
+
+def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> gym.Env:
+    """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key."""
+    if config.id not in gym.registry:
+        close = difflib.get_close_matches(config.id, list(gym.registry), n=3, cutoff=0.6)
+        hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
+        raise ConfigError(source, "env.id", f"unknown environment {config.id!r}{hint}")
+    kwargs = dict(config.kwargs)
+    if config.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = config.max_episode_steps
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    try:
+        env = gym.make(config.id, disable_env_checker=True, **kwargs)
+    except TypeError as exc:
+        raise ConfigError(source, "env.kwargs", f"{config.id} rejected its arguments: {exc}") from None
+    except (ValueError, AssertionError, KeyError) as exc:
+        raise ConfigError(source, "env.kwargs", f"{config.id}: {exc}") from None
+    except gym.error.Error as exc:
+        raise ConfigError(source, "env.id", f"cannot make {config.id}: {exc}") from None
+    try:
+        check_tabular(env, config.id)
+    except RltabError as exc:
+        env.close()
+        raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None
+    return env
+
+
+def make_model(config: EnvConfig, source: str) -> tuple[gym.Env, TabularModel]:
+    """Build one env from the config and extract its exact model."""
+    env = make_env(config, source)
+    try:
+        model = from_env(env, config.id)
+    except RltabError as exc:
+        env.close()
+        raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None
+    return env, model

@@ -1,0 +1,13 @@
+"""Errors that the command line reports as one line and exit status 2."""
+
+
+class RltabError(Exception):
+    """Bad input from the user: a config, a command-line value, an environment or a model file."""
+
+
+class ConfigError(RltabError):
+    """A config value is missing, unknown, of the wrong type or out of range."""
+
+    def __init__(self, source: str, key: str, message: str) -> None:
+        self.source, self.key, self.message = source, key, message
+        super().__init__(f"{source}: {key}: {message}" if key else f"{source}: {message}")

@@ -1,0 +1,201 @@
+"""TabularModel: the exact dynamics of a tabular gymnasium environment, read from its ``unwrapped.P`` table.
+
+One model serves planning (value and policy iteration), exact finite-horizon evaluation and the compiled
+training engine's simulation. Transitions are kept twice: as lists per (state, action) in CSR layout, for
+sampling, and as a (states x actions, states) matrix, dense for small models and scipy.sparse for large ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from rltab.errors import RltabError
+
+DENSE_LIMIT = 2_000_000  # entries of the (S*A, S) matrix below which a dense array is faster than sparse
+
+# Arrows for each action by its meaning, per environment family (the unwrapped class name).
+ACTION_LABELS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "FrozenLakeEnv": (("LEFT", "DOWN", "RIGHT", "UP"), ("←", "↓", "→", "↑")),
+    "CliffWalkingEnv": (("UP", "RIGHT", "DOWN", "LEFT"), ("↑", "→", "↓", "←")),
+    "GridWorld": (("UP", "RIGHT", "DOWN", "LEFT"), ("↑", "→", "↓", "←")),
+    "TaxiEnv": (("SOUTH", "NORTH", "EAST", "WEST", "PICKUP", "DROPOFF"), ("↓", "↑", "→", "←", "P", "D")),
+}
+
+
+@dataclass(eq=False)
+class TabularModel:
+    """Transition probabilities, rewards, termination, start distribution and goals of a tabular MDP."""
+
+    n_states: int
+    n_actions: int
+    offsets: np.ndarray  # (S*A + 1,) start of each (s, a)'s transitions in the arrays below
+    next_states: np.ndarray  # (K,) int64
+    probs: np.ndarray  # (K,) float64
+    rewards: np.ndarray  # (K,) float64
+    terminated: np.ndarray  # (K,) bool
+    start: np.ndarray  # (S,) start-state distribution
+    goal: np.ndarray  # (S,) bool: reaching one of these states counts as success
+    time_limit: int | None = None
+    env_id: str = ""
+    action_names: tuple[str, ...] = ()
+    action_arrows: tuple[str, ...] = ()
+    grid_shape: tuple[int, int] | None = None
+    cells: np.ndarray | None = None  # (rows, cols) cell-type letters for maps
+    _matrices: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def expected_reward(self) -> np.ndarray:
+        """R(s, a): the expected immediate reward, shape (S, A)."""
+        if "R" not in self._matrices:
+            rows = np.repeat(np.arange(self.n_states * self.n_actions), np.diff(self.offsets))
+            flat = np.bincount(rows, weights=self.probs * self.rewards, minlength=self.n_states * self.n_actions)
+            self._matrices["R"] = flat.reshape(self.n_states, self.n_actions)
+        return self._matrices["R"]
+
+    def _matrix(self, weights: np.ndarray) -> Any:
+        rows = np.repeat(np.arange(self.n_states * self.n_actions), np.diff(self.offsets))
+        shape = (self.n_states * self.n_actions, self.n_states)
+        if shape[0] * shape[1] <= DENSE_LIMIT:
+            dense = np.zeros(shape)
+            np.add.at(dense, (rows, self.next_states), weights)
+            return dense
+        from scipy import sparse
+
+        return sparse.csr_matrix((weights, (rows, self.next_states)), shape=shape)
+
+    @property
+    def continuing(self) -> Any:
+        """P(s' | s, a) restricted to transitions that do not terminate: shape (S*A, S), dense or sparse."""
+        if "C" not in self._matrices:
+            self._matrices["C"] = self._matrix(np.where(self.terminated, 0.0, self.probs))
+        return self._matrices["C"]
+
+    @property
+    def transitions(self) -> Any:
+        """P(s' | s, a) over all transitions: shape (S*A, S), dense or sparse."""
+        if "P" not in self._matrices:
+            self._matrices["P"] = self._matrix(self.probs)
+        return self._matrices["P"]
+
+    @property
+    def goal_entry(self) -> np.ndarray:
+        """Probability that taking a in s lands in a goal state, shape (S, A)."""
+        if "G" not in self._matrices:
+            rows = np.repeat(np.arange(self.n_states * self.n_actions), np.diff(self.offsets))
+            hits = self.probs * self.goal[self.next_states]
+            flat = np.bincount(rows, weights=hits, minlength=self.n_states * self.n_actions)
+            self._matrices["G"] = flat.reshape(self.n_states, self.n_actions)
+        return self._matrices["G"]
+
+    @property
+    def has_goals(self) -> bool:
+        return bool(self.goal.any())
+
+    def arrows(self, policy: np.ndarray) -> list[str]:
+        """The arrow (or label) of each state's action."""
+        labels = self.action_arrows or tuple(str(a) for a in range(self.n_actions))
+        return [labels[int(a)] for a in policy]
+
+
+def _time_limit(env: gym.Env) -> int | None:
+    """The ``TimeLimit`` in the wrapper chain, or the spec's ``max_episode_steps``."""
+    layer: Any = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, gym.wrappers.TimeLimit):
+            return int(layer._max_episode_steps)
+        layer = layer.env
+    spec = getattr(env, "spec", None)
+    return spec.max_episode_steps if spec is not None and spec.max_episode_steps else None
+
+
+def _cells(unwrapped: Any, n_states: int) -> np.ndarray | None:
+    """The map as cell-type letters (S start, F/. free, H hole, T trap, G goal, # wall), when states are cells."""
+    desc = getattr(unwrapped, "desc", None)
+    if desc is not None and np.size(desc) == n_states:
+        desc = np.asarray(desc)
+        return desc.astype(str) if desc.dtype.kind == "U" else np.char.decode(desc.astype("S1"), "ascii")
+    if type(unwrapped).__name__ == "CliffWalkingEnv":
+        rows, cols = unwrapped.shape
+        cells = np.full((rows, cols), "F", dtype="<U1")
+        cells[np.asarray(unwrapped._cliff, dtype=bool)] = "H"
+        cells[unwrapped.start_state_index // cols, unwrapped.start_state_index % cols] = "S"
+        cells[rows - 1, cols - 1] = "G"
+        return cells
+    return None
+
+
+def check_tabular(env: gym.Env | Any, what: str = "environment") -> None:
+    """Raise a clear ``RltabError`` unless both spaces are ``Discrete``."""
+    for name in ("observation_space", "action_space"):
+        space = getattr(env, name, None)
+        if not isinstance(space, gym.spaces.Discrete):
+            raise RltabError(
+                f"{what}: {name} is {space}; rltab needs Discrete observation and action spaces (a tabular env)"
+            )
+
+
+def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
+    """Extract the TabularModel of a gymnasium env that exposes ``unwrapped.P``."""
+    name = env_id or (env.spec.id if getattr(env, "spec", None) else type(env.unwrapped).__name__)
+    check_tabular(env, name)
+    unwrapped = env.unwrapped
+    table = getattr(unwrapped, "P", None)
+    if not isinstance(table, dict):
+        raise RltabError(f"{name}: the environment has no transition table 'P' (unwrapped.P), so it has no model")
+    n_states, n_actions = int(env.observation_space.n), int(env.action_space.n)
+    lengths = np.zeros(n_states * n_actions, dtype=np.int64)
+    flat: list[tuple[float, int, float, bool]] = []
+    for s in range(n_states):
+        row = table.get(s, {})
+        for a in range(n_actions):
+            entries = row.get(a)
+            if not entries:
+                raise RltabError(f"{name}: P[{s}][{a}] is missing or empty")
+            lengths[s * n_actions + a] = len(entries)
+            flat.extend(entries)
+    data = np.array([(p, n, r, d) for p, n, r, d in flat], dtype=np.float64).reshape(-1, 4)
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    probs, next_states = data[:, 0], data[:, 1].astype(np.int64)
+    if (probs < 0).any() or (next_states < 0).any() or (next_states >= n_states).any():
+        raise RltabError(f"{name}: P has negative probabilities or next states outside 0..{n_states - 1}")
+    sums = np.add.reduceat(probs, offsets[:-1])
+    worst = int(np.argmax(np.abs(sums - 1.0)))
+    if abs(sums[worst] - 1.0) > 1e-9:
+        s, a = divmod(worst, n_actions)
+        raise RltabError(f"{name}: probabilities of P[{s}][{a}] sum to {sums[worst]!r}, not 1")
+    terminated = data[:, 3].astype(bool)
+
+    start = np.asarray(getattr(unwrapped, "initial_state_distrib", np.zeros(0)), dtype=np.float64).ravel()
+    if start.shape != (n_states,):
+        start = np.zeros(n_states)
+        start[int(env.reset(seed=0)[0])] = 1.0
+    cells = _cells(unwrapped, n_states)
+    if cells is not None and (cells == "G").any():
+        goal = (cells == "G").ravel()
+    else:
+        goal = np.zeros(n_states, dtype=bool)
+        goal[next_states[terminated]] = True
+    names, arrows = ACTION_LABELS.get(type(unwrapped).__name__, ((), ()))
+    if len(names) != n_actions:
+        names, arrows = tuple(str(a) for a in range(n_actions)), ()
+    return TabularModel(
+        n_states=n_states,
+        n_actions=n_actions,
+        offsets=offsets,
+        next_states=next_states,
+        probs=probs,
+        rewards=data[:, 2].copy(),
+        terminated=terminated,
+        start=start,
+        goal=goal,
+        time_limit=_time_limit(env),
+        env_id=name,
+        action_names=names,
+        action_arrows=arrows,
+        grid_shape=tuple(cells.shape) if cells is not None else None,
+        cells=cells,
+    )

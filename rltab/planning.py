@@ -1,0 +1,157 @@
+"""Exact planning over a TabularModel: value iteration, policy iteration and finite-horizon evaluation.
+
+These are the ground truth the learning algorithms are judged against. Everything is vectorised over the
+model's (states x actions, states) matrix, which is dense for small models and scipy.sparse for large ones.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from rltab.model import TabularModel
+
+SweepCallback = Callable[[int, np.ndarray, float], None]
+
+
+@dataclass
+class Solution:
+    """The outcome of value or policy iteration."""
+
+    values: np.ndarray  # V(s)
+    q_values: np.ndarray  # Q(s, a)
+    policy: np.ndarray  # greedy action per state, ties to the lowest index
+    iterations: int
+    converged: bool
+    deltas: np.ndarray  # largest change of V in each sweep (value iteration) or policy changes (policy iteration)
+
+
+@dataclass
+class Evaluation:
+    """Exact finite-horizon performance of a policy from the start distribution."""
+
+    success: float  # probability of reaching a goal state within the horizon
+    expected_return: float  # expected undiscounted return within the horizon
+
+
+def q_from_values(model: TabularModel, values: np.ndarray, gamma: float) -> np.ndarray:
+    """Q(s, a) = R(s, a) + gamma * sum_s' P_continue(s' | s, a) V(s')."""
+    return model.expected_reward + gamma * (model.continuing @ values).reshape(model.n_states, model.n_actions)
+
+
+def greedy(q_values: np.ndarray) -> np.ndarray:
+    """The greedy action per state; ties go to the lowest action index."""
+    return np.argmax(q_values, axis=-1)
+
+
+def value_iteration(
+    model: TabularModel,
+    gamma: float,
+    threshold: float = 1e-6,
+    max_iterations: int = 100_000,
+    on_sweep: SweepCallback | None = None,
+) -> Solution:
+    """Synchronous value iteration; stops after the first sweep whose largest change is below ``threshold``."""
+    values = np.zeros(model.n_states)
+    reward, continuing = model.expected_reward, model.continuing
+    shape = (model.n_states, model.n_actions)
+    deltas = []
+    converged = False
+    for sweep in range(1, max_iterations + 1):
+        new_values = (reward + gamma * (continuing @ values).reshape(shape)).max(axis=1)
+        delta = float(np.max(np.abs(new_values - values)))
+        values = new_values
+        deltas.append(delta)
+        if on_sweep is not None:
+            on_sweep(sweep, values, delta)
+        if delta < threshold:
+            converged = True
+            break
+    q_values = q_from_values(model, values, gamma)
+    return Solution(values, q_values, greedy(q_values), len(deltas), converged, np.asarray(deltas))
+
+
+def evaluate_stationary(model: TabularModel, policy: np.ndarray, gamma: float) -> np.ndarray:
+    """V^pi exactly, by solving (I - gamma P_pi) V = R_pi."""
+    rows = np.arange(model.n_states) * model.n_actions + np.asarray(policy)
+    reward = model.expected_reward[np.arange(model.n_states), policy]
+    p_pi = model.continuing[rows]
+    if isinstance(p_pi, np.ndarray):
+        return np.linalg.solve(np.eye(model.n_states) - gamma * p_pi, reward)
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve
+
+    return spsolve((sparse.identity(model.n_states, format="csc") - gamma * p_pi).tocsc(), reward)
+
+
+def policy_iteration(
+    model: TabularModel, gamma: float, max_iterations: int = 1000, on_sweep: SweepCallback | None = None
+) -> Solution:
+    """Howard's policy iteration; a state's action changes only on a strict improvement, so it terminates."""
+    if gamma >= 1.0:
+        raise ValueError("policy iteration needs gamma < 1 (the policy-evaluation system may be singular)")
+    policy = np.zeros(model.n_states, dtype=np.int64)
+    changes = []
+    converged = False
+    for iteration in range(1, max_iterations + 1):
+        values = evaluate_stationary(model, policy, gamma)
+        q_values = q_from_values(model, values, gamma)
+        best = greedy(q_values)
+        current = q_values[np.arange(model.n_states), policy]
+        improve = q_values[np.arange(model.n_states), best] > current + 1e-12 * np.maximum(1.0, np.abs(current))
+        changes.append(int(improve.sum()))
+        if on_sweep is not None:
+            on_sweep(iteration, values, float(changes[-1]))
+        if not improve.any():
+            converged = True
+            break
+        policy = np.where(improve, best, policy)
+    q_values = q_from_values(model, values, gamma)
+    return Solution(values, q_values, greedy(q_values), len(changes), converged, np.asarray(changes, dtype=float))
+
+
+def _horizon(model: TabularModel, horizon: int | None) -> int:
+    if horizon is None:
+        horizon = model.time_limit
+    if horizon is None:
+        raise ValueError(f"{model.env_id} has no time limit: give a horizon")
+    return int(horizon)
+
+
+def evaluate_policy_exact(model: TabularModel, policy: np.ndarray, horizon: int | None = None) -> Evaluation:
+    """Exact probability of reaching a goal, and expected undiscounted return, within ``horizon`` steps.
+
+    Reaching a goal counts once, at the first visit; the policy is stationary and deterministic.
+    """
+    steps = _horizon(model, horizon)
+    states = np.arange(model.n_states)
+    rows = states * model.n_actions + np.asarray(policy)
+    p_pi = model.continuing[rows]
+    goal_entry = model.goal_entry[states, policy]
+    reward = model.expected_reward[states, policy]
+    not_goal = ~model.goal
+    success = np.zeros(model.n_states)
+    returns = np.zeros(model.n_states)
+    for _ in range(steps):
+        success = goal_entry + p_pi @ (success * not_goal)
+        returns = reward + p_pi @ returns
+    return Evaluation(float(model.start @ success), float(model.start @ returns))
+
+
+def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> Evaluation:
+    """The best achievable success probability and expected return within ``horizon`` steps.
+
+    Each is optimised separately by backward induction over non-stationary policies.
+    """
+    steps = _horizon(model, horizon)
+    shape = (model.n_states, model.n_actions)
+    continuing, goal_entry, reward = model.continuing, model.goal_entry, model.expected_reward
+    not_goal = ~model.goal
+    success = np.zeros(model.n_states)
+    returns = np.zeros(model.n_states)
+    for _ in range(steps):
+        success = (goal_entry + (continuing @ (success * not_goal)).reshape(shape)).max(axis=1)
+        returns = (reward + (continuing @ returns).reshape(shape)).max(axis=1)
+    return Evaluation(float(model.start @ success), float(model.start @ returns))

@@ -1,0 +1,44 @@
+"""Run directories: one per run, never reused, holding config.yaml, summary.json and the artefacts."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rltab.errors import RltabError
+
+
+def create_run_dir(out: str | None, base: str, stem: str) -> Path:
+    """Create ``out`` (which must not exist or be empty), or a fresh ``base/<stem>-<timestamp>``."""
+    if out is not None:
+        path = Path(out)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    root = Path(base)
+    root.mkdir(parents=True, exist_ok=True)
+    for attempt in range(1, 1000):
+        path = root / (f"{stem}-{stamp}" if attempt == 1 else f"{stem}-{stamp}-{attempt}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path
+    raise RltabError(f"{root}: cannot find a free run directory name for {stem}-{stamp}")
+
+
+def write_config(run_dir: Path, config: dict[str, Any]) -> None:
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False, allow_unicode=True), encoding="utf-8")
+
+
+def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
+    """Write summary.json atomically, so an interrupted write never leaves half a file."""
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
+    tmp.replace(run_dir / "summary.json")
