@@ -28,7 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
     def common(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("config", metavar="CONFIG", help="YAML experiment config, e.g. configs/frozenlake.yaml")
         sub.add_argument(
-            "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+            "--set",
+            dest="overrides",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
             help="override a config value by its dotted key (repeatable), e.g. --set algo.learning_rate=0.05",
         )
         sub.add_argument("--out", metavar="DIR", help="run directory (must not exist); default runs/<config>-<time>")

@@ -1,7 +1,7 @@
 """Errors that the command line reports as one line and exit status 2."""
 
 
-class RltabError(Exception):
+class RltabError(ValueError):
     """Bad input from the user: a config, a command-line value, an environment or a model file."""
 
 

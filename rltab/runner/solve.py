@@ -23,9 +23,7 @@ def solve_model(model: TabularModel, config: Config, gamma: float, on_sweep=None
     if config.solve.method == "policy_iteration":
         solution = planning.policy_iteration(model, gamma, config.solve.max_iterations, on_sweep)
     else:
-        solution = planning.value_iteration(
-            model, gamma, config.solve.threshold, config.solve.max_iterations, on_sweep
-        )
+        solution = planning.value_iteration(model, gamma, config.solve.threshold, config.solve.max_iterations, on_sweep)
     return solution, time.perf_counter() - start
 
 

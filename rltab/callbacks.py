@@ -1,0 +1,233 @@
+"""Stable-Baselines3 integration of the Rerun recordings: a training callback and a logger output format.
+
+``model.learn(total_timesteps, callback=RerunCallback("run.rrd"))`` records any rltab tabular algorithm: its
+Q-table snapshots and greedy policy every ``every`` episodes, and per-episode curves. ``RerunOutputFormat``
+forwards the scalars of ``logger.record(...)`` into a recording, on the ``step`` timeline.
+"""
+
+from __future__ import annotations
+
+import numbers
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import KVWriter
+
+from rltab import planning
+
+if TYPE_CHECKING:
+    from rltab.recording import RunRecorder
+
+# Lists of ``model.episode_history`` and the curve each one feeds.
+HISTORY_CURVES = (
+    ("returns", "episode_return"),
+    ("lengths", "episode_length"),
+    ("epsilons", "epsilon"),
+    ("learning_rates", "learning_rate"),
+    ("td_errors", "td_error"),
+)
+REQUIRED_ATTRIBUTES = ("q_tables", "tabular_model", "episode_history")
+
+
+class RerunCallback(BaseCallback):
+    """Record an rltab tabular algorithm's training to Rerun.
+
+    Every ``every`` finished episodes: a snapshot of the Q-table(s) and greedy policy, the exact success of the
+    greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*|;
+    per-episode return, length, epsilon, learning rate and TD error are buffered and flushed with each snapshot.
+    Works whether ``on_step`` comes once per env step or once per chunk of episodes (``chunk_safe``).
+
+    :param path_or_recorder: an ``.rrd`` path (the callback then owns the recording and closes it at the end of
+        training) or an open ``RunRecorder`` (left open).
+    :param every: snapshot interval in episodes.
+    :param baseline: the exact solution to compare with (value iteration), or None.
+    """
+
+    chunk_safe = True
+
+    def __init__(
+        self,
+        path_or_recorder: str | Path | RunRecorder,
+        every: int = 100,
+        baseline: planning.Solution | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        self.every = int(every)
+        self.baseline = baseline
+        if isinstance(path_or_recorder, (str, Path)):
+            self.path: Path | None = Path(path_or_recorder)
+            self.recorder: RunRecorder | None = None
+            self._owns = True
+        else:
+            self.recorder = path_or_recorder
+            self.path = Path(path_or_recorder.path)
+            self._owns = False
+        self._runs = 0
+        self._reset_buffers()
+        self._read = 0
+        self._next_snapshot = self.every
+        self._last_snapshot: int | None = None
+
+    # ----------------------------------------------------------------------------------------------- helpers
+
+    def _reset_buffers(self) -> None:
+        self._episodes: list[int] = []
+        self._values: dict[str, list[float]] = {curve: [] for _, curve in HISTORY_CURVES}
+
+    def _check_model(self) -> None:
+        missing = [name for name in REQUIRED_ATTRIBUTES if not hasattr(self.model, name)]
+        if missing:
+            raise TypeError(
+                f"RerunCallback needs an rltab tabular algorithm; {type(self.model).__name__} has no "
+                + ", ".join(missing)
+            )
+
+    def _describe_model(self) -> dict[str, Any]:
+        """The hyper-parameters shown as the recording's config when the callback opens the recording itself."""
+        model = self.model
+        tabular = model.tabular_model
+        description: dict[str, Any] = {"name": f"{type(model).__name__} on {tabular.env_id}"}
+        description["algorithm"] = type(model).__name__
+        description["env_id"] = tabular.env_id
+        for key in ("gamma", "learning_rate", "exploration_initial_eps", "exploration_final_eps", "seed", "n_envs"):
+            value = getattr(model, key, None)
+            if isinstance(value, (numbers.Number, str)) and not isinstance(value, bool):
+                description[key] = value.item() if isinstance(value, np.generic) else value
+        description["snapshot_every_episodes"] = self.every
+        return description
+
+    def _open_path(self) -> Path:
+        """The recording's path: the given one, then ``name-2.rrd``, ... for later ``learn`` calls."""
+        assert self.path is not None
+        self._runs += 1
+        if self._runs == 1:
+            return self.path
+        return self.path.with_name(f"{self.path.stem}-{self._runs}{self.path.suffix}")
+
+    def _finished(self) -> int:
+        return len(self.model.episode_history.returns)
+
+    def _collect(self) -> int:
+        """Buffer the episodes finished since the last call; return the number finished so far."""
+        history = self.model.episode_history
+        count = len(history.returns)
+        if count < self._read:  # the history was reset
+            self._read = 0
+        if count == self._read:
+            return count
+        start = self._read
+        self._episodes.extend(range(start + 1, count + 1))
+        for attribute, curve in HISTORY_CURVES:
+            values = getattr(history, attribute, None)
+            chunk = list(values[start:count]) if values is not None else []
+            if len(chunk) < count - start:  # a list the algorithm does not keep (or not yet): pad with NaN
+                chunk += [float("nan")] * (count - start - len(chunk))
+            self._values[curve].extend(float(v) if v is not None else float("nan") for v in chunk)
+        self._read = count
+        return count
+
+    def _flush(self) -> None:
+        if self._episodes and self.recorder is not None:
+            self.recorder.log_curves(np.asarray(self._episodes), {k: np.asarray(v) for k, v in self._values.items()})
+        self._reset_buffers()
+
+    def _snapshot(self, episode: int) -> None:
+        """Flush the curves, then log the Q-tables and the snapshot curves at ``episode``."""
+        assert self.recorder is not None
+        self._flush()
+        q_tables = np.asarray(self.model.q_tables, dtype=np.float64)
+        if q_tables.ndim == 2:
+            q_tables = q_tables[None]
+        self.recorder.log_snapshot(episode, q_tables)
+        mean = q_tables.mean(axis=0)
+        tabular = self.model.tabular_model
+        curves: dict[str, list[float]] = {}
+        if tabular.has_goals and tabular.time_limit is not None:
+            greedy = planning.greedy(mean)
+            curves["exact_success"] = [planning.evaluate_policy_exact(tabular, greedy, tabular.time_limit).success]
+        if self.baseline is not None:
+            curves["distance_to_optimal"] = [float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))]
+        if curves:
+            self.recorder.log_curves(np.array([episode]), curves)
+        self._last_snapshot = episode
+
+    # ----------------------------------------------------------------------------------------------- SB3 hooks
+
+    def _on_training_start(self) -> None:
+        self._check_model()
+        if self.recorder is None or (self._owns and self.recorder.closed):
+            from rltab.recording import RunRecorder
+
+            q_tables = np.asarray(self.model.q_tables)
+            self.recorder = RunRecorder.for_train(
+                self._open_path(),
+                self.model.tabular_model,
+                self._describe_model(),
+                baseline=self.baseline,
+                n_tables=q_tables.shape[0] if q_tables.ndim == 3 else 1,
+            )
+        self._reset_buffers()
+        self._read = self._finished()
+        self._next_snapshot = (self._read // self.every + 1) * self.every
+        self._last_snapshot = None
+
+    def _on_step(self) -> bool:
+        if self.recorder is None:  # used without on_training_start (e.g. called by hand)
+            self._on_training_start()
+        count = len(self.model.episode_history.returns)
+        if count != self._read:
+            count = self._collect()
+            if count >= self._next_snapshot:
+                self._snapshot(count)
+                self._next_snapshot = (count // self.every + 1) * self.every
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.recorder is None or self.recorder.closed:
+            return
+        try:
+            count = self._collect()
+            if self._last_snapshot != count:
+                self._snapshot(count)
+            else:
+                self._flush()
+        finally:
+            if self._owns:
+                self.recorder.close()
+
+
+class RerunOutputFormat(KVWriter):
+    """An SB3 logger output format that writes numeric ``logger.record`` values into a Rerun recording.
+
+    Each key becomes an entity ``logs/<key>`` on the ``step`` timeline (SB3's timestep count). The recording is
+    not closed by this writer. Exclude a key with ``logger.record(key, value, exclude="rerun")``.
+    """
+
+    name = "rerun"
+
+    def __init__(self, recorder: RunRecorder, prefix: str = "logs") -> None:
+        self.recorder = recorder
+        self.prefix = prefix
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0) -> None:
+        if self.recorder.closed:
+            return
+        scalars: dict[str, float] = {}
+        for key, value in key_values.items():
+            excluded = key_excluded.get(key)
+            if excluded is not None and self.name in excluded:
+                continue
+            if isinstance(value, np.ndarray) and value.size == 1:
+                value = value.item()
+            if isinstance(value, (numbers.Real, np.generic)) and not isinstance(value, (str, bytes)):
+                scalars[key] = float(value)
+        if scalars:
+            self.recorder.log_scalars(int(step), scalars, prefix=self.prefix)
+
+    def close(self) -> None:
+        """Nothing to release: the recording belongs to whoever created it."""

@@ -1,0 +1,210 @@
+"""The compiled engine: the whole TD loop, environment dynamics included, in numba over a TabularModel.
+
+The kernel steps ``n_envs`` simulated copies of the environment in turn, exactly as the python engine steps a
+``VecEnv``: epsilon-greedy behaviour with random tie-breaking, the algorithm's TD target from
+``rltab.algos.targets``, no bootstrap on termination, bootstrap from the true last state on time-limit
+truncation. One call runs until a step or episode budget is spent; the caller chunks training into calls so
+SB3 callbacks, the logger and the progress bar run between chunks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from rltab.algos.targets import bootstrap
+from rltab.model import TabularModel
+
+
+@dataclass
+class Dynamics:
+    """The model's arrays in the layout the kernel samples from."""
+
+    offsets: np.ndarray
+    cumulative: np.ndarray  # cumulative probability within each (s, a) segment, last entry exactly 1
+    next_states: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    start_cdf: np.ndarray
+    time_limit: int  # 0: none
+
+    @classmethod
+    def from_model(cls, model: TabularModel) -> Dynamics:
+        cumulative = np.empty_like(model.probs)
+        for sa in range(model.n_states * model.n_actions):
+            lo, hi = model.offsets[sa], model.offsets[sa + 1]
+            cumulative[lo:hi] = np.cumsum(model.probs[lo:hi])
+            cumulative[hi - 1] = 1.0
+        start_cdf = np.cumsum(model.start)
+        start_cdf[-1] = 1.0
+        return cls(
+            model.offsets.astype(np.int64),
+            cumulative,
+            model.next_states.astype(np.int64),
+            model.rewards.astype(np.float64),
+            model.terminated.astype(np.bool_),
+            start_cdf,
+            int(model.time_limit or 0),
+        )
+
+
+@dataclass
+class Schedule:
+    """Exploration: per-episode multiplicative ``decay`` (> 0) or, with decay 0, linear over ``fraction``."""
+
+    initial: float
+    final: float
+    decay: float
+    fraction: float
+
+
+@dataclass
+class EnvState:
+    """Where each simulated env is: the running episode, carried from one kernel call to the next."""
+
+    obs: np.ndarray
+    steps: np.ndarray = field(init=False)
+    next_actions: np.ndarray = field(init=False)
+    returns: np.ndarray = field(init=False)
+    td_sums: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        n = len(self.obs)
+        self.obs = np.asarray(self.obs, dtype=np.int64).copy()
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.next_actions = np.full(n, -1, dtype=np.int64)
+        self.returns = np.zeros(n)
+        self.td_sums = np.zeros(n)
+
+
+@njit(cache=True, inline="always")
+def _behaviour(tables, s, epsilon, rng):
+    """Epsilon-greedy on the sum of the tables, greedy ties broken uniformly at random."""
+    n_actions = tables.shape[2]
+    if rng.random() < epsilon:
+        return min(int(rng.random() * n_actions), n_actions - 1)
+    best, count, choice = -np.inf, 0, 0
+    for a in range(n_actions):
+        value = 0.0
+        for t in range(tables.shape[0]):
+            value += tables[t, s, a]
+        if value > best:
+            best, count, choice = value, 1, a
+        elif value == best:
+            count += 1
+            if rng.random() * count < 1.0:
+                choice = a
+    return choice
+
+
+@njit(cache=True, nogil=True)
+def run_kernel(
+    target_id, tables, offsets, cumulative, next_states, rewards, terminated, start_cdf, time_limit,
+    obs, ep_steps, next_actions, ep_returns, ep_td,
+    epsilon, eps_initial, eps_final, eps_decay, eps_fraction, progress_at, progress_per_step, progress_per_episode,
+    alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
+):  # fmt: skip
+    """Train until ``max_steps`` env steps or ``max_episodes`` episodes; return (steps, episodes, epsilon)."""
+    n_tables, _, n_actions = tables.shape
+    n_envs = obs.shape[0]
+    steps, episodes = 0, 0
+    while steps < max_steps and episodes < max_episodes:
+        for i in range(n_envs):
+            s = obs[i]
+            a = next_actions[i]
+            if a < 0:
+                a = _behaviour(tables, s, epsilon, rng)
+            sa = s * n_actions + a
+            u = rng.random()
+            k, last = offsets[sa], offsets[sa + 1] - 1
+            while k < last and u >= cumulative[k]:
+                k += 1
+            s2, r, term = next_states[k], rewards[k], terminated[k]
+            ep_steps[i] += 1
+            ep_returns[i] += r
+            truncated = (not term) and time_limit > 0 and ep_steps[i] >= time_limit
+            a2 = _behaviour(tables, s2, epsilon, rng)
+            updated = 0
+            if n_tables == 2 and rng.random() >= 0.5:
+                updated = 1
+            other = 1 - updated if n_tables == 2 else 0
+            target = r
+            if not term:
+                target += gamma * bootstrap(target_id, tables[updated, s2], tables[other, s2], a2, epsilon)
+            delta = target - tables[updated, s, a]
+            tables[updated, s, a] += alpha * delta
+            ep_td[i] += abs(delta)
+            if term or truncated:
+                out_return[episodes] = ep_returns[i]
+                out_length[episodes] = ep_steps[i]
+                out_td[episodes] = ep_td[i] / ep_steps[i]
+                out_epsilon[episodes] = epsilon
+                episodes += 1
+                if eps_decay > 0.0:
+                    epsilon = max(eps_final, epsilon * eps_decay)
+                ep_steps[i], ep_returns[i], ep_td[i] = 0, 0.0, 0.0
+                obs[i] = min(np.searchsorted(start_cdf, rng.random(), side="right"), start_cdf.shape[0] - 1)
+                next_actions[i] = -1
+            else:
+                obs[i] = s2
+                next_actions[i] = a2
+        steps += n_envs
+        if eps_decay == 0.0:
+            progress = progress_at + steps * progress_per_step + episodes * progress_per_episode
+            epsilon = (
+                eps_final
+                if progress >= eps_fraction
+                else eps_initial + (eps_final - eps_initial) * (progress / eps_fraction)
+            )
+    return steps, episodes, epsilon
+
+
+@dataclass
+class ChunkResult:
+    """What one kernel call did: counts, and per finished episode its return, length, epsilon and mean |TD|."""
+
+    steps: int
+    episodes: int
+    epsilon: float
+    returns: np.ndarray
+    lengths: np.ndarray
+    epsilons: np.ndarray
+    td_errors: np.ndarray
+
+
+def run_chunk(
+    target_id: int,
+    tables: np.ndarray,
+    dynamics: Dynamics,
+    state: EnvState,
+    schedule: Schedule,
+    epsilon: float,
+    alpha: float,
+    gamma: float,
+    rng: np.random.Generator,
+    max_steps: int,
+    max_episodes: int,
+    progress: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> ChunkResult:
+    """Run the kernel once; ``progress`` is (now, per step, per episode) for linear exploration."""
+    size = max_episodes + len(state.obs)
+    out_return, out_length = np.zeros(size), np.zeros(size, dtype=np.int64)
+    out_epsilon, out_td = np.zeros(size), np.zeros(size)
+    steps, episodes, epsilon = run_kernel(
+        target_id, tables, dynamics.offsets, dynamics.cumulative, dynamics.next_states, dynamics.rewards,
+        dynamics.terminated, dynamics.start_cdf, dynamics.time_limit,
+        state.obs, state.steps, state.next_actions, state.returns, state.td_sums,
+        epsilon, schedule.initial, schedule.final, schedule.decay, schedule.fraction, *progress,
+        alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
+    )  # fmt: skip
+    return ChunkResult(
+        int(steps),
+        int(episodes),
+        float(epsilon),
+        out_return[:episodes],
+        out_length[:episodes],
+        out_epsilon[:episodes],
+        out_td[:episodes],
+    )

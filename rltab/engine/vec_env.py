@@ -1,0 +1,117 @@
+"""TabularVecEnv: a lean SB3 ``VecEnv`` for envs with integer states, tracking episode statistics itself.
+
+SB3's ``DummyVecEnv`` + ``Monitor`` cost more than a tabular env's own ``step``; this steps the same gymnasium
+envs with preallocated buffers and adds the ``info["episode"]`` records that ``Monitor``/``VecMonitor`` give.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+
+FAST_WRAPPERS = {"TimeLimit", "OrderEnforcing", "PassiveEnvChecker"}
+
+
+class TabularVecEnv(VecEnv):
+    """Steps ``n`` gymnasium envs in turn; auto-resets like ``DummyVecEnv`` (``terminal_observation`` in info)."""
+
+    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]] | Sequence[gym.Env]) -> None:
+        self.envs = [fn() if callable(fn) and not isinstance(fn, gym.Env) else fn for fn in env_fns]
+        first = self.envs[0]
+        super().__init__(len(self.envs), first.observation_space, first.action_space)
+        self.render_mode = first.render_mode
+        self._actions: list[int] = [0] * self.num_envs
+        self._obs = np.zeros(self.num_envs, dtype=np.int64)
+        self._returns = [0.0] * self.num_envs
+        self._lengths = [0] * self.num_envs
+        self._t_start = time.time()
+        # Where the only wrappers are gymnasium's bookkeeping ones, step the base env and apply the time
+        # limit here: the same dynamics without three Python layers per step.
+        self._steppers = [self._fast_step(env) for env in self.envs]
+
+    @staticmethod
+    def _fast_step(env: gym.Env) -> tuple[Callable[[int], tuple], int | None]:
+        layer: Any = env
+        limit = None
+        while isinstance(layer, gym.Wrapper):
+            name = type(layer).__name__
+            if name not in FAST_WRAPPERS:
+                return env.step, None
+            if name == "TimeLimit":
+                if limit is not None:
+                    return env.step, None
+                limit = layer._max_episode_steps
+            layer = layer.env
+        return layer.step, limit
+
+    def reset(self) -> np.ndarray:
+        for i, env in enumerate(self.envs):
+            options = {"options": self._options[i]} if self._options[i] else {}
+            self._obs[i], self.reset_infos[i] = env.reset(seed=self._seeds[i], **options)
+            self._returns[i], self._lengths[i] = 0.0, 0
+        self._reset_seeds()
+        self._reset_options()
+        return self._obs.copy()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions.tolist() if isinstance(actions, np.ndarray) else list(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        n = self.num_envs
+        rewards = [0.0] * n
+        dones = [False] * n
+        infos: list[dict[str, Any]] = [{}] * n
+        obs = self._obs
+        for i in range(n):
+            step, limit = self._steppers[i]
+            state, reward, terminated, truncated, info = step(self._actions[i])
+            self._lengths[i] += 1
+            if limit is not None and self._lengths[i] >= limit:
+                truncated = True
+            rewards[i] = reward
+            self._returns[i] += reward
+            if terminated or truncated:
+                dones[i] = True
+                info = dict(info)
+                info["TimeLimit.truncated"] = truncated and not terminated
+                info["terminal_observation"] = state
+                info["episode"] = {
+                    "r": self._returns[i],
+                    "l": self._lengths[i],
+                    "t": round(time.time() - self._t_start, 6),
+                }
+                self._returns[i], self._lengths[i] = 0.0, 0
+                state, self.reset_infos[i] = self.envs[i].reset()
+            infos[i] = info
+            obs[i] = state
+        return obs.copy(), np.array(rewards, dtype=np.float32), np.array(dones), infos
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def _targets(self, indices: VecEnvIndices) -> list[gym.Env]:
+        return [self.envs[i] for i in self._get_indices(indices)]
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [env.get_wrapper_attr(attr_name) for env in self._targets(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        for env in self._targets(indices):
+            setattr(env, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        return [env.get_wrapper_attr(method_name)(*method_args, **method_kwargs) for env in self._targets(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        from stable_baselines3.common import env_util
+
+        return [env_util.is_wrapped(env, wrapper_class) for env in self._targets(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [env.render() for env in self.envs]

@@ -1,0 +1,253 @@
+"""``rltab train``: train a tabular agent, compare it with value iteration and the exact optimum, save the run."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rltab import display, planning
+from rltab.config import Config, load_config
+from rltab.envs.factory import make_env, make_model
+from rltab.errors import ConfigError
+from rltab.evaluation import report, sample_policy, with_horizon
+from rltab.model import TabularModel
+from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.runner.solve import solve_model
+
+
+def build_algorithm(config: Config, source: str, env: Any, seed: int, tensorboard_log: str | None = None) -> Any:
+    """Config -> algorithm: the SB3-style constructor call for ``config.algo`` on ``env``."""
+    from rltab.algos import ALGORITHMS
+
+    algo, exploration = config.algo, config.algo.exploration
+    chunk = math.gcd(config.eval.every, config.logging.every)
+    return ALGORITHMS[algo.name](
+        "TabularPolicy",
+        env,
+        learning_rate=algo.learning_rate,
+        gamma=algo.gamma,
+        exploration_initial_eps=exploration.initial,
+        exploration_final_eps=exploration.final,
+        exploration_decay=exploration.decay,
+        exploration_fraction=exploration.fraction,
+        engine=algo.engine,
+        chunk_episodes=chunk,
+        seed=seed,
+        tensorboard_log=tensorboard_log,
+    )
+
+
+def training_env(config: Config, source: str) -> Any:
+    """One env, or rltab's lean VecEnv of ``env.n_envs`` copies."""
+    if config.env.n_envs == 1:
+        return make_env(config.env, source)
+    from rltab.engine.vec_env import TabularVecEnv
+
+    return TabularVecEnv([make_env(config.env, source) for _ in range(config.env.n_envs)])
+
+
+def _periodic_evaluation(config: Config, model: TabularModel, eval_env: Any, horizon: int, recorder: Any) -> Any:
+    """A chunk-safe SB3 callback: every ``eval.every`` episodes, sample the greedy policy and print its success."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class PeriodicEvaluation(BaseCallback):
+        chunk_safe = True
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.next_at = config.eval.every
+            self.curve: list[tuple[int, float, float]] = []
+            self.env = with_horizon(eval_env, horizon)
+            self.seeded = False
+
+        def _on_step(self) -> bool:
+            while self.model._episode_num >= self.next_at:
+                episode, self.next_at = self.next_at, self.next_at + config.eval.every
+                seed = None if self.seeded else config.train.seed + 10_000
+                self.seeded = True
+                success, mean_return = sample_policy(
+                    self.env, self.model.greedy_policy(), model.goal, config.eval.episodes, seed
+                )
+                self.curve.append((episode, success, mean_return))
+                value = success if model.has_goals else mean_return
+                label = "success" if model.has_goals else "return"
+                print(f"  Episode {episode:5d}: {label} = {value:.2f}", flush=True)
+                if recorder is not None:
+                    recorder.log_curves(np.array([episode]), {"eval_success": np.array([value])})
+            return True
+
+    return PeriodicEvaluation()
+
+
+def _rate(value: float | None) -> str:
+    return "  n/a " if value is None else f"{value:.4f}"
+
+
+def run_train(
+    config_path: str,
+    overrides: list[str],
+    out: str | None = None,
+    rerun: bool = True,
+    spawn: bool = False,
+    quiet: bool = False,
+) -> bool:
+    """The whole ``train`` command. Returns True when interrupted (the run is saved all the same)."""
+    config = load_config(config_path, overrides)
+    if config.train is None:
+        raise ConfigError(
+            config_path, "train", "missing: rltab train needs train.episodes or train.timesteps"
+        )
+    probe_env, model = make_model(config.env, config_path)
+    probe_env.close()
+    horizon = model.time_limit or config.eval.horizon
+    env = training_env(config, config_path)
+    eval_env = make_env(config.env, config_path)
+
+    # Exact baseline on the same env: value iteration with the run's discount, and the finite-horizon optimum.
+    baseline, _ = solve_model(model, config, config.baseline_gamma)
+    baseline_eval = planning.evaluate_policy_exact(model, baseline.policy, horizon)
+    optimum = planning.finite_horizon_optimum(model, horizon)
+
+    seed = config.train.seed
+    algorithm = build_algorithm(config, config_path, env, seed)
+    run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
+    write_config(run_dir, config.to_dict())
+
+    from stable_baselines3.common.logger import configure
+
+    formats = list(dict.fromkeys(["csv", *config.logging.formats]))
+    logger = configure(str(run_dir), formats)
+    recorder = None
+    callbacks: list[Any] = []
+    if rerun and config.logging.rerun:
+        from rltab.callbacks import RerunCallback, RerunOutputFormat
+        from rltab.recording import RunRecorder
+
+        recorder = RunRecorder.for_train(
+            run_dir / "recording.rrd", model, config, baseline, algorithm.n_tables, spawn=spawn or config.logging.spawn
+        )
+        logger.output_formats.append(RerunOutputFormat(recorder))
+        callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
+    algorithm.set_logger(logger)
+    evaluation = _periodic_evaluation(config, model, eval_env, horizon, recorder)
+    callbacks.insert(0, evaluation)
+
+    print(f"=== {config.name} ===")
+    print(f"States: {model.n_states}, Actions: {model.n_actions}")
+    print()
+    print("Training:", flush=True)
+    show_bar = config.logging.progress_bar and not quiet and sys.stderr.isatty()
+    interrupted = False
+    started = time.perf_counter()
+    try:
+        try:
+            algorithm.learn(
+                total_timesteps=config.train.timesteps or 2**62,
+                max_episodes=config.train.episodes,
+                callback=callbacks,
+                progress_bar=show_bar,
+                log_interval=config.logging.every,
+            )
+        except KeyboardInterrupt:
+            interrupted = True
+            print("\nInterrupted: saving what was learned so far.", file=sys.stderr)
+        train_seconds = time.perf_counter() - started
+        algorithm.save(run_dir / "model.zip")
+        summary = _finish(config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum, interrupted)
+        summary.update(
+            seed=seed,
+            wall_seconds=time.perf_counter() - started,
+            train_seconds=train_seconds,
+            steps_per_second=algorithm.num_timesteps / max(train_seconds, 1e-9),
+            eval_curve=[{"episode": e, "success_rate": s, "mean_return": r} for e, s, r in evaluation.curve],
+            model=str(run_dir / "model.zip"),
+            progress=str(run_dir / "progress.csv"),
+        )
+        if recorder is not None:
+            summary["recording"] = str(run_dir / "recording.rrd")
+            recorder.log_summary(summary)
+        write_summary(run_dir, summary)
+    finally:
+        logger.close()
+        if recorder is not None:
+            recorder.close()
+        env.close()
+        eval_env.close()
+    print(
+        f"Trained {algorithm.num_timesteps:,} steps in {train_seconds:.2f} s "
+        f"({summary['steps_per_second']:,.0f} steps/s, {algorithm.engine_used} engine)"
+    )
+    print(f"Run saved to {run_dir}")
+    return interrupted
+
+
+def _finish(
+    config: Config,
+    model: TabularModel,
+    algorithm: Any,
+    eval_env: Any,
+    horizon: int,
+    baseline: planning.Solution,
+    baseline_eval: planning.Evaluation,
+    optimum: planning.Evaluation,
+    interrupted: bool,
+) -> dict[str, Any]:
+    """Final evaluation, the chapter's closing lines and the comparison with the exact solutions."""
+    policy = algorithm.greedy_policy()
+    final = report(eval_env, model, policy, config.eval.final_episodes, horizon, config.train.seed + 20_000)
+    print()
+    print("Learned policy:")
+    for line in display.policy_lines(model, policy, spaced=False, indent="  "):
+        print(line)
+    print()
+    if final.success_rate is not None:
+        print(f"Final success rate ({config.eval.final_episodes} episodes): {final.success_rate:.2f}")
+    print(f"Final mean return ({config.eval.final_episodes} episodes): {final.mean_return:.2f}")
+    print()
+    what = "success" if model.has_goals else "return"
+    learned = final.exact_success_rate if model.has_goals else final.exact_return
+    base = baseline_eval.success if model.has_goals else baseline_eval.expected_return
+    best = optimum.success if model.has_goals else optimum.expected_return
+    print(f"Exact {what} within {horizon} steps (from the model):")
+    print(f"  learned policy     {_rate(learned)}")
+    print(f"  value iteration    {_rate(base)}   (gamma = {config.baseline_gamma})")
+    print(f"  best possible      {_rate(best)}   (finite-horizon optimum)")
+    print()
+    print("Learned vs optimal policy:")
+    left = display.policy_lines(model, policy, spaced=False, indent="  ")
+    right = display.policy_lines(model, baseline.policy, spaced=False)
+    for line in display.side_by_side(left, right):
+        print(line)
+    agree = int((policy == baseline.policy).sum())
+    print(f"  ({agree} of {model.n_states} states agree)")
+    print()
+    has_goals = model.has_goals
+    return {
+        "command": "train",
+        "name": config.name,
+        "algo": config.algo.name,
+        "engine": algorithm.engine_used,
+        "env_id": config.env.id,
+        "episodes": algorithm._episode_num,
+        "timesteps": algorithm.num_timesteps,
+        "interrupted": interrupted,
+        "horizon": horizon,
+        "gamma": config.algo.gamma,
+        "baseline_gamma": config.baseline_gamma,
+        "success_rate": final.success_rate,
+        "mean_return": final.mean_return,
+        "exact_success_rate": final.exact_success_rate,
+        "baseline_success_rate": baseline_eval.success if has_goals else None,
+        "optimal_success_rate": optimum.success if has_goals else None,
+        "exact_return": final.exact_return,
+        "baseline_return": baseline_eval.expected_return,
+        "optimal_return": optimum.expected_return,
+        "policy": policy.tolist(),
+        "baseline_policy": baseline.policy.tolist(),
+        "policy_agreement": agree / model.n_states,
+    }
