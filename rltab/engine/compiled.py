@@ -107,6 +107,11 @@ def run_kernel(
     alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
 ):  # fmt: skip
     """Train until ``max_steps`` env steps or ``max_episodes`` episodes; return (steps, episodes, epsilon)."""
+    # Work on private copies of the per-env state: these few bytes are written every step, and the caller's
+    # small arrays of different threads may share a cache line (false sharing halves many-seed throughput).
+    state_obs, state_steps, state_actions, state_returns, state_td = obs, ep_steps, next_actions, ep_returns, ep_td
+    obs, ep_steps, next_actions = obs.copy(), ep_steps.copy(), next_actions.copy()
+    ep_returns, ep_td = ep_returns.copy(), ep_td.copy()
     n_tables, _, n_actions = tables.shape
     n_envs = obs.shape[0]
     steps, episodes = 0, 0
@@ -158,6 +163,8 @@ def run_kernel(
                 if progress >= eps_fraction
                 else eps_initial + (eps_final - eps_initial) * (progress / eps_fraction)
             )
+    state_obs[:], state_steps[:], state_actions[:] = obs, ep_steps, next_actions
+    state_returns[:], state_td[:] = ep_returns, ep_td
     return steps, episodes, epsilon
 
 
