@@ -99,9 +99,7 @@ def run_train(
     """The whole ``train`` command. Returns True when interrupted (the run is saved all the same)."""
     config = load_config(config_path, overrides)
     if config.train is None:
-        raise ConfigError(
-            config_path, "train", "missing: rltab train needs train.episodes or train.timesteps"
-        )
+        raise ConfigError(config_path, "train", "missing: rltab train needs train.episodes or train.timesteps")
     probe_env, model = make_model(config.env, config_path)
     probe_env.close()
     horizon = model.time_limit or config.eval.horizon
