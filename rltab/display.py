@@ -10,6 +10,7 @@ import numpy as np
 from rltab.model import TabularModel
 
 WALL = "■"
+LONG_POLICY = 64  # a policy over more states that are not map cells is summarised, not printed
 # A blue-to-yellow ramp of 256-colour backgrounds for heat maps.
 RAMP = (17, 18, 19, 20, 26, 32, 38, 44, 78, 114, 150, 186, 220, 214)
 
@@ -31,6 +32,11 @@ def _cell_labels(model: TabularModel, policy: np.ndarray) -> np.ndarray | None:
 def policy_lines(model: TabularModel, policy: np.ndarray, spaced: bool = True, indent: str = "") -> list[str]:
     """The policy in the map's shape: ``' →  ↓  ↓'`` (spaced, the solve style) or ``'  ←↑↑↑'`` (compact)."""
     labels = _cell_labels(model, policy)
+    if labels is None and model.n_states > LONG_POLICY:
+        names = model.action_arrows or model.action_names
+        counts = np.bincount(np.asarray(policy), minlength=model.n_actions)
+        tally = ", ".join(f"{names[a]} {counts[a]}" for a in range(model.n_actions))
+        return [indent + f"({model.n_states} states, not a map; actions chosen: {tally})"]
     if labels is None:
         return [indent + " ".join(model.arrows(policy))]
     if spaced:

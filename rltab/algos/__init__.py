@@ -1,11 +1,15 @@
 """Tabular TD control on SB3's BaseAlgorithm: the config names map to the classes here."""
 
+from pathlib import Path
+from typing import Any
+
 from rltab.algos.base import TabularAlgorithm
 from rltab.algos.double_q import DoubleQLearning
 from rltab.algos.expected_sarsa import ExpectedSARSA
 from rltab.algos.policy import TabularPolicy
 from rltab.algos.q_learning import QLearning
 from rltab.algos.sarsa import SARSA
+from rltab.errors import RltabError
 
 ALGORITHMS: dict[str, type[TabularAlgorithm]] = {
     "q_learning": QLearning,
@@ -13,5 +17,31 @@ ALGORITHMS: dict[str, type[TabularAlgorithm]] = {
     "double_q": DoubleQLearning,
     "expected_sarsa": ExpectedSARSA,
 }
+ALGORITHMS_BY_CLASS = {cls.__name__: cls for cls in ALGORITHMS.values()}
 
-__all__ = ["ALGORITHMS", "SARSA", "DoubleQLearning", "ExpectedSARSA", "QLearning", "TabularAlgorithm", "TabularPolicy"]
+
+def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
+    """Load any rltab model file, whichever algorithm saved it; a bad file is a one-line ``RltabError``."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise RltabError(f"{path}: no such model file")
+    try:
+        data, _, _ = load_from_zip_file(path, device="cpu", load_data=True, print_system_info=False)
+        algorithm_class = ALGORITHMS_BY_CLASS[data["algorithm"]]
+        return algorithm_class.load(path, env=env, device="cpu")
+    except Exception as exc:  # a corrupt or foreign file can fail in zipfile, json, torch or SB3
+        raise RltabError(f"{path}: not a valid rltab model file ({type(exc).__name__}: {exc})") from None
+
+
+__all__ = [
+    "ALGORITHMS",
+    "SARSA",
+    "DoubleQLearning",
+    "ExpectedSARSA",
+    "QLearning",
+    "TabularAlgorithm",
+    "TabularPolicy",
+    "load_model",
+]

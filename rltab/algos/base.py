@@ -176,6 +176,7 @@ class TabularAlgorithm(BaseAlgorithm):
         self.engine = engine
         self.chunk_episodes = chunk_episodes
         self.engine_used: str | None = None
+        self.algorithm = type(self).__name__  # saved with the model, so rltab.algos.load_model finds the class
         self.env_spec = self._spec_of(self.env)
         self.episode_history = EpisodeHistory()
         self._rng: np.random.Generator | None = None

@@ -64,8 +64,10 @@ def _periodic_evaluation(config: Config, model: TabularModel, eval_env: Any, hor
             self.curve: list[tuple[int, float, float]] = []
             self.env = with_horizon(eval_env, horizon)
             self.seeded = False
+            self.seconds = 0.0  # spent evaluating, kept out of the training speed
 
         def _on_step(self) -> bool:
+            started = time.perf_counter()
             while self.model._episode_num >= self.next_at:
                 episode, self.next_at = self.next_at, self.next_at + config.eval.every
                 seed = None if self.seeded else config.train.seed + 10_000
@@ -79,6 +81,7 @@ def _periodic_evaluation(config: Config, model: TabularModel, eval_env: Any, hor
                 print(f"  Episode {episode:5d}: {label} = {value:.2f}", flush=True)
                 if recorder is not None:
                     recorder.log_curves(np.array([episode]), {"eval_success": np.array([value])})
+            self.seconds += time.perf_counter() - started
             return True
 
     return PeriodicEvaluation()
@@ -154,7 +157,7 @@ def run_train(
         except KeyboardInterrupt:
             interrupted = True
             print("\nInterrupted: saving what was learned so far.", file=sys.stderr)
-        train_seconds = time.perf_counter() - started
+        train_seconds = time.perf_counter() - started - evaluation.seconds
         algorithm.save(run_dir / "model.zip")
         summary = _finish(config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum, interrupted)
         summary.update(
@@ -215,15 +218,27 @@ def _finish(
     print(f"  learned policy     {_rate(learned)}")
     print(f"  value iteration    {_rate(base)}   (gamma = {config.baseline_gamma})")
     print(f"  best possible      {_rate(best)}   (finite-horizon optimum)")
+    if model.has_goals and not np.allclose(
+        [learned, base, best], [final.exact_return, baseline_eval.expected_return, optimum.expected_return]
+    ):
+        print(f"Exact expected return within {horizon} steps:")
+        print(f"  learned policy     {final.exact_return:.4f}")
+        print(f"  value iteration    {baseline_eval.expected_return:.4f}")
+        print(f"  best possible      {optimum.expected_return:.4f}")
     print()
-    print("Learned vs optimal policy:")
-    left = display.policy_lines(model, policy, spaced=False, indent="  ")
-    right = display.policy_lines(model, baseline.policy, spaced=False)
-    for line in display.side_by_side(left, right):
-        print(line)
+    if model.grid_shape is not None:
+        print("Learned vs optimal policy:")
+        left = display.policy_lines(model, policy, spaced=False, indent="  ")
+        right = display.policy_lines(model, baseline.policy, spaced=False)
+        for line in display.side_by_side(left, right):
+            print(line)
     agree = int((policy == baseline.policy).sum())
-    print(f"  ({agree} of {model.n_states} states agree)")
+    print(f"  ({agree} of {model.n_states} states agree with the value-iteration policy)")
     print()
+    recent = algorithm.episode_history.returns[-100:]
+    train_return = float(np.mean(recent)) if recent else None
+    if train_return is not None:
+        print(f"Mean return of the last {len(recent)} training episodes: {train_return:.2f}")
     has_goals = model.has_goals
     return {
         "command": "train",
@@ -239,6 +254,7 @@ def _finish(
         "baseline_gamma": config.baseline_gamma,
         "success_rate": final.success_rate,
         "mean_return": final.mean_return,
+        "train_return_mean": train_return,
         "exact_success_rate": final.exact_success_rate,
         "baseline_success_rate": baseline_eval.success if has_goals else None,
         "optimal_success_rate": optimum.success if has_goals else None,

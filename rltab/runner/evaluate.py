@@ -1,0 +1,65 @@
+"""``rltab eval``: load a trained model and report its sampled and exact success and return."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rltab import display, planning
+from rltab.config import EnvConfig, load_config
+from rltab.envs.factory import make_model
+from rltab.errors import RltabError
+from rltab.evaluation import report
+
+EVAL_HORIZON = 1000  # for envs without a time limit
+
+
+def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
+    """Evaluate ``RUN_DIR`` (its model.zip and config.yaml) or a bare ``MODEL.zip`` (its saved env spec)."""
+    from rltab.algos import load_model
+
+    if episodes < 1:
+        raise RltabError(f"--episodes: must be at least 1, got {episodes}")
+    path = Path(target)
+    run_config = None
+    if path.is_dir():
+        if (path / "config.yaml").is_file():
+            run_config = load_config(path / "config.yaml")
+        path = path / "model.zip"
+    algorithm = load_model(path)
+    if run_config is not None:
+        env_config, source, horizon = run_config.env, str(Path(target) / "config.yaml"), run_config.eval.horizon
+    elif algorithm.env_spec is not None:
+        spec = algorithm.env_spec
+        env_config = EnvConfig(id=spec["id"], kwargs=spec["kwargs"], max_episode_steps=spec["max_episode_steps"])
+        source, horizon = str(path), EVAL_HORIZON
+    else:
+        raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
+    env, model = make_model(env_config, source)
+    if (model.n_states, model.n_actions) != algorithm.q_tables.shape[1:]:
+        raise RltabError(f"{path}: the model's table does not fit {env_config.id}'s spaces")
+    horizon = model.time_limit or horizon
+    policy = algorithm.greedy_policy()
+    result = report(env, model, policy, episodes, horizon, seed)
+    optimum = planning.finite_horizon_optimum(model, horizon)
+    env.close()
+    print(f"=== {algorithm.algorithm} on {env_config.id} ({path}) ===")
+    for line in display.policy_lines(model, policy, spaced=False, indent="  "):
+        print(line)
+    print()
+    if result.success_rate is not None:
+        print(f"Sampled success rate ({episodes} episodes): {result.success_rate:.3f}")
+    print(f"Sampled mean return ({episodes} episodes): {result.mean_return:.3f}")
+    if result.exact_success_rate is not None:
+        print(
+            f"Exact success within {horizon} steps: {result.exact_success_rate:.4f} (best possible {optimum.success:.4f})"
+        )
+    print(
+        f"Exact expected return within {horizon} steps: {result.exact_return:.4f} (best {optimum.expected_return:.4f})"
+    )
+    return {
+        "success_rate": result.success_rate,
+        "mean_return": result.mean_return,
+        "exact_success_rate": result.exact_success_rate,
+        "exact_return": result.exact_return,
+        "optimal_success_rate": optimum.success if model.has_goals else None,
+    }
