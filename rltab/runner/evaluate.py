@@ -50,12 +50,10 @@ def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
         print(f"Sampled success rate ({episodes} episodes): {result.success_rate:.3f}")
     print(f"Sampled mean return ({episodes} episodes): {result.mean_return:.3f}")
     if result.exact_success_rate is not None:
-        print(
-            f"Exact success within {horizon} steps: {result.exact_success_rate:.4f} (best possible {optimum.success:.4f})"
-        )
-    print(
-        f"Exact expected return within {horizon} steps: {result.exact_return:.4f} (best {optimum.expected_return:.4f})"
-    )
+        best = optimum.success
+        print(f"Exact success within {horizon} steps: {result.exact_success_rate:.4f} (best possible {best:.4f})")
+    best = optimum.expected_return
+    print(f"Exact expected return within {horizon} steps: {result.exact_return:.4f} (best possible {best:.4f})")
     return {
         "success_rate": result.success_rate,
         "mean_return": result.mean_return,
