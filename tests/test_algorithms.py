@@ -1,0 +1,308 @@
+"""The SB3 contract of rltab's four algorithms, on both engines, with SB3's own callbacks and helpers."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    CheckpointCallback,
+    EvalCallback,
+    StopTrainingOnMaxEpisodes,
+)
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import LinearSchedule
+
+import rltab
+from rltab import SARSA, DoubleQLearning, ExpectedSARSA, QLearning, TabularPolicy
+from rltab.errors import RltabError
+from rltab.planning import evaluate_policy_exact, value_iteration
+
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:Training and eval env are not of the same type", "ignore:Evaluation environment is not wrapped"
+)
+
+ALGOS = [QLearning, SARSA, DoubleQLearning, ExpectedSARSA]
+ENGINES = ["python", "compiled"]
+
+
+def frozenlake(**kwargs) -> gym.Env:
+    return gym.make("FrozenLake-v1", **kwargs)
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+def test_is_an_sb3_algorithm_with_a_tabular_policy(cls):
+    model = cls("TabularPolicy", frozenlake(), seed=0)
+    assert isinstance(model, BaseAlgorithm)
+    assert isinstance(model.policy, TabularPolicy)
+    assert model.q_tables.shape == (cls.n_tables, 16, 4)
+    assert model.q_tables.dtype == np.float64
+    assert model.learn(200) is model
+    assert model.num_timesteps >= 200
+
+
+def test_exports_match_the_design():
+    assert {"QLearning", "SARSA", "DoubleQLearning", "ExpectedSARSA", "TabularPolicy"} <= set(rltab.__all__)
+    assert DoubleQLearning.n_tables == 2 and QLearning.n_tables == 1
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+def test_predict_single_and_batch_greedy_ties_to_lowest_index(cls):
+    model = cls("TabularPolicy", frozenlake(), seed=0)
+    model.q_tables[:] = 0.0
+    model.q_tables[:, 3, [1, 2]] = 1.0  # a tie between DOWN and RIGHT in state 3
+    model.q_tables[:, 5, 3] = 2.0
+    action, _ = model.predict(3, deterministic=True)
+    assert action.shape == () and int(action) == 1
+    actions, _ = model.predict(np.array([3, 5, 0]), deterministic=True)
+    assert actions.shape == (3,) and actions.tolist() == [1, 3, 0]
+
+
+def test_behaviour_policy_breaks_ties_at_random():
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    model.q_tables[:] = 0.0
+    model.q_tables[0, 0, [1, 2]] = 1.0
+    model.exploration_rate = 0.0
+    picks = [int(model.predict(0, deterministic=False)[0]) for _ in range(400)]
+    assert set(picks) == {1, 2}
+    assert 120 < picks.count(1) < 280
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+@pytest.mark.parametrize("engine", ENGINES)
+def test_same_seed_gives_bitwise_identical_tables(cls, engine):
+    def train(seed):
+        model = cls("TabularPolicy", frozenlake(), seed=seed, engine=engine)
+        model.learn(3000)
+        return model.q_tables.copy()
+
+    first, second, other = train(7), train(7), train(8)
+    assert first.tobytes() == second.tobytes()
+    assert not np.array_equal(first, other)
+
+
+def test_auto_engine_picks_compiled_for_known_envs_and_python_for_step_callbacks():
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    model.learn(500)
+    assert model.engine_used == "compiled"
+    model.learn(500, callback=CheckpointCallback(10_000, "/tmp/unused-checkpoints"))
+    assert model.engine_used == "python"
+
+
+def test_compiled_engine_refuses_envs_it_cannot_simulate():
+    env = gym.wrappers.TransformReward(frozenlake(), lambda r: 2 * r)
+    model = QLearning("TabularPolicy", env, seed=0, engine="compiled")
+    with pytest.raises(RltabError, match="TransformReward"):
+        model.learn(100)
+    auto = QLearning("TabularPolicy", gym.wrappers.TransformReward(frozenlake(), lambda r: 2 * r), seed=0)
+    auto.learn(100)
+    assert auto.engine_used == "python"
+
+
+@pytest.mark.parametrize("space_env", ["CartPole-v1", "Blackjack-v1"])
+def test_non_tabular_envs_are_refused(space_env):
+    with pytest.raises(RltabError, match="Discrete"):
+        QLearning("TabularPolicy", gym.make(space_env))
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+def test_stop_training_on_max_episodes_and_callback_false(cls):
+    model = cls("TabularPolicy", frozenlake(), seed=0)
+    model.learn(10**7, callback=StopTrainingOnMaxEpisodes(max_episodes=25))
+    assert model._episode_num == 25
+    assert len(model.episode_history) == 25
+
+    class StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.num_timesteps < 123
+
+    model.learn(10**7, callback=CallbackList([StopAt()]))
+    assert model.num_timesteps == 123
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+def test_eval_and_checkpoint_callbacks(cls, tmp_path):
+    model = cls("TabularPolicy", frozenlake(), seed=0)
+    evaluation = EvalCallback(
+        frozenlake(), n_eval_episodes=5, eval_freq=500, log_path=str(tmp_path / "eval"), verbose=0
+    )
+    checkpoints = CheckpointCallback(save_freq=1000, save_path=str(tmp_path / "ckpt"), name_prefix="m")
+    model.learn(3000, callback=[evaluation, checkpoints])
+    data = np.load(tmp_path / "eval" / "evaluations.npz")
+    assert data["timesteps"].tolist() == [500, 1000, 1500, 2000, 2500, 3000]
+    saved = sorted((tmp_path / "ckpt").glob("m_*_steps.zip"))
+    assert [p.name for p in saved] == ["m_1000_steps.zip", "m_2000_steps.zip", "m_3000_steps.zip"]
+    restored = cls.load(saved[-1])
+    assert np.array_equal(restored.q_tables, model.q_tables)
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+@pytest.mark.parametrize("engine", ENGINES)
+def test_save_load_and_continue_training(cls, engine, tmp_path):
+    model = cls("TabularPolicy", frozenlake(), seed=3, engine=engine, learning_rate=0.2, gamma=0.95)
+    model.learn(2000)
+    model.save(tmp_path / "model.zip")
+
+    bare = cls.load(tmp_path / "model.zip")  # no env: predicting still works
+    assert bare.env is None
+    assert np.array_equal(bare.q_tables, model.q_tables)
+    assert bare.gamma == 0.95 and bare.engine == engine
+    states = np.arange(16)
+    assert np.array_equal(bare.predict(states, deterministic=True)[0], model.predict(states, deterministic=True)[0])
+
+    resumed = cls.load(tmp_path / "model.zip", env=frozenlake())
+    resumed.learn(1000, reset_num_timesteps=False)
+    assert resumed.num_timesteps >= 3000
+    assert not np.array_equal(resumed.q_tables, model.q_tables)
+
+    again = cls.load(tmp_path / "model.zip", env=frozenlake())
+    again.learn(1000, reset_num_timesteps=False)
+    assert np.array_equal(again.q_tables, resumed.q_tables), "continuing from a file is deterministic"
+
+
+def test_learning_rate_accepts_sb3_schedules():
+    model = QLearning("TabularPolicy", frozenlake(), seed=0, learning_rate=LinearSchedule(0.5, 0.01, 1.0))
+    model.learn(20_000)
+    rates = model.episode_history.learning_rates
+    assert rates[0] == 0.5 and rates[-1] < 0.1  # the compiled engine evaluates the schedule once per chunk
+    assert all(a >= b for a, b in zip(rates, rates[1:]))
+
+
+def test_linear_exploration_fraction_like_dqn():
+    model = QLearning(
+        "TabularPolicy", frozenlake(), seed=0, exploration_fraction=0.5, exploration_final_eps=0.05, engine="python"
+    )
+    model.learn(10_000)
+    eps = np.array(model.episode_history.epsilons)
+    assert eps[0] > 0.95 and model.exploration_rate == pytest.approx(0.05)
+    assert np.all(np.diff(eps) <= 1e-12)
+
+
+def test_multiplicative_decay_per_episode_like_the_chapter():
+    model = QLearning("TabularPolicy", frozenlake(), seed=0, exploration_decay=0.99, exploration_final_eps=0.2)
+    model.learn(10**7, max_episodes=300)
+    eps = model.episode_history.epsilons
+    assert eps[0] == 1.0 and eps[1] == pytest.approx(0.99) and eps[10] == pytest.approx(0.99**10)
+    assert min(eps) == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+def test_evaluate_policy_agrees_with_the_exact_return(cls):
+    model = cls("TabularPolicy", frozenlake(), seed=0)
+    model.learn(10**8, max_episodes=3000)
+    exact = evaluate_policy_exact(model.tabular_model, model.greedy_policy()).expected_return
+    env = frozenlake()
+    env.reset(seed=0)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=500, deterministic=True)
+    assert abs(mean - exact) < 4 * np.sqrt(exact * (1 - exact) / 500) + 1e-9
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_make_vec_env_with_eight_envs(engine):
+    venv = make_vec_env("FrozenLake-v1", n_envs=8, seed=0)
+    model = QLearning("TabularPolicy", venv, seed=0, engine=engine)
+    model.learn(40_000)
+    assert model.engine_used == engine
+    assert model.num_timesteps >= 40_000 and model.num_timesteps % 8 == 0
+    assert len(model.ep_info_buffer) > 0
+    assert model._episode_num == len(model.episode_history) > 500
+
+
+def test_sb3_logger_formats(tmp_path):
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    model.set_logger(configure(str(tmp_path), ["stdout", "csv", "tensorboard"]))
+    model.learn(10**8, max_episodes=500, log_interval=100)
+    header, *rows = (tmp_path / "progress.csv").read_text().splitlines()
+    assert len(rows) == 5
+    for key in ("rollout/ep_rew_mean", "rollout/exploration_rate", "train/td_error", "time/total_timesteps"):
+        assert key in header.split(",")
+    assert list(tmp_path.glob("events.out.tfevents.*"))
+
+
+# ----------------------------------------------------------------------------------------- bootstrapping
+
+
+def continuing_single_state() -> gym.Env:
+    """One cell that pays 1 for every action, never terminates, cut at 5 steps: Q* = 1 / (1 - gamma)."""
+    return gym.make("rltab/GridWorld-v0", layout=["G"], rewards={"G": 1.0}, max_episode_steps=5)
+
+
+def terminal_next_state() -> gym.Env:
+    """S then a terminal G paying 1 on entry: Q(S, RIGHT) = 1 exactly, whatever is stored for G."""
+    return gym.make("rltab/GridWorld-v0", layout=["SG"], rewards={"G": 1.0}, terminal="G", max_episode_steps=5)
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+@pytest.mark.parametrize("engine", ENGINES)
+def test_truncation_bootstraps_from_the_last_state(cls, engine):
+    model = cls("TabularPolicy", continuing_single_state(), seed=0, gamma=0.5, learning_rate=0.2, engine=engine)
+    model.learn(5000)
+    # Without bootstrapping on truncation the values would settle well below 2.
+    np.testing.assert_allclose(model.q_tables, 2.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+@pytest.mark.parametrize("engine", ENGINES)
+def test_termination_does_not_bootstrap(cls, engine):
+    model = cls(
+        "TabularPolicy", terminal_next_state(), seed=0, gamma=0.9, learning_rate=0.5, engine=engine,
+        policy_kwargs={"initial_value": 5.0},
+    )  # fmt: skip
+    model.learn(3000)
+    # The goal's own entries are never updated (it is never left), so they still hold 5; bootstrapping from
+    # them would give 1 + 0.9 * 5 = 5.5.
+    assert model.q_tables[0, 0, 1] == pytest.approx(1.0, abs=1e-6)
+    assert np.all(model.q_tables[:, 1] == 5.0)
+
+
+# ----------------------------------------------------------------------------------------- learning quality
+
+
+def test_q_learning_on_the_chapter_grid_recovers_value_iteration():
+    env = gym.make("rltab/GridWorld-v0")
+    model = QLearning("TabularPolicy", env, seed=0, gamma=0.9, exploration_final_eps=0.1)
+    model.learn(10**8, max_episodes=3000)
+    exact = value_iteration(model.tabular_model, 0.9, 1e-10)
+    learned = model.greedy_policy()
+    chosen = exact.q_values[np.arange(9), learned]
+    np.testing.assert_allclose(chosen, exact.values, atol=1e-6)  # optimal in every state (ties allowed)
+    np.testing.assert_allclose(model.q_table.max(axis=1), exact.values, rtol=0.05)
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+def test_learning_quality_over_seeds_against_the_exact_optimum(cls):
+    """The chapter's schedule on slippery 4x4 FrozenLake, 12 seeds: judged by the exact success probability."""
+    optimum = 0.7442
+    results = []
+    for seed in range(12):
+        model = cls("TabularPolicy", frozenlake(), seed=seed, engine="compiled")
+        model.learn(10**8, max_episodes=10_000)
+        results.append(evaluate_policy_exact(model.tabular_model, model.greedy_policy()).success)
+    results = np.array(results)
+    assert results.max() <= optimum + 1e-9
+    assert np.median(results) >= 0.70
+    assert (results >= 0.70).mean() >= 0.6
+
+
+@pytest.mark.parametrize("cls", [QLearning, SARSA])
+def test_both_engines_learn_the_same_distribution(cls):
+    """Same schedule, 16 seeds per engine: the learned values and the policies' exact success are alike."""
+    from scipy.stats import mannwhitneyu
+
+    def outcome(engine, seed):
+        model = cls("TabularPolicy", frozenlake(), seed=seed, engine=engine, exploration_decay=0.997)
+        model.learn(10**8, max_episodes=2000)
+        success = evaluate_policy_exact(model.tabular_model, model.greedy_policy()).success
+        return model.q_table.max(axis=1).mean(), success
+
+    python = np.array([outcome("python", seed) for seed in range(16)])
+    compiled = np.array([outcome("compiled", seed) for seed in range(100, 116)])
+    assert mannwhitneyu(python[:, 0], compiled[:, 0]).pvalue > 0.01
+    assert mannwhitneyu(python[:, 1], compiled[:, 1]).pvalue > 0.01
+    spread = np.sqrt(python[:, 0].var() / 16 + compiled[:, 0].var() / 16)
+    assert abs(python[:, 0].mean() - compiled[:, 0].mean()) < 4 * spread

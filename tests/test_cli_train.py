@@ -1,0 +1,167 @@
+"""``rltab train`` and ``rltab eval`` end to end, through the real command line."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def rltab(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rltab", *args], cwd=cwd, capture_output=True, text=True, timeout=300, check=False
+    )
+
+
+@pytest.fixture(scope="module")
+def chapter_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
+    out = tmp_path_factory.mktemp("train") / "run"
+    return rltab("train", "configs/frozenlake.yaml", "--out", str(out)), out
+
+
+def test_train_prints_the_chapter_output_shape(chapter_run):
+    result, out = chapter_run
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[:5] == ["=== Q-Learning on FrozenLake ===", "States: 16, Actions: 4", "", "Training:", lines[4]]
+    episodes = [line for line in lines if line.startswith("  Episode ")]
+    assert [int(re.match(r"  Episode +(\d+): success = \d\.\d\d$", line).group(1)) for line in episodes] == list(
+        range(1000, 10_001, 1000)
+    )
+    assert lines[4] == episodes[0] and lines[4].startswith("  Episode  1000: success = ")
+    policy_at = lines.index("Learned policy:")
+    assert all(re.fullmatch("  [←↓→↑]{4}", line) for line in lines[policy_at + 1 : policy_at + 5])
+    assert re.search(r"^Final success rate \(1000 episodes\): \d\.\d\d$", result.stdout, re.M)
+    assert lines[-1] == f"Run saved to {out}"
+
+
+def test_train_summary_matches_the_exact_figures(chapter_run):
+    result, out = chapter_run
+    summary = json.loads((out / "summary.json").read_text())
+    for key in (
+        "command", "algo", "env_id", "seed", "episodes", "timesteps", "wall_seconds", "steps_per_second",
+        "success_rate", "exact_success_rate", "baseline_success_rate", "optimal_success_rate", "exact_return",
+        "baseline_return", "optimal_return", "policy", "model", "recording",
+    ):  # fmt: skip
+        assert key in summary, key
+    assert summary["command"] == "train" and summary["algo"] == "q_learning" and summary["episodes"] == 10_000
+    assert summary["exact_success_rate"] >= 0.70
+    assert summary["optimal_success_rate"] == pytest.approx(0.7442, abs=5e-5)
+    assert summary["baseline_success_rate"] == pytest.approx(0.7402, abs=5e-5)
+    assert summary["exact_success_rate"] <= summary["optimal_success_rate"] + 1e-12
+    assert summary["steps_per_second"] > 0 and summary["timesteps"] > 10_000
+    assert f"learned policy     {summary['exact_success_rate']:.4f}" in result.stdout
+    eval_lines = re.findall(r"Episode +\d+: success = (\d\.\d\d)", result.stdout)
+    assert [f"{e['success_rate']:.2f}" for e in summary["eval_curve"]] == eval_lines
+    assert {"config.yaml", "summary.json", "model.zip", "progress.csv", "recording.rrd"} <= {
+        p.name for p in out.iterdir()
+    }
+
+
+def test_model_zip_reloads_with_the_learned_policy(chapter_run):
+    from rltab import QLearning
+
+    _, out = chapter_run
+    model = QLearning.load(out / "model.zip")
+    summary = json.loads((out / "summary.json").read_text())
+    assert model.greedy_policy().tolist() == summary["policy"]
+    header = (out / "progress.csv").read_text().splitlines()[0].split(",")
+    assert "rollout/ep_rew_mean" in header
+
+
+def test_eval_reports_the_same_exact_success(chapter_run):
+    _, out = chapter_run
+    summary = json.loads((out / "summary.json").read_text())
+    for target in (out, out / "model.zip"):
+        result = rltab("eval", str(target), "--episodes", "200")
+        assert result.returncode == 0, result.stderr
+        assert f"Exact success within 100 steps: {summary['exact_success_rate']:.4f}" in result.stdout
+
+
+def test_same_seed_same_results_and_seed_flag(tmp_path):
+    short = ("--no-rerun", "--set", "train.episodes=500", "--set", "eval.every=500")
+    runs = [rltab("train", "configs/frozenlake.yaml", *short, "--out", str(tmp_path / n), *extra)
+            for n, extra in (("a", ()), ("b", ()), ("c", ("--seed", "5")))]  # fmt: skip
+    assert all(r.returncode == 0 for r in runs), [r.stderr for r in runs]
+    summaries = [json.loads((tmp_path / n / "summary.json").read_text()) for n in "abc"]
+    from rltab import QLearning
+
+    tables = [QLearning.load(tmp_path / n / "model.zip").q_tables for n in "abc"]
+    assert tables[0].tobytes() == tables[1].tobytes()
+    assert not np.array_equal(tables[0], tables[2])
+    assert summaries[0]["seed"] == 0 and summaries[2]["seed"] == 5
+    assert summaries[0]["eval_curve"] == summaries[1]["eval_curve"]
+
+
+def test_q_learning_on_the_grid_recovers_the_optimal_policy(tmp_path):
+    """Practice problem (f): the learned greedy policy is value iteration's (gamma 0.9), state for state."""
+    result = rltab("train", "configs/grid3_qlearning.yaml", "--no-rerun", "--out", str(tmp_path / "f"))
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "f" / "summary.json").read_text())
+    assert summary["policy"] == summary["baseline_policy"] == [1, 2, 2, 1, 2, 2, 1, 1, 1]
+    assert "(9 of 9 states agree with the value-iteration policy)" in result.stdout
+
+
+def test_train_refuses_a_solve_only_config_without_writing_anything(tmp_path):
+    result = rltab("train", "configs/grid3.yaml", "--out", str(tmp_path / "never"))
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "train" in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "never").exists()
+
+
+def test_eval_refuses_a_corrupt_model(tmp_path):
+    bad = tmp_path / "model.zip"
+    bad.write_bytes(b"not a zip")
+    result = rltab("eval", str(bad))
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and str(bad) in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("engine", ["python", "compiled"])
+def test_ctrl_c_saves_the_model_and_a_valid_recording(tmp_path, engine):
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rltab", "train", "configs/frozenlake.yaml", "--out", str(out),
+         "--set", "train.episodes=100000000", "--set", f"algo.engine={engine}", "--set", "eval.every=50000"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert process.stdout is not None
+    for line in process.stdout:
+        if line.startswith("Training:"):
+            break
+    time.sleep(2.0)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["timesteps"] > 0
+    from rltab import QLearning
+
+    model = QLearning.load(out / "model.zip")
+    assert model.greedy_policy().tolist() == summary["policy"]
+    assert model.num_timesteps == summary["timesteps"]
+    rerun = Path(sys.executable).with_name("rerun")
+    verify = subprocess.run([str(rerun), "rrd", "verify", str(out / "recording.rrd")], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    assert stdout.rstrip().endswith(f"Run saved to {out}")
+
+
+def test_a_run_never_overwrites_another(tmp_path):
+    config = tmp_path / "grid.yaml"
+    config.write_text((ROOT / "configs" / "grid3_qlearning.yaml").read_text())
+    first = rltab("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
+    second = rltab("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
+    assert first.returncode == second.returncode == 0
+    dirs = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert len(dirs) == 2 and all(d.startswith("grid-") for d in dirs)
+    os.sync()
