@@ -25,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
-    def common(sub: argparse.ArgumentParser) -> None:
+    def common(sub: argparse.ArgumentParser, records: bool = True) -> None:
         sub.add_argument("config", metavar="CONFIG", help="YAML experiment config, e.g. configs/frozenlake.yaml")
         sub.add_argument(
             "--set",
@@ -36,8 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
             help="override a config value by its dotted key (repeatable), e.g. --set algo.learning_rate=0.05",
         )
         sub.add_argument("--out", metavar="DIR", help="run directory (must not exist); default runs/<config>-<time>")
-        sub.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
-        sub.add_argument("--spawn", action="store_true", help="also stream live to a Rerun viewer")
+        if records:
+            sub.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
+            sub.add_argument("--spawn", action="store_true", help="also stream live to a Rerun viewer")
 
     train = commands.add_parser("train", help="train a tabular agent and compare it with the exact optimum")
     common(train)
@@ -46,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     solve = commands.add_parser("solve", help="solve the environment exactly (value or policy iteration)")
     common(solve)
+
+    sweep = commands.add_parser("sweep", help="train one config over many seeds at once and judge them exactly")
+    common(sweep, records=False)
+    sweep.add_argument("--seeds", type=int, default=100, metavar="N", help="number of seeds (default 100)")
+    sweep.add_argument("--workers", type=int, metavar="N", help="parallel workers (default: all cores)")
 
     evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
@@ -71,6 +77,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet
             )
             return EXIT_INTERRUPTED if interrupted else 0
+        elif args.command == "sweep":
+            from rltab.runner.sweep import run_sweep
+
+            run_sweep(args.config, args.overrides, args.seeds, args.out, args.workers)
         else:
             from rltab.runner.evaluate import run_eval
 

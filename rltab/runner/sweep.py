@@ -1,0 +1,93 @@
+"""``rltab sweep``: one config trained over many seeds at once (compiled engine), judged exactly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rltab import planning
+from rltab.config import load_config
+from rltab.engine.many import train_many
+from rltab.envs.factory import make_model
+from rltab.errors import ConfigError
+from rltab.rundir import create_run_dir, write_config, write_summary
+
+CURVE_POINTS = 10
+
+
+def stable_from(policies_success: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
+    """Per seed, the first checkpoint after which the exact success of the greedy policy no longer changes."""
+    final = policies_success[:, -1:]
+    changed = np.abs(policies_success - final) > 1e-12
+    last_change = np.where(changed.any(axis=1), changed.shape[1] - 1 - np.argmax(changed[:, ::-1], axis=1), -1)
+    index = np.minimum(last_change + 1, len(checkpoints) - 1)
+    return checkpoints[index]
+
+
+def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | None, workers: int | None) -> Path:
+    """The whole ``sweep`` command; returns the run directory."""
+    if seeds < 1:
+        raise ConfigError("--seeds", "", f"must be at least 1, got {seeds}")
+    config = load_config(config_path, overrides)
+    if config.train is None or config.train.episodes is None:
+        raise ConfigError(config_path, "train.episodes", "missing: rltab sweep needs an episode budget")
+    env, model = make_model(config.env, config_path)
+    env.close()
+    horizon = model.time_limit or config.eval.horizon
+    baseline = planning.value_iteration(model, config.baseline_gamma, config.solve.threshold)
+    optimum = planning.finite_horizon_optimum(model, horizon)
+    base_seed = config.train.seed
+    every = max(1, config.train.episodes // CURVE_POINTS)
+    run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
+    write_config(run_dir, config.to_dict())
+    result = train_many(config, list(range(base_seed, base_seed + seeds)), workers, config_path, every)
+    success = result.exact_success if model.has_goals else result.exact_return
+    what = "success" if model.has_goals else "return"
+    best = optimum.success if model.has_goals else optimum.expected_return
+    print(f"=== {config.name}: {seeds} seeds ===")
+    print(f"Exact {what} within {horizon} steps of each learned greedy policy (best possible {best:.4f}):")
+    print(
+        f"  mean {success.mean():.4f} ± {success.std():.4f} (std), median {np.median(success):.4f}, "
+        f"10% quantile {np.quantile(success, 0.1):.4f}, min {success.min():.4f}, max {success.max():.4f}"
+    )
+    summary: dict[str, Any] = {
+        "command": "sweep",
+        "name": config.name,
+        "algo": config.algo.name,
+        "env_id": config.env.id,
+        "seeds": result.seeds,
+        "episodes": config.train.episodes,
+        "timesteps": result.timesteps.tolist(),
+        "train_seconds": result.seconds,
+        "steps_per_second": result.steps_per_second,
+        "exact_success_rate" if model.has_goals else "exact_return": success.tolist(),
+        "mean": float(success.mean()),
+        "std": float(success.std()),
+        "median": float(np.median(success)),
+        "optimal_success_rate" if model.has_goals else "optimal_return": best,
+        "baseline_success_rate": planning.evaluate_policy_exact(model, baseline.policy, horizon).success,
+    }
+    if model.has_goals:
+        reached = int((success >= 0.95 * best).sum())
+        print(f"  seeds within 5% of the optimum: {reached} of {seeds}")
+        summary["within_5_percent"] = reached
+        curve = result.checkpoint_success.mean(axis=0)
+        print("Learning curve (mean exact success over seeds):")
+        for episode, value in zip(result.checkpoints, curve):
+            print(f"  episode {episode:7d}  {value:.4f}")
+        stable = stable_from(result.checkpoint_success, result.checkpoints)
+        print(f"Greedy policy settled (its exact success stops changing) by episode {int(np.median(stable))} (median)")
+        summary.update(
+            curve_episodes=result.checkpoints.tolist(),
+            curve_mean=curve.tolist(),
+            settled_episode_median=float(np.median(stable)),
+        )
+    print(
+        f"Trained {seeds} × {config.train.episodes:,} episodes ({result.timesteps.sum():,} steps) in "
+        f"{result.seconds:.2f} s ({result.steps_per_second / 1e6:.1f}M steps/s)"
+    )
+    write_summary(run_dir, summary)
+    print(f"Run saved to {run_dir}")
+    return run_dir
