@@ -69,6 +69,12 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
         "optimal_success_rate" if model.has_goals else "optimal_return": best,
         "baseline_success_rate": planning.evaluate_policy_exact(model, baseline.policy, horizon).success,
     }
+    states = np.arange(model.n_states)
+    gaps = baseline.values[None, :] - baseline.q_values[states[None, :], result.policies]
+    optimal = (gaps <= 1e-6 * np.maximum(1.0, np.abs(baseline.values))).all(axis=1)
+    gamma = config.baseline_gamma
+    print(f"  seeds whose greedy policy is optimal (gamma {gamma}) in every state: {optimal.sum()} of {seeds}")
+    summary["optimal_policy_seeds"] = int(optimal.sum())
     if model.has_goals:
         reached = int((success >= 0.95 * best).sum())
         print(f"  seeds within 5% of the optimum: {reached} of {seeds}")
