@@ -8,6 +8,7 @@ forwards the scalars of ``logger.record(...)`` into a recording, on the ``step``
 from __future__ import annotations
 
 import numbers
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,6 +17,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter
 
 from rltab import planning
+from rltab.model import TabularModel
 
 if TYPE_CHECKING:
     from rltab.recording import RunRecorder
@@ -29,18 +31,54 @@ HISTORY_CURVES = (
     ("td_errors", "td_error"),
 )
 REQUIRED_ATTRIBUTES = ("q_tables", "tabular_model", "episode_history")
+EXACT_BATCH = 64  # greedy policies evaluated together
+
+
+def exact_success_many(
+    model: TabularModel, policies: np.ndarray, horizon: int, cache: dict[bytes, float] | None = None
+) -> np.ndarray:
+    """``planning.evaluate_policy_exact(model, policy, horizon).success`` for each row of ``policies``.
+
+    Distinct policies are evaluated once (and remembered in ``cache``), all together: one sparse block-diagonal
+    matrix of their non-terminating transitions, built from the model's per-(state, action) lists.
+    """
+    from scipy import sparse
+
+    policies = np.asarray(policies, dtype=np.int64).reshape(-1, model.n_states)
+    cache = {} if cache is None else cache
+    keys = [policy.tobytes() for policy in policies]
+    todo = list(dict.fromkeys(key for key in keys if key not in cache))
+    if todo:
+        fresh = np.stack([np.frombuffer(key, dtype=np.int64) for key in todo])  # (k, S)
+        count, n_states = fresh.shape
+        states = np.arange(n_states)
+        pairs = (states * model.n_actions + fresh).ravel()  # (k*S,) rows of the (s, pi(s)) transitions
+        starts, lengths = model.offsets[pairs], np.diff(model.offsets)[pairs]
+        rows = np.repeat(np.arange(count * n_states), lengths)
+        entries = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
+        columns = model.next_states[entries] + (rows // n_states) * n_states
+        weights = np.where(model.terminated[entries], 0.0, model.probs[entries])
+        p_pi = sparse.csr_matrix((weights, (rows, columns)), shape=(count * n_states, count * n_states))
+        goal_entry = model.goal_entry[states, fresh].ravel()
+        not_goal = np.tile(~model.goal, count)
+        success = np.zeros(count * n_states)
+        for _ in range(int(horizon)):
+            success = goal_entry + p_pi @ (success * not_goal)
+        values = success.reshape(count, n_states) @ model.start
+        cache.update(zip(todo, (float(v) for v in values), strict=True))
+    return np.array([cache[key] for key in keys])
 
 
 class RerunCallback(BaseCallback):
     """Record an rltab tabular algorithm's training to Rerun.
 
     Every ``every`` finished episodes: a snapshot of the Q-table(s) and greedy policy, the exact success of the
-    greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*|;
-    per-episode return, length, epsilon, learning rate and TD error are buffered and flushed with each snapshot.
-    Works whether ``on_step`` comes once per env step or once per chunk of episodes (``chunk_safe``).
+    greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*|.
+    Per-episode return, length, epsilon, learning rate and TD error go to curves. Works whether ``on_step``
+    comes once per env step or once per chunk of episodes (``chunk_safe``).
 
     :param path_or_recorder: an ``.rrd`` path (the callback then owns the recording and closes it at the end of
-        training) or an open ``RunRecorder`` (left open).
+        training; a later ``learn`` writes ``<name>-2.rrd``, ...) or an open ``RunRecorder`` (left open).
     :param every: snapshot interval in episodes.
     :param baseline: the exact solution to compare with (value iteration), or None.
     """
@@ -60,7 +98,7 @@ class RerunCallback(BaseCallback):
         self.every = int(every)
         self.baseline = baseline
         if isinstance(path_or_recorder, (str, Path)):
-            self.path: Path | None = Path(path_or_recorder)
+            self.path = Path(path_or_recorder)
             self.recorder: RunRecorder | None = None
             self._owns = True
         else:
@@ -68,16 +106,14 @@ class RerunCallback(BaseCallback):
             self.path = Path(path_or_recorder.path)
             self._owns = False
         self._runs = 0
-        self._reset_buffers()
         self._read = 0
         self._next_snapshot = self.every
         self._last_snapshot: int | None = None
+        self._pending: list[tuple[int, np.ndarray, float]] = []  # snapshots' (episode, greedy policy, distance)
+        self._exact_cache: dict[bytes, float] = {}
+        self._last_exact = time.monotonic()
 
     # ----------------------------------------------------------------------------------------------- helpers
-
-    def _reset_buffers(self) -> None:
-        self._episodes: list[int] = []
-        self._values: dict[str, list[float]] = {curve: [] for _, curve in HISTORY_CURVES}
 
     def _check_model(self) -> None:
         missing = [name for name in REQUIRED_ATTRIBUTES if not hasattr(self.model, name)]
@@ -86,14 +122,18 @@ class RerunCallback(BaseCallback):
                 f"RerunCallback needs an rltab tabular algorithm; {type(self.model).__name__} has no "
                 + ", ".join(missing)
             )
+        if self.model.tabular_model is None:
+            raise TypeError("RerunCallback needs an env with a transition table (unwrapped.P) for its map and model")
 
     def _describe_model(self) -> dict[str, Any]:
         """The hyper-parameters shown as the recording's config when the callback opens the recording itself."""
         model = self.model
         tabular = model.tabular_model
-        description: dict[str, Any] = {"name": f"{type(model).__name__} on {tabular.env_id}"}
-        description["algorithm"] = type(model).__name__
-        description["env_id"] = tabular.env_id
+        description: dict[str, Any] = {
+            "name": f"{type(model).__name__} on {tabular.env_id}",
+            "algorithm": type(model).__name__,
+            "env_id": tabular.env_id,
+        }
         for key in ("gamma", "learning_rate", "exploration_initial_eps", "exploration_final_eps", "seed", "n_envs"):
             value = getattr(model, key, None)
             if isinstance(value, (numbers.Number, str)) and not isinstance(value, bool):
@@ -103,58 +143,59 @@ class RerunCallback(BaseCallback):
 
     def _open_path(self) -> Path:
         """The recording's path: the given one, then ``name-2.rrd``, ... for later ``learn`` calls."""
-        assert self.path is not None
         self._runs += 1
         if self._runs == 1:
             return self.path
         return self.path.with_name(f"{self.path.stem}-{self._runs}{self.path.suffix}")
 
-    def _finished(self) -> int:
-        return len(self.model.episode_history.returns)
-
     def _collect(self) -> int:
-        """Buffer the episodes finished since the last call; return the number finished so far."""
+        """Send the curves of the episodes finished since the last call; return the number finished so far."""
         history = self.model.episode_history
         count = len(history.returns)
         if count < self._read:  # the history was reset
             self._read = 0
-        if count == self._read:
+        start, self._read = self._read, count
+        if count == start:
             return count
-        start = self._read
-        self._episodes.extend(range(start + 1, count + 1))
+        curves: dict[str, np.ndarray] = {}
         for attribute, curve in HISTORY_CURVES:
             values = getattr(history, attribute, None)
-            chunk = list(values[start:count]) if values is not None else []
-            if len(chunk) < count - start:  # a list the algorithm does not keep (or not yet): pad with NaN
-                chunk += [float("nan")] * (count - start - len(chunk))
-            self._values[curve].extend(float(v) if v is not None else float("nan") for v in chunk)
-        self._read = count
+            if values is not None and len(values) >= count:
+                curves[curve] = np.asarray(values[start:count], dtype=np.float64)
+        self.recorder.log_curves(np.arange(start + 1, count + 1), curves)
         return count
 
-    def _flush(self) -> None:
-        if self._episodes and self.recorder is not None:
-            self.recorder.log_curves(np.asarray(self._episodes), {k: np.asarray(v) for k, v in self._values.items()})
-        self._reset_buffers()
-
     def _snapshot(self, episode: int) -> None:
-        """Flush the curves, then log the Q-tables and the snapshot curves at ``episode``."""
-        assert self.recorder is not None
-        self._flush()
+        """Log the Q-tables at ``episode``; queue the greedy policy and distance to V* for the batched curves."""
         q_tables = np.asarray(self.model.q_tables, dtype=np.float64)
         if q_tables.ndim == 2:
             q_tables = q_tables[None]
         self.recorder.log_snapshot(episode, q_tables)
-        mean = q_tables.mean(axis=0)
-        tabular = self.model.tabular_model
-        curves: dict[str, list[float]] = {}
-        if tabular.has_goals and tabular.time_limit is not None:
-            greedy = planning.greedy(mean)
-            curves["exact_success"] = [planning.evaluate_policy_exact(tabular, greedy, tabular.time_limit).success]
+        mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
+        distance = float("nan")
         if self.baseline is not None:
-            curves["distance_to_optimal"] = [float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))]
-        if curves:
-            self.recorder.log_curves(np.array([episode]), curves)
+            distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))
+        self._pending.append((episode, planning.greedy(mean), distance))
+        if len(self._pending) >= EXACT_BATCH or time.monotonic() - self._last_exact >= self.recorder.flush_seconds:
+            self._evaluate_pending()
         self._last_snapshot = episode
+
+    def _evaluate_pending(self) -> None:
+        """The curves of the queued snapshots: exact success of their greedy policies (in one batch), distance."""
+        self._last_exact = time.monotonic()
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
+        episodes = np.array([item[0] for item in pending])
+        curves: dict[str, np.ndarray] = {}
+        tabular = self.model.tabular_model
+        if tabular.has_goals and tabular.time_limit is not None:
+            policies = np.stack([item[1] for item in pending])
+            curves["exact_success"] = exact_success_many(tabular, policies, tabular.time_limit, self._exact_cache)
+        if self.baseline is not None:
+            curves["distance_to_optimal"] = np.array([item[2] for item in pending])
+        if curves:
+            self.recorder.log_curves(episodes, curves)
 
     # ----------------------------------------------------------------------------------------------- SB3 hooks
 
@@ -171,20 +212,19 @@ class RerunCallback(BaseCallback):
                 baseline=self.baseline,
                 n_tables=q_tables.shape[0] if q_tables.ndim == 3 else 1,
             )
-        self._reset_buffers()
-        self._read = self._finished()
+        self._read = len(self.model.episode_history.returns)
         self._next_snapshot = (self._read // self.every + 1) * self.every
         self._last_snapshot = None
+        self._pending = []
+        self._last_exact = time.monotonic()
 
     def _on_step(self) -> bool:
-        if self.recorder is None:  # used without on_training_start (e.g. called by hand)
-            self._on_training_start()
-        count = len(self.model.episode_history.returns)
-        if count != self._read:
+        if len(self.model.episode_history.returns) >= self._next_snapshot:
+            if self.recorder is None:  # called without on_training_start
+                self._on_training_start()
             count = self._collect()
-            if count >= self._next_snapshot:
-                self._snapshot(count)
-                self._next_snapshot = (count // self.every + 1) * self.every
+            self._snapshot(count)
+            self._next_snapshot = (count // self.every + 1) * self.every
         return True
 
     def _on_training_end(self) -> None:
@@ -194,8 +234,8 @@ class RerunCallback(BaseCallback):
             count = self._collect()
             if self._last_snapshot != count:
                 self._snapshot(count)
-            else:
-                self._flush()
+            self._evaluate_pending()
+            self.recorder.flush()
         finally:
             if self._owns:
                 self.recorder.close()
@@ -224,7 +264,7 @@ class RerunOutputFormat(KVWriter):
                 continue
             if isinstance(value, np.ndarray) and value.size == 1:
                 value = value.item()
-            if isinstance(value, (numbers.Real, np.generic)) and not isinstance(value, (str, bytes)):
+            if isinstance(value, (numbers.Real, np.number, np.bool_)):
                 scalars[key] = float(value)
         if scalars:
             self.recorder.log_scalars(int(step), scalars, prefix=self.prefix)

@@ -2,29 +2,32 @@
 
 A recording holds the map (cell types), the resolved config, and either the sweeps of an exact solve or the
 snapshots and curves of a training run next to the exact baseline, plus a default blueprint that lays the views
-out. Every exit path closes the stream, which writes the file's footer, so ``rerun rrd verify`` passes.
+out. Per-snapshot data and curves are buffered and sent in columns (one ``send_columns`` per entity and flush),
+so recording costs little next to training. Every exit path closes the stream, which writes the file's footer.
 
 Entity paths
-    ``map/cells`` (segmentation image of cell types), ``map/markers`` (boxes on special cells), ``config``,
-    ``summary``; solve: ``solve/values`` (per sweep, ``iteration`` timeline), ``solve/max_change``,
+    ``map`` (annotation context), ``map/cells`` (cell types), ``map/markers`` (outlines of special cells),
+    ``config``, ``summary``; solve (``iteration`` timeline): ``solve/values``, ``solve/max_change``,
     ``solve/policy``, ``solve/q_values``; train: ``optimal/values``, ``optimal/policy``, ``optimal/q_values``
-    (static), ``learned/q_table`` (or ``learned/q_table/a``, ``/b`` ...), ``learned/values``, ``learned/policy``
-    (``episode`` timeline), ``curves/<name>``; ``logs/<key>`` (SB3 logger, ``step`` timeline).
+    (static) and, on the ``episode`` timeline, ``learned/q_table`` (``learned/q_table/a``, ``/b`` for Double Q),
+    ``learned/values``, ``learned/policy``, ``curves/<name>``; SB3 logger values: ``logs/<key>`` (``step``).
 """
 
 from __future__ import annotations
 
+import atexit
 import math
 import os
 import sys
+import time
 import uuid
 import warnings
-import weakref
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 import yaml
@@ -51,12 +54,16 @@ MARKED_CELLS = "SHTG#"  # cells outlined on top of heat maps
 # Screen direction (x right, y down) of each arrow character.
 ARROW_DIRECTIONS = {"←": (-1.0, 0.0), "→": (1.0, 0.0), "↑": (0.0, -1.0), "↓": (0.0, 1.0)}
 ARROW_LENGTH = 0.7  # in cells
+ARROW_RADIUS = 0.04
 OPTIMAL_COLOR = (250, 250, 250, 255)
 SUBOPTIMAL_COLOR = (235, 50, 50, 255)
+COLORMAP = "viridis"
 
 DENSE_SWEEPS = 200  # solve: the value heat map of every sweep up to this one, then thinner
-FLUSH_TIMEOUT = 10.0  # seconds to wait for sinks when closing
 SWEEP_VALUE_BUDGET = 4_000_000  # solve: at most this many logged values (frames x states) in the heat maps
+FLUSH_SECONDS = 2.0  # train: send buffered snapshots and curves at least this often (0.5 s with a live viewer)
+FLUSH_BYTES = 32 * 2**20  # ... or when this much is buffered
+FLUSH_TIMEOUT = 10.0  # seconds to wait for the sinks when closing
 
 CURVE_LABELS = {
     "eval_success": "greedy success (sampled)",
@@ -81,8 +88,7 @@ CURVE_COLORS = {
 def greedy_of(q_tables: np.ndarray) -> np.ndarray:
     """The greedy policy of the mean of the tables (shape (n_tables, S, A) or (S, A)); ties to the lowest index."""
     q = np.asarray(q_tables)
-    mean = q.mean(axis=0) if q.ndim == 3 else q
-    return np.argmax(mean, axis=-1)
+    return np.argmax(q.mean(axis=0) if q.ndim == 3 else q, axis=-1)
 
 
 def sweep_stride(iteration: int) -> int:
@@ -136,16 +142,6 @@ def config_markdown(config: Config | Mapping[str, Any] | None, title: str) -> st
     return f"# {title}\n\n```yaml\n{text}```\n"
 
 
-def _shutdown(rec: rr.RecordingStream) -> None:
-    """Flush and disconnect a stream: this writes the file's footer, even when a live viewer is unreachable."""
-    try:
-        rec.flush(timeout_sec=FLUSH_TIMEOUT)
-    except Exception as exc:  # a gRPC sink that never connected: the file sink is flushed by disconnect
-        warnings.warn(f"Rerun: {exc}", stacklevel=2)
-    finally:
-        rec.disconnect()
-
-
 def _has_display() -> bool:
     """Whether a native viewer window can open (on Linux it needs X11 or Wayland)."""
     if not sys.platform.startswith("linux"):
@@ -153,10 +149,71 @@ def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or os.environ.get("WAYLAND_SOCKET"))
 
 
+class _ArrowBatch:
+    """A ready-made Arrow array posing as a component batch (for ``rr.ComponentColumn``)."""
+
+    def __init__(self, array: pa.Array) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _list_array(values: pa.Array, size: int, count: int, list_type: pa.DataType) -> pa.Array:
+    offsets = pa.array(np.arange(count + 1, dtype=np.int32) * size)
+    return pa.ListArray.from_arrays(offsets, values).cast(list_type)
+
+
+def tensor_column(
+    archetype: Any, component: str, arrays: np.ndarray, names: Sequence[str] | None
+) -> rr.ComponentColumn:
+    """A column of ``len(arrays)`` float64 tensors for one ``TensorData`` component (``Tensor:data``, ...).
+
+    The Python SDK converts only one tensor per batch (about 0.2 ms each); this builds the Arrow array of all
+    of them at once, with the exact type of the SDK's own single-tensor batch ``archetype``.
+    """
+    template = next(b for b in archetype.as_component_batches() if b.component_descriptor().component == component)
+    struct_type = template.as_arrow_array().type
+    fields = {struct_type.field(i).name: struct_type.field(i) for i in range(struct_type.num_fields)}
+    arrays = np.ascontiguousarray(arrays, dtype=np.float64)
+    count, shape = arrays.shape[0], arrays.shape[1:]
+    ndim, size = len(shape), math.prod(shape)
+    shapes = _list_array(
+        pa.array(np.tile(np.asarray(shape, dtype=np.uint64), count)), ndim, count, fields["shape"].type
+    )
+    if names is None:
+        dim_names = pa.nulls(count, fields["names"].type)
+    else:
+        dim_names = _list_array(pa.array(list(names) * count, pa.string()), ndim, count, fields["names"].type)
+    union_type = fields["buffer"].type
+    children = [pa.nulls(0, union_type.field(i).type) for i in range(union_type.num_fields)]
+    f64 = next(i for i in range(union_type.num_fields) if union_type.field(i).name == "F64")
+    children[f64] = _list_array(pa.array(arrays.reshape(-1)), size, count, union_type.field(f64).type)
+    type_ids = pa.array(np.full(count, union_type.type_codes[f64], dtype=np.int8))
+    value_offsets = pa.array(np.arange(count, dtype=np.int32))
+    buffer = pa.Array.from_buffers(
+        type=union_type,
+        length=count,
+        buffers=[None, type_ids.buffers()[1], value_offsets.buffers()[1]],
+        children=children,
+    )
+    struct = pa.StructArray.from_arrays([shapes, dim_names, buffer], fields=list(fields.values())).cast(struct_type)
+    return rr.ComponentColumn(template.component_descriptor(), _ArrowBatch(struct))
+
+
+def scalar_column(values: np.ndarray) -> rr.ComponentColumn:
+    """A column of one ``Scalars:scalars`` value per row, built directly (about twice as fast as the SDK's)."""
+    template = rr.Scalars(values[:1]).as_component_batches()[0]
+    array = pa.array(np.asarray(values, dtype=np.float64)).cast(template.as_arrow_array().type)
+    offsets = np.arange(len(values) + 1, dtype=np.int32)
+    return rr.ComponentColumn(template.component_descriptor(), _ArrowBatch(array), offsets=offsets)
+
+
 class RunRecorder:
     """Writes one run (a solve or a training run) to a Rerun ``.rrd`` file, optionally also to a live viewer.
 
-    Use the constructors ``for_solve`` and ``for_train``; always ``close()`` (or use it as a context manager).
+    Use the constructors ``for_solve`` and ``for_train``, and always ``close()`` (or use it as a context manager;
+    an unclosed recorder is closed at interpreter exit). Training data is buffered: ``flush()`` sends it now.
     """
 
     def __init__(
@@ -169,6 +226,7 @@ class RunRecorder:
         baseline: planning.Solution | None = None,
         n_tables: int = 1,
         spawn: bool = False,
+        flush_seconds: float | None = None,
     ) -> None:
         if kind not in ("solve", "train"):
             raise ValueError(f"kind must be 'solve' or 'train', got {kind!r}")
@@ -179,8 +237,18 @@ class RunRecorder:
         self.n_tables = int(n_tables)
         self.recording_id = uuid.uuid4().hex
         self.closed = False
-        self._series: set[str] = set()
-        # Solve: buffered sweeps (heat maps are logged at the end, on one colour scale).
+        self.flush_seconds = float(flush_seconds if flush_seconds is not None else (0.5 if spawn else FLUSH_SECONDS))
+        name = getattr(config, "name", "") or (config.get("name", "") if isinstance(config, Mapping) else "")
+        self.name = str(name or model.env_id or kind)
+        self.method = str(getattr(getattr(config, "solve", None), "method", "value_iteration"))
+
+        self._series_styled: set[str] = set()
+        self._pending_series: dict[tuple[str, str], tuple[list[np.ndarray], list[np.ndarray]]] = {}
+        self._pending_snapshots: list[tuple[int, np.ndarray]] = []
+        self._pending_bytes = 0
+        self._last_flush = time.monotonic()
+        self._fast_tensors = True
+        self._fast_scalars = True
         self._sweep_frames: list[tuple[int, np.ndarray]] = []
         self._sweep_iterations: list[int] = []
         self._sweep_deltas: list[float] = []
@@ -188,29 +256,22 @@ class RunRecorder:
         self._sweeps_flushed = False
         self._baseline_success: float | None = None
 
-        grid = model.grid_shape is not None and model.cells is not None
-        self.grid = grid
+        self.grid = model.grid_shape is not None and model.cells is not None
         self._inert = self._inert_states(model)
         self._value_range = self._range(baseline.values) if baseline is not None else None
         self._q_range = self._range(baseline.q_values) if baseline is not None else None
-        if grid:
-            rows, cols = model.grid_shape  # type: ignore[misc]
+        if self.grid:
+            _, cols = model.grid_shape  # type: ignore[misc]
             r, c = np.divmod(np.arange(model.n_states), cols)
             self._centres = np.stack([c + 0.5, r + 0.5], axis=1).astype(np.float32)
             self._directions = self._action_directions(model)
-
-        name = ""
-        if config is not None:
-            name = getattr(config, "name", "") or (config.get("name", "") if isinstance(config, Mapping) else "")
-        self.name = str(name or model.env_id or kind)
-        solve = getattr(config, "solve", None)
-        self.method = str(getattr(solve, "method", "value_iteration"))
+            self._keep = np.flatnonzero(~self._inert)
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-        self._finalizer = weakref.finalize(self, _shutdown, self.rec)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         blueprint = self._solve_blueprint() if kind == "solve" else self._train_blueprint()
         self._open_sinks(blueprint, spawn)
+        atexit.register(self.close)
         try:
             self.rec.send_recording_name(f"{kind}: {self.name}")
             self._log_static(config)
@@ -244,14 +305,14 @@ class RunRecorder:
 
     def _open_sinks(self, blueprint: rrb.Blueprint, spawn: bool) -> None:
         if spawn and not _has_display():
-            warnings.warn(f"no display for a Rerun viewer; recording to {self.path} only", stacklevel=3)
+            warnings.warn(f"no display for a Rerun viewer; recording to {self.path} only", stacklevel=4)
         elif spawn:
             try:
                 self.rec.spawn(connect=False)
                 self.rec.set_sinks(rr.FileSink(str(self.path)), rr.GrpcSink(), default_blueprint=blueprint)
                 return
-            except Exception as exc:  # no viewer executable or it failed to start: the file still gets written
-                warnings.warn(f"cannot start a Rerun viewer ({exc}); recording to {self.path} only", stacklevel=3)
+            except Exception as exc:  # no viewer executable, or it failed to start: the file still gets written
+                warnings.warn(f"cannot start a Rerun viewer ({exc}); recording to {self.path} only", stacklevel=4)
         self.rec.save(str(self.path), default_blueprint=blueprint)
 
     @staticmethod
@@ -267,14 +328,19 @@ class RunRecorder:
 
     @staticmethod
     def _inert_states(model: TabularModel) -> np.ndarray:
-        """States where no decision matters: walls, and absorbing states (every transition a terminal self-loop)."""
+        """States where the agent never acts: those not reachable from the start without the episode ending
+        (holes and goals that terminate, CliffWalking's cliff), and walls."""
         rows = np.repeat(np.arange(model.n_states * model.n_actions), np.diff(model.offsets)) // model.n_actions
-        moving = (model.next_states != rows) | ~model.terminated
-        inert = np.ones(model.n_states, dtype=bool)
-        inert[rows[moving]] = False
+        continuing = (model.probs > 0) & ~model.terminated
+        reached = frontier = np.asarray(model.start) > 0
+        while frontier.any():
+            new = np.zeros(model.n_states, dtype=bool)
+            new[model.next_states[continuing & frontier[rows]]] = True
+            frontier = new & ~reached
+            reached = reached | frontier
         if model.cells is not None:
-            inert |= (np.asarray(model.cells) == "#").ravel()
-        return inert
+            reached &= (np.asarray(model.cells) != "#").ravel()
+        return ~reached
 
     @staticmethod
     def _action_directions(model: TabularModel) -> np.ndarray | None:
@@ -282,6 +348,10 @@ class RunRecorder:
         if not model.action_arrows or any(a not in ARROW_DIRECTIONS for a in model.action_arrows):
             return None
         return np.array([ARROW_DIRECTIONS[a] for a in model.action_arrows], dtype=np.float32)
+
+    def _image_format(self) -> Any:
+        rows, cols = self.model.grid_shape  # type: ignore[misc]
+        return rr.encodings.ImageFormat(width=cols, height=rows, channel_datatype=rr.encodings.ChannelDatatype.F64)
 
     def _log_static(self, config: Config | Mapping[str, Any] | None) -> None:
         rec = self.rec
@@ -292,37 +362,49 @@ class RunRecorder:
             class_ids = np.zeros(cells.shape, dtype=np.uint8)
             for class_id, letters, _, _ in CELL_CLASSES:
                 class_ids[np.isin(cells, list(letters))] = class_id
-            rec.log(
-                "map",
-                rr.AnnotationContext([(cid, label, color) for cid, _, label, color in CELL_CLASSES]),
-                static=True,
-            )
+            context = rr.AnnotationContext([(cid, label, color) for cid, _, label, color in CELL_CLASSES])
+            rec.log("map", context, static=True)
             rec.log("map/cells", rr.SegmentationImage(class_ids), static=True)
             marked = np.flatnonzero(np.isin(cells.ravel(), list(MARKED_CELLS)))
             if marked.size:
-                rec.log(
-                    "map/markers",
-                    rr.Boxes2D(
-                        mins=self._centres[marked] - 0.5,
-                        sizes=np.ones((marked.size, 2), dtype=np.float32),
-                        class_ids=class_ids.ravel()[marked],
-                        labels=list(cells.ravel()[marked]),
-                        show_labels=False,
-                        radii=0.03,
-                        draw_order=20.0,
-                    ),
-                    static=True,
+                boxes = rr.Boxes2D(
+                    mins=self._centres[marked] - 0.5,
+                    sizes=np.ones((marked.size, 2), dtype=np.float32),
+                    class_ids=class_ids.ravel()[marked],
+                    labels=list(cells.ravel()[marked]),
+                    show_labels=False,
+                    radii=0.03,
+                    draw_order=20.0,
                 )
-        if self.kind == "train" and self.baseline is not None:
-            self._log_values("optimal", self.baseline.values, self.baseline.q_values, self.baseline.policy, True)
+                rec.log("map/markers", boxes, static=True)
+        if self.kind == "solve":
+            if self.grid:
+                fields = rr.DepthImage.from_fields(format=self._image_format(), colormap=COLORMAP)
+                rec.log("solve/values", fields, static=True)
+            return
+        # Training: the exact baseline, and the parts of the learned views that never change.
+        if self.baseline is not None:
+            base = self.baseline
+            rec.log("optimal/values", self._heat_map(base.values, self._value_range), static=True)
+            arrows = self._arrows(base.policy[None], None)
+            if arrows is not None:
+                rec.log("optimal/policy", arrows, static=True)
             rec.log(
                 "optimal/q_values",
-                rr.Tensor(self.baseline.q_values, dim_names=("state", "action"), value_range=self._q_range),
+                rr.Tensor(base.q_values, dim_names=("state", "action"), value_range=self._q_range),
                 static=True,
             )
-            model = self.model
-            if model.has_goals and model.time_limit is not None:
-                self._baseline_success = planning.evaluate_policy_exact(model, self.baseline.policy).success
+            if self.model.has_goals and self.model.time_limit is not None:
+                self._baseline_success = planning.evaluate_policy_exact(self.model, base.policy).success
+            for index in range(self.n_tables):
+                rec.log(self._q_path(index), rr.Tensor.from_fields(value_range=self._q_range), static=True)
+        if self.grid:
+            fields: dict[str, Any] = {"format": self._image_format(), "colormap": COLORMAP}
+            if self._value_range is not None:
+                fields["depth_range"] = self._value_range
+            rec.log("learned/values", rr.DepthImage.from_fields(**fields), static=True)
+            if self._directions is not None:
+                rec.log("learned/policy", rr.Arrows2D.from_fields(radii=ARROW_RADIUS, draw_order=30.0), static=True)
 
     # ----------------------------------------------------------------------------------------------- drawing
 
@@ -332,53 +414,91 @@ class RunRecorder:
         if not self.grid:
             return rr.BarChart(values)
         image = values.reshape(self.model.grid_shape)
-        return rr.DepthImage(image, colormap="viridis", depth_range=value_range or self._range(values))
+        return rr.DepthImage(image, colormap=COLORMAP, depth_range=value_range or self._range(values))
 
-    def _arrows(self, policy: np.ndarray, q_star: np.ndarray | None, optimal: bool) -> Any | None:
-        """Arrows of a policy over the grid cells; red where the action is worse than optimal."""
+    def _arrow_parts(
+        self, policies: np.ndarray, q_star: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Origins, vectors and colours of the arrows of ``policies`` (k, S), stacked; red where worse than Q*."""
+        assert self._directions is not None
+        keep = self._keep
+        chosen = policies[:, keep]  # (k, n)
+        vectors = self._directions[chosen] * ARROW_LENGTH  # (k, n, 2)
+        origins = self._centres[keep][None] - vectors / 2
+        colors = np.broadcast_to(np.array(OPTIMAL_COLOR, dtype=np.uint8), (*chosen.shape, 4)).copy()
+        if q_star is not None:
+            best = q_star.max(axis=1)[keep]
+            values = q_star[keep[None, :], chosen]
+            colors[values < best - 1e-9 * np.maximum(1.0, np.abs(best))] = SUBOPTIMAL_COLOR
+        return origins.reshape(-1, 2), vectors.reshape(-1, 2), colors.reshape(-1, 4)
+
+    def _arrows(self, policies: np.ndarray, q_star: np.ndarray | None) -> Any | None:
+        """One policy's arrows over the grid cells (labels at the centres when actions are not moves)."""
         if not self.grid:
             return None
-        policy = np.asarray(policy, dtype=np.int64)
-        keep = np.flatnonzero(~self._inert)
+        policy = np.asarray(policies, dtype=np.int64).reshape(-1)
         if self._directions is None:
-            labels = self.model.arrows(policy[keep])
-            return rr.Points2D(self._centres[keep], labels=labels, radii=0.05, draw_order=30.0)
-        vectors = self._directions[policy[keep]] * ARROW_LENGTH
-        colors = np.tile(np.array(OPTIMAL_COLOR, dtype=np.uint8), (keep.size, 1))
-        if not optimal and q_star is not None:
-            best = q_star.max(axis=1)
-            chosen = q_star[np.arange(len(policy)), policy]
-            worse = chosen[keep] < best[keep] - 1e-9 * np.maximum(1.0, np.abs(best[keep]))
-            colors[worse] = SUBOPTIMAL_COLOR
-        return rr.Arrows2D(
-            origins=self._centres[keep] - vectors / 2, vectors=vectors, colors=colors, radii=0.04, draw_order=30.0
-        )
+            labels = self.model.arrows(policy[self._keep])
+            return rr.Points2D(self._centres[self._keep], labels=labels, radii=0.05, draw_order=30.0)
+        origins, vectors, colors = self._arrow_parts(policy[None], q_star)
+        return rr.Arrows2D(origins=origins, vectors=vectors, colors=colors, radii=ARROW_RADIUS, draw_order=30.0)
 
-    def _log_values(
-        self, root: str, values: np.ndarray, q_star: np.ndarray | None, policy: np.ndarray, static: bool
-    ) -> None:
-        self.rec.log(f"{root}/values", self._heat_map(values, self._value_range), static=static)
-        arrows = self._arrows(policy, q_star, optimal=root == "optimal")
-        if arrows is not None:
-            self.rec.log(f"{root}/policy", arrows, static=static)
-
-    def _series_style(self, path: str, label: str, color: tuple[int, int, int] | None = None) -> None:
-        if path not in self._series:
-            self._series.add(path)
+    def _style(self, path: str, label: str, color: tuple[int, int, int] | None = None) -> None:
+        if path not in self._series_styled:
+            self._series_styled.add(path)
             style = rr.SeriesLines(names=label, colors=color) if color else rr.SeriesLines(names=label)
             self.rec.log(path, style, static=True)
 
     def _send_series(self, path: str, timeline: str, times: np.ndarray, values: np.ndarray) -> None:
+        values = np.asarray(values, dtype=np.float64)
+        index = [rr.TimeColumn(timeline, sequence=np.asarray(times, dtype=np.int64))]
+        if self._fast_scalars:
+            try:
+                self.rec.send_columns(path, indexes=index, columns=[scalar_column(values)], strict=True)
+                return
+            except Exception:  # an SDK whose scalar layout differs
+                self._fast_scalars = False
+        self.rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values))
+
+    def _send_tensors(self, path: str, timeline: str, times: np.ndarray, arrays: np.ndarray, kind: str) -> None:
+        """Tensors (``kind`` "tensor", with state/action dims) or bar charts ("bar"), one per time, in one call."""
+        times = np.asarray(times, dtype=np.int64)
+        if self._fast_tensors:
+            try:
+                if kind == "tensor":
+                    column = tensor_column(rr.Tensor(arrays[0]), "Tensor:data", arrays, ("state", "action"))
+                else:
+                    column = tensor_column(rr.BarChart(arrays[0]), "BarChart:values", arrays, None)
+                self.rec.send_columns(
+                    path, indexes=[rr.TimeColumn(timeline, sequence=times)], columns=[column], strict=True
+                )
+                return
+            except Exception:  # an SDK whose tensor layout differs: log them one by one
+                self._fast_tensors = False
+        for t, array in zip(times, arrays, strict=True):
+            self.rec.set_time(timeline, sequence=int(t))
+            item = rr.Tensor(array, dim_names=("state", "action")) if kind == "tensor" else rr.BarChart(array)
+            self.rec.log(path, item)
+
+    def _send_heat_maps(self, path: str, timeline: str, times: np.ndarray, values: np.ndarray, ranges: bool) -> None:
+        """Value heat maps (k, S): depth-image buffers over the grid (format and colour map are static), or bars."""
+        if not self.grid:
+            self._send_tensors(path, timeline, times, values, "bar")
+            return
+        buffers = np.ascontiguousarray(values, dtype=np.float64).view(np.uint8).reshape(len(values), -1)
+        extra: dict[str, Any] = {}
+        if ranges:
+            extra["depth_range"] = [self._range(v) for v in values]
         self.rec.send_columns(
             path,
             indexes=[rr.TimeColumn(timeline, sequence=np.asarray(times, dtype=np.int64))],
-            columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
+            columns=rr.DepthImage.columns(buffer=buffers, **extra),
         )
 
     # ----------------------------------------------------------------------------------------------- solve
 
     def log_sweep(self, iteration: int, values: np.ndarray, delta: float) -> None:
-        """Record one planning sweep; cheap: buffered, written on ``log_solution`` / ``close``."""
+        """Record one planning sweep; cheap: buffered, written by ``log_solution`` or ``close``."""
         iteration = int(iteration)
         self._sweep_iterations.append(iteration)
         self._sweep_deltas.append(float(delta))
@@ -401,20 +521,22 @@ class RunRecorder:
             iteration = final_iteration if final_iteration is not None else (frames[-1][0] if frames else 0)
             frames = [f for f in frames if f[0] != iteration] + [(iteration, np.asarray(final, dtype=np.float64))]
         if frames:
-            self._value_range = self._range(np.concatenate([f[1] for f in frames]))
-        for iteration, values in frames:
-            self.rec.set_time("iteration", sequence=iteration)
-            self.rec.log("solve/values", self._heat_map(values, self._value_range))
+            iterations = np.array([f[0] for f in frames])
+            values = np.stack([f[1] for f in frames])
+            self._value_range = self._range(values)
+            if self.grid:
+                self.rec.log("solve/values", rr.DepthImage.from_fields(depth_range=self._value_range), static=True)
+            self._send_heat_maps("solve/values", "iteration", iterations, values, ranges=False)
         if self._sweep_iterations:
-            method = "policy changes" if self.method == "policy_iteration" else "max |ΔV| per sweep"
-            self._series_style("solve/max_change", method)
+            label = "policy changes per iteration" if self.method == "policy_iteration" else "max |ΔV| per sweep"
+            self._style("solve/max_change", label)
             self._send_series("solve/max_change", "iteration", self._sweep_iterations, self._sweep_deltas)
 
     def log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         """The final values heat map, the policy's arrows, Q(s, a) and the summary text."""
         self._flush_sweeps(solution.values, solution.iterations)
         self.rec.set_time("iteration", sequence=int(solution.iterations))
-        arrows = self._arrows(solution.policy, solution.q_values, optimal=True)
+        arrows = self._arrows(solution.policy, None)
         if arrows is not None:
             self.rec.log("solve/policy", arrows)
         self.rec.log("solve/q_values", rr.Tensor(np.asarray(solution.q_values), dim_names=("state", "action")))
@@ -428,17 +550,21 @@ class RunRecorder:
         return f"learned/q_table/{chr(ord('a') + index) if index < 26 else index}"
 
     def log_snapshot(self, episode: int, q_tables: np.ndarray) -> None:
-        """Q-table(s) as tensors, and for maps max Q of the mean table with the greedy policy's arrows."""
-        q = np.asarray(q_tables, dtype=np.float64)
+        """Q-table(s) as tensors and, for maps, max Q of the mean table with the greedy policy's arrows.
+
+        Buffered (a copy of the tables is kept); sent in columns by ``flush``, at most ``flush_seconds`` later.
+        """
+        q = np.array(q_tables, dtype=np.float64, copy=True)
         if q.ndim == 2:
             q = q[None]
-        rec = self.rec
-        rec.set_time("episode", sequence=int(episode))
-        for index in range(q.shape[0]):
-            rec.log(self._q_path(index), rr.Tensor(q[index], dim_names=("state", "action"), value_range=self._q_range))
-        mean = q[0] if q.shape[0] == 1 else q.mean(axis=0)
-        q_star = self.baseline.q_values if self.baseline is not None else None
-        self._log_values("learned", mean.max(axis=1), q_star, np.argmax(mean, axis=1), static=False)
+        if q.shape != (self.n_tables, self.model.n_states, self.model.n_actions):
+            raise ValueError(
+                f"q_tables has shape {q.shape}; expected ({self.n_tables}, {self.model.n_states}, "
+                f"{self.model.n_actions})"
+            )
+        self._pending_snapshots.append((int(episode), q))
+        self._pending_bytes += q.nbytes
+        self._maybe_flush()
 
     def log_curves(
         self, episodes: np.ndarray | Sequence[int], curves: Mapping[str, np.ndarray | Sequence[float]]
@@ -452,33 +578,81 @@ class RunRecorder:
             if values.shape != episodes.shape:
                 raise ValueError(f"curve {name!r}: {values.size} values for {episodes.size} episodes")
             keep = np.isfinite(values)
-            if not keep.any():
-                continue
-            path = f"curves/{name}"
-            self._series_style(path, CURVE_LABELS.get(name, name), CURVE_COLORS.get(name))
-            self._send_series(path, "episode", episodes[keep], values[keep])
-        if self._baseline_success is not None and ({"eval_success", "exact_success"} & set(curves)):
+            if keep.all():
+                self._buffer_series(f"curves/{name}", "episode", episodes, values, name)
+            elif keep.any():
+                self._buffer_series(f"curves/{name}", "episode", episodes[keep], values[keep], name)
+        if self._baseline_success is not None and ("eval_success" in curves or "exact_success" in curves):
             ends = np.unique(episodes[[0, -1]])
-            self._series_style(
-                "curves/baseline_success", CURVE_LABELS["baseline_success"], CURVE_COLORS["baseline_success"]
-            )
-            self._send_series("curves/baseline_success", "episode", ends, np.full(ends.size, self._baseline_success))
+            values = np.full(ends.size, self._baseline_success)
+            self._buffer_series("curves/baseline_success", "episode", ends, values, "baseline_success")
+        self._maybe_flush()
 
     def log_scalars(self, step: int, scalars: Mapping[str, float], prefix: str = "logs") -> None:
         """Scalars (e.g. the SB3 logger's) on the ``step`` timeline, one entity ``<prefix>/<key>`` each."""
         for key, value in scalars.items():
             value = float(value)
-            if not math.isfinite(value):
-                continue
-            parts = [rr.escape_entity_path_part(p) for p in str(key).split("/") if p]
-            path = "/".join([prefix, *parts])
-            self._series_style(path, str(key))
-            self._send_series(path, "step", np.array([int(step)]), np.array([value]))
+            if math.isfinite(value):
+                parts = [rr.escape_entity_path_part(p) for p in str(key).split("/") if p]
+                path = "/".join([prefix, *parts])
+                self._buffer_series(path, "step", np.array([int(step)]), np.array([value]), str(key), curve=False)
+        self._maybe_flush()
+
+    def _buffer_series(
+        self, path: str, timeline: str, times: np.ndarray, values: np.ndarray, name: str, curve: bool = True
+    ) -> None:
+        pending = self._pending_series.get((path, timeline))
+        if pending is None:
+            if curve:
+                self._style(path, CURVE_LABELS.get(name, name), CURVE_COLORS.get(name))
+            else:
+                self._style(path, name)
+            pending = self._pending_series[(path, timeline)] = ([], [])
+        pending[0].append(times)
+        pending[1].append(values)
+        self._pending_bytes += times.nbytes + values.nbytes
 
     def log_summary(self, summary: Mapping[str, Any]) -> None:
         """The final summary as a markdown table (static: shown at every time)."""
         text = summary_markdown(summary, f"Summary: {self.name}")
         self.rec.log("summary", rr.TextDocument(text, media_type="text/markdown"), static=True)
+
+    def _maybe_flush(self) -> None:
+        if self._pending_bytes >= FLUSH_BYTES or time.monotonic() - self._last_flush >= self.flush_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the buffered snapshots and curves to the recording now."""
+        self._last_flush = time.monotonic()
+        snapshots, self._pending_snapshots = self._pending_snapshots, []
+        series, self._pending_series = self._pending_series, {}
+        self._pending_bytes = 0
+        if snapshots:
+            episodes = np.array([episode for episode, _ in snapshots], dtype=np.int64)
+            tables = np.stack([q for _, q in snapshots])  # (k, n_tables, S, A)
+            for index in range(self.n_tables):
+                self._send_tensors(self._q_path(index), "episode", episodes, tables[:, index], "tensor")
+            mean = tables[:, 0] if self.n_tables == 1 else tables.mean(axis=1)
+            self._send_heat_maps("learned/values", "episode", episodes, mean.max(axis=2), self._value_range is None)
+            if self.grid:
+                self._send_policies(episodes, np.argmax(mean, axis=2))
+        for (path, timeline), (times, values) in series.items():
+            self._send_series(path, timeline, np.concatenate(times), np.concatenate(values))
+
+    def _send_policies(self, episodes: np.ndarray, policies: np.ndarray) -> None:
+        q_star = self.baseline.q_values if self.baseline is not None else None
+        index = [rr.TimeColumn("episode", sequence=episodes)]
+        if self._directions is None:
+            labels = [label for policy in policies for label in self.model.arrows(policy[self._keep])]
+            columns = rr.Points2D.columns(
+                positions=np.tile(self._centres[self._keep], (len(policies), 1)), labels=labels
+            )
+        else:
+            origins, vectors, colors = self._arrow_parts(policies, q_star)
+            columns = rr.Arrows2D.columns(origins=origins, vectors=vectors, colors=colors)
+        self.rec.send_columns(
+            "learned/policy", indexes=index, columns=columns.partition([self._keep.size] * len(policies))
+        )
 
     # ----------------------------------------------------------------------------------------------- blueprints
 
@@ -488,9 +662,10 @@ class RunRecorder:
         return rrb.TextDocumentView(name="Config", origin="/config")
 
     def _value_view(self, root: str, name: str) -> Any:
-        contents = [f"/{root}/values", f"/{root}/policy", "/map/markers"]
         if self.grid:
-            return rrb.Spatial2DView(name=name, origin="/", contents=contents)
+            return rrb.Spatial2DView(
+                name=name, origin="/", contents=[f"/{root}/values", f"/{root}/policy", "/map/markers"]
+            )
         return rrb.BarChartView(name=name, origin=f"/{root}/values")
 
     def _solve_blueprint(self) -> rrb.Blueprint:
@@ -526,8 +701,6 @@ class RunRecorder:
                 for i in range(self.n_tables)
             ]
         q_views.append(rrb.TensorView(name="Q* (optimal)", origin="/optimal/q_values"))
-        learned = "Learned: max Q, greedy policy" if self.grid else "Learned: max Q"
-        optimal = "Optimal: V*, policy" if self.grid else "Optimal: V*"
 
         def series(name: str, *curves: str) -> rrb.TimeSeriesView:
             return rrb.TimeSeriesView(name=name, origin="/curves", contents=[f"/curves/{c}" for c in curves])
@@ -542,8 +715,8 @@ class RunRecorder:
         )
         main = rrb.Vertical(
             rrb.Horizontal(
-                self._value_view("learned", learned),
-                self._value_view("optimal", optimal),
+                self._value_view("learned", "Learned: max Q, greedy policy" if self.grid else "Learned: max Q"),
+                self._value_view("optimal", "Optimal: V*, policy" if self.grid else "Optimal: V*"),
                 rrb.Tabs(*q_views),
             ),
             curves,
@@ -565,15 +738,22 @@ class RunRecorder:
     # ----------------------------------------------------------------------------------------------- closing
 
     def close(self) -> None:
-        """Write what is buffered and close the stream (writes the footer). Safe to call more than once."""
+        """Send what is buffered and close the stream, which writes the footer. Safe to call more than once."""
         if self.closed:
             return
         self.closed = True
+        atexit.unregister(self.close)
         try:
             if self.kind == "solve":
                 self._flush_sweeps()
+            self.flush()
         finally:
-            self._finalizer()
+            try:
+                self.rec.flush(timeout_sec=FLUSH_TIMEOUT)
+            except Exception as exc:  # a live viewer that never connected: the file sink is still written
+                warnings.warn(f"Rerun: {exc}", stacklevel=2)
+            finally:
+                self.rec.disconnect()
 
     def __enter__(self) -> RunRecorder:
         return self
