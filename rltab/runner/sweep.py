@@ -69,6 +69,11 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
         "optimal_success_rate" if model.has_goals else "optimal_return": best,
         "baseline_success_rate": planning.evaluate_policy_exact(model, baseline.policy, horizon).success,
     }
+    online = np.array([returns[-100:].mean() for returns in result.episode_returns])
+    exact_return = result.exact_return
+    print(f"  exact return of the greedy policy: mean {exact_return.mean():.3f}, best {optimum.expected_return:.3f}")
+    print(f"  return while training (last 100 episodes): mean {online.mean():.3f} ± {online.std():.3f}")
+    summary.update(exact_return=result.exact_return.tolist(), train_return_last100=online.tolist())
     states = np.arange(model.n_states)
     gaps = baseline.values[None, :] - baseline.q_values[states[None, :], result.policies]
     optimal = (gaps <= 1e-6 * np.maximum(1.0, np.abs(baseline.values))).all(axis=1)
