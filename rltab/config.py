@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import copy
-import math
+import inspect
+import re
+import typing
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic.fields import FieldInfo
 
 from rltab.errors import ConfigError
 
@@ -17,6 +28,17 @@ ALGORITHMS = ("q_learning", "sarsa", "double_q", "expected_sarsa")
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_default=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        """YAML reads ``yes``/``true`` as a boolean, which pydantic would otherwise take as the number 1."""
+        if isinstance(value, bool) and info.field_name is not None:
+            field = cls.model_fields[info.field_name]
+            args = typing.get_args(field.annotation) or (field.annotation,)
+            if bool not in args and (int in args or float in args):
+                raise ValueError(f"allowed: {_allowed(field, 'a number')}")
+        return value
 
 
 class EnvConfig(_Section):
@@ -91,7 +113,7 @@ class SolveConfig(_Section):
     @classmethod
     def _gammas_in_range(cls, values: list[float] | None) -> list[float] | None:
         if values is not None and (not values or any(not 0.0 <= g <= 1.0 for g in values)):
-            raise ValueError("a non-empty list of discount factors in [0, 1]")
+            raise ValueError("allowed: a non-empty list of discount factors in [0, 1]")
         return values
 
 
@@ -126,35 +148,55 @@ class Config(_Section):
         return self.model_dump(mode="json")
 
 
-def _fix_numbers(value: Any) -> Any:
-    """Turn strings such as ``1e-6`` (which PyYAML reads as text) into numbers, recursively."""
-    if isinstance(value, dict):
-        return {k: _fix_numbers(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_fix_numbers(v) for v in value]
-    if isinstance(value, str):
-        try:
-            number = float(value)
-        except ValueError:
-            return value
-        if math.isfinite(number) and any(c in value.lower() for c in "e."):
-            return number
-    return value
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, but ``1e-6`` (no dot) is a number, as in YAML 1.2, not a string."""
 
 
-def _known_section(path: list[str]) -> type[BaseModel] | None:
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def parse_yaml(text: str) -> Any:
+    """Parse YAML the way configs are read: safe, and with exponent-only numbers as floats."""
+    return yaml.load(text, Loader=_Loader)
+
+
+def _submodel(annotation: Any) -> type[BaseModel] | None:
+    """The config section class an annotation stands for (``AlgoConfig``, ``TrainConfig | None``), if any."""
+    for candidate in typing.get_args(annotation) or (annotation,):
+        if inspect.isclass(candidate) and not typing.get_args(candidate) and issubclass(candidate, BaseModel):
+            return candidate
+    return None
+
+
+def _is_mapping(annotation: Any) -> bool:
+    return any(c is dict or typing.get_origin(c) is dict for c in (annotation, *typing.get_args(annotation)))
+
+
+class _KeyProblem(Exception):
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(message)
+        self.key, self.message = key, message
+
+
+def _section_at(parts: list[str]) -> type[BaseModel] | None:
     """The schema class at a dotted path, or None where the path leads into free-form data (env.kwargs)."""
     model: type[BaseModel] = Config
-    for part in path:
+    for depth, part in enumerate(parts):
+        key = ".".join(parts[: depth + 1])
         field = model.model_fields.get(part)
         if field is None:
-            raise KeyError(part)
-        annotation = field.annotation
-        candidates = getattr(annotation, "__args__", (annotation,))
-        sub = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
-        if sub is None:
+            raise _KeyProblem(key, f"unknown key {part!r}; allowed: {', '.join(model.model_fields)}")
+        sub = _submodel(field.annotation)
+        if sub is not None:
+            model = sub
+        elif _is_mapping(field.annotation):
             return None
-        model = sub
+        else:
+            raise _KeyProblem(key, "takes a single value, not sub-keys")
     return model
 
 
@@ -164,20 +206,24 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
     for item in overrides:
         key, sep, raw = item.partition("=")
         key = key.strip()
-        if not sep or not key:
-            raise ConfigError("--set", item, "expected KEY=VALUE with a dotted key, e.g. algo.learning_rate=0.05")
         parts = key.split(".")
+        if not sep or not key or not all(p.strip() for p in parts):
+            raise ConfigError(
+                source, "", f"--set {item!r}: expected KEY=VALUE with a dotted key, e.g. algo.learning_rate=0.05"
+            )
+        parts = [p.strip() for p in parts]
+        key = ".".join(parts)
         try:
-            section = _known_section(parts[:-1])
-        except KeyError as unknown:
-            raise ConfigError("--set", key, f"unknown key {unknown.args[0]!r}") from None
+            section = _section_at(parts[:-1])
+        except _KeyProblem as problem:
+            raise ConfigError(source, problem.key, f"{problem.message} (--set {item})") from None
         if section is not None and parts[-1] not in section.model_fields:
             allowed = ", ".join(section.model_fields)
-            raise ConfigError("--set", key, f"unknown key {parts[-1]!r}; allowed: {allowed}")
+            raise ConfigError(source, key, f"unknown key {parts[-1]!r}; allowed: {allowed} (--set {item})")
         try:
-            value = yaml.safe_load(raw)
+            value = parse_yaml(raw) if raw.strip() else None
         except yaml.YAMLError:
-            raise ConfigError("--set", key, f"cannot parse value {raw!r}") from None
+            raise ConfigError(source, key, f"cannot parse the value {raw!r} of --set {key} as YAML") from None
         node = data
         for part in parts[:-1]:
             child = node.get(part)
@@ -188,20 +234,94 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
     return data
 
 
+_KINDS = {
+    "float": "a number",
+    "int": "an integer",
+    "bool": "true or false",
+    "string": "a string",
+    "dict": "a mapping",
+    "model": "a mapping",
+    "list": "a list",
+}
+_RANGE_ERRORS = ("greater_than", "greater_than_equal", "less_than", "less_than_equal")
+
+
+def _field_at(loc: tuple[Any, ...]) -> FieldInfo | None:
+    """The schema field at an error location, if the location is a plain key path."""
+    model: type[BaseModel] | None = Config
+    info = None
+    for part in loc:
+        if model is None or not isinstance(part, str):
+            return None
+        info = model.model_fields.get(part)
+        if info is None:
+            return None
+        model = _submodel(info.annotation)
+    return info
+
+
+def _number(value: float) -> str:
+    return f"{value:g}"
+
+
+def _allowed(info: FieldInfo | None, kind: str) -> str:
+    """What a field accepts, e.g. ``a number in (0, 1]`` or ``an integer >= 1``."""
+    if info is None:
+        return kind
+    args = typing.get_args(info.annotation) or (info.annotation,)
+    if int in args and float not in args:
+        kind = "an integer"
+    elif float in args:
+        kind = "a number"
+    low = high = None
+    for item in info.metadata:
+        if getattr(item, "gt", None) is not None:
+            low = ("(", ">", item.gt)
+        if getattr(item, "ge", None) is not None:
+            low = ("[", ">=", item.ge)
+        if getattr(item, "lt", None) is not None:
+            high = (")", "<", item.lt)
+        if getattr(item, "le", None) is not None:
+            high = ("]", "<=", item.le)
+    if low and high:
+        kind += f" in {low[0]}{_number(low[2])}, {_number(high[2])}{high[0]}"
+    elif low:
+        kind += f" {low[1]} {_number(low[2])}"
+    elif high:
+        kind += f" {high[1]} {_number(high[2])}"
+    return kind
+
+
 def _describe(error: dict[str, Any]) -> tuple[str, str]:
-    key = ".".join(str(p) for p in error["loc"] if not str(p).startswith("function-after"))
+    """The key path and a one-line message for the first pydantic error."""
+    loc = tuple(p for p in error["loc"] if not str(p).startswith("function-"))
+    key = ".".join(str(p) for p in loc)
     kind, message = error["type"], error["msg"]
+    got = f"got {error['input']!r}; " if "input" in error and not isinstance(error["input"], dict) else ""
     if kind == "extra_forbidden":
-        return key, "unknown key"
+        try:
+            parent = _section_at([str(p) for p in loc[:-1]]) or Config
+        except _KeyProblem:
+            parent = Config
+        return key, "unknown key; allowed: " + ", ".join(parent.model_fields)
     if kind == "missing":
         return key, "required key is missing"
+    if kind == "string_too_short":
+        return key, f"{got}allowed: a non-empty string"
     if kind == "literal_error":
         expected = error.get("ctx", {}).get("expected", "")
-        return key, f"got {error['input']!r}; allowed: {expected}"
+        return key, f"{got}allowed: {expected}"
+    if kind in _RANGE_ERRORS:
+        return key, f"{got}allowed: {_allowed(_field_at(loc), 'a number')}"
+    base = kind.split("_")[0]
+    if base in _KINDS and kind.endswith(("_type", "_parsing", "_from_float")):
+        info = _field_at(loc)
+        if base == "model" and info is not None and _submodel(info.annotation) is not None:
+            fields = ", ".join(_submodel(info.annotation).model_fields)  # type: ignore[union-attr]
+            return key, f"{got}allowed: a mapping with keys {fields}"
+        return key, f"{got}allowed: {_allowed(info, _KINDS[base])}"
     message = message.removeprefix("Value error, ")
-    if "input" in error and not isinstance(error["input"], dict):
-        message = f"got {error['input']!r}; {message[0].lower()}{message[1:]}"
-    return key, message
+    return key, f"{got}{message}"
 
 
 def validate(data: Any, source: str) -> Config:
@@ -209,15 +329,16 @@ def validate(data: Any, source: str) -> Config:
     if not isinstance(data, dict):
         raise ConfigError(source, "", "the config must be a mapping with sections env, algo, train, eval, solve")
     try:
-        config = Config.model_validate(_fix_numbers(data))
+        config = Config.model_validate(data)
     except ValidationError as exc:
         key, message = _describe(exc.errors()[0])
-        if key.endswith(".") or not key:
-            key = key.rstrip(".")
-        if exc.errors()[0]["type"] == "extra_forbidden":
-            parent = _known_section(key.split(".")[:-1]) or Config
-            message += "; allowed: " + ", ".join(parent.model_fields)
         raise ConfigError(source, key, message) from None
+    if config.solve.method == "policy_iteration":
+        if config.baseline_gamma >= 1.0:
+            key = "algo.gamma" if config.solve.gamma is None else "solve.gamma"
+            raise ConfigError(source, key, f"got {config.baseline_gamma!r}; policy iteration needs a discount < 1")
+        if config.solve.sweep and max(config.solve.sweep) >= 1.0:
+            raise ConfigError(source, "solve.sweep", "policy iteration needs every discount < 1")
     return config
 
 
@@ -232,7 +353,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(source, "", f"cannot read: {exc}") from None
     try:
-        data = yaml.safe_load(text)
+        data = parse_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""

@@ -128,14 +128,27 @@ def _cells(unwrapped: Any, n_states: int) -> np.ndarray | None:
     return None
 
 
+def _space(space: Any) -> str:
+    """A space in a few words: ``Discrete(16)``, ``Box(shape=(4,), float32)``."""
+    if isinstance(space, gym.spaces.Discrete):
+        return f"Discrete({space.n})"
+    if isinstance(space, gym.spaces.Box):
+        return f"Box(shape={space.shape}, {space.dtype})"
+    if isinstance(space, gym.spaces.Space):
+        return type(space).__name__
+    return "missing" if space is None else type(space).__name__
+
+
 def check_tabular(env: gym.Env | Any, what: str = "environment") -> None:
     """Raise a clear ``RltabError`` unless both spaces are ``Discrete``."""
     for name in ("observation_space", "action_space"):
         space = getattr(env, name, None)
         if not isinstance(space, gym.spaces.Discrete):
             raise RltabError(
-                f"{what}: {name} is {space}; rltab needs Discrete observation and action spaces (a tabular env)"
+                f"{what}: {name} is {_space(space)}; rltab needs Discrete observation and action spaces (a tabular env)"
             )
+        if int(space.start) != 0:
+            raise RltabError(f"{what}: {name} is Discrete(n={space.n}, start={space.start}); rltab needs start=0")
 
 
 def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
@@ -157,7 +170,10 @@ def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
                 raise RltabError(f"{name}: P[{s}][{a}] is missing or empty")
             lengths[s * n_actions + a] = len(entries)
             flat.extend(entries)
-    data = np.array([(p, n, r, d) for p, n, r, d in flat], dtype=np.float64).reshape(-1, 4)
+    try:
+        data = np.array([(p, n, r, d) for p, n, r, d in flat], dtype=np.float64).reshape(-1, 4)
+    except (TypeError, ValueError):
+        raise RltabError(f"{name}: P entries must be (probability, next_state, reward, terminated) tuples") from None
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     probs, next_states = data[:, 0], data[:, 1].astype(np.int64)
     if (probs < 0).any() or (next_states < 0).any() or (next_states >= n_states).any():
@@ -166,7 +182,7 @@ def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
     worst = int(np.argmax(np.abs(sums - 1.0)))
     if abs(sums[worst] - 1.0) > 1e-9:
         s, a = divmod(worst, n_actions)
-        raise RltabError(f"{name}: probabilities of P[{s}][{a}] sum to {sums[worst]!r}, not 1")
+        raise RltabError(f"{name}: probabilities of P[{s}][{a}] sum to {float(sums[worst])!r}, not 1")
     terminated = data[:, 3].astype(bool)
 
     start = np.asarray(getattr(unwrapped, "initial_state_distrib", np.zeros(0)), dtype=np.float64).ravel()

@@ -14,6 +14,7 @@ import numpy as np
 from rltab.model import TabularModel
 
 SweepCallback = Callable[[int, np.ndarray, float], None]
+TIE_TOLERANCE = 1e-12  # relative: actions this close to the best are tied (rounding differs with summation order)
 
 
 @dataclass
@@ -42,8 +43,15 @@ def q_from_values(model: TabularModel, values: np.ndarray, gamma: float) -> np.n
 
 
 def greedy(q_values: np.ndarray) -> np.ndarray:
-    """The greedy action per state; ties go to the lowest action index."""
-    return np.argmax(q_values, axis=-1)
+    """The greedy action per state; ties go to the lowest action index.
+
+    Actions whose values differ from the best only by rounding count as tied, so that the choice does not
+    depend on the order in which a dense or a sparse product happened to add up the same numbers.
+    """
+    q_values = np.asarray(q_values, dtype=float)
+    best = q_values.max(axis=-1, keepdims=True)
+    tolerance = TIE_TOLERANCE * np.maximum(1.0, np.abs(best))
+    return np.argmax(q_values >= best - tolerance, axis=-1)
 
 
 def value_iteration(

@@ -18,17 +18,27 @@ def create_run_dir(out: str | None, base: str, stem: str) -> Path:
         path = Path(out)
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
-        path.mkdir(parents=True, exist_ok=True)
+        try:
+            path.mkdir(parents=True, exist_ok=path.is_dir())  # an empty directory is fine; a racing run is not
+        except FileExistsError:
+            raise RltabError(f"--out {out}: already exists; rltab never overwrites a run") from None
+        except OSError as exc:
+            raise RltabError(f"--out {out}: cannot create the run directory: {exc.strerror or exc}") from None
         return path
     stamp = time.strftime("%Y%m%d-%H%M%S")
     root = Path(base)
-    root.mkdir(parents=True, exist_ok=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RltabError(f"{root}: cannot create the runs directory: {exc.strerror or exc}") from None
     for attempt in range(1, 1000):
         path = root / (f"{stem}-{stamp}" if attempt == 1 else f"{stem}-{stamp}-{attempt}")
         try:
             path.mkdir()
         except FileExistsError:
             continue
+        except OSError as exc:
+            raise RltabError(f"{path}: cannot create the run directory: {exc.strerror or exc}") from None
         return path
     raise RltabError(f"{root}: cannot find a free run directory name for {stem}-{stamp}")
 

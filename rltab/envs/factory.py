@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import importlib
 
 import gymnasium as gym
 
@@ -12,10 +13,24 @@ from rltab.errors import ConfigError, RltabError
 from rltab.model import TabularModel, check_tabular, from_env
 
 
+def _reason(exc: BaseException) -> str:
+    """An exception as one short line, without gymnasium's note repeating every keyword argument."""
+    text = str(exc).split(" was raised from the environment creator")[0].strip()
+    if isinstance(exc, (KeyError, IndexError)) or not text:
+        text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return " ".join(text.split())
+
+
 def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> gym.Env:
     """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key."""
-    if config.id not in gym.registry:
-        close = difflib.get_close_matches(config.id, list(gym.registry), n=3, cutoff=0.6)
+    module, _, name = config.id.rpartition(":")
+    if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
+        try:
+            importlib.import_module(module)
+        except Exception as exc:
+            raise ConfigError(source, "env.id", f"cannot import {module!r} for {name!r}: {_reason(exc)}") from None
+    if name not in gym.registry:
+        close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         raise ConfigError(source, "env.id", f"unknown environment {config.id!r}{hint}")
     kwargs = dict(config.kwargs)
@@ -25,12 +40,10 @@ def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> 
         kwargs["render_mode"] = render_mode
     try:
         env = gym.make(config.id, disable_env_checker=True, **kwargs)
-    except TypeError as exc:
-        raise ConfigError(source, "env.kwargs", f"{config.id} rejected its arguments: {exc}") from None
-    except (ValueError, AssertionError, KeyError) as exc:
-        raise ConfigError(source, "env.kwargs", f"{config.id}: {exc}") from None
     except gym.error.Error as exc:
-        raise ConfigError(source, "env.id", f"cannot make {config.id}: {exc}") from None
+        raise ConfigError(source, "env.id", f"cannot make {config.id}: {_reason(exc)}") from None
+    except Exception as exc:  # an env constructor rejects bad arguments in its own way
+        raise ConfigError(source, "env.kwargs", f"{config.id} rejected its arguments: {_reason(exc)}") from None
     try:
         check_tabular(env, config.id)
     except RltabError as exc:

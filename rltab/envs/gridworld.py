@@ -3,7 +3,8 @@
 Rewards are attached to actions taken *from* a cell (the chapter's semantics: acting from ``G`` pays +10, from
 ``T`` pays -5). Cells listed in ``terminal`` end the episode when entered and pay their reward on entry, since no
 action is ever taken from them. Walls (``#``) and the border bounce the agent back. With ``slip`` > 0 the agent
-moves to one of the two perpendicular directions with probability ``slip / 2`` each.
+moves to one of the two perpendicular directions with probability ``slip / 2`` each. ``layout`` is a list of
+rows, or one string of rows separated by whitespace or newlines.
 """
 
 from __future__ import annotations
@@ -23,6 +24,20 @@ DEFAULT_REWARDS = {"G": 10.0, "T": -5.0}
 CHAPTER_LAYOUT = ("S..", "..T", "..G")
 
 
+def _number(name: str, value: Any) -> float:
+    """A finite real number, or a ValueError naming the argument."""
+    numeric = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not numeric or not np.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _mapping(name: str, value: Any) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{name} must be a mapping from cell type to reward, e.g. {{'G': 10, 'T': -5}}, got {value!r}")
+    return value
+
+
 class GridWorld(gym.Env):
     """A deterministic or slippery grid; states are cells numbered row-major, actions UP, RIGHT, DOWN, LEFT."""
 
@@ -37,23 +52,34 @@ class GridWorld(gym.Env):
         terminal: str = "",
         render_mode: str | None = None,
     ) -> None:
-        rows = [str(row) for row in layout]
+        if isinstance(layout, str):
+            layout = layout.split()
+        if not isinstance(layout, Sequence) or not all(isinstance(row, str) for row in layout):
+            raise ValueError(f"layout must be a list of strings (rows of the map), got {layout!r}")
+        rows = list(layout)
         if not rows or any(len(row) != len(rows[0]) for row in rows) or not rows[0]:
             raise ValueError("layout must be a non-empty list of strings of equal length")
         unknown = sorted({c for row in rows for c in row} - CELL_TYPES.keys())
         if unknown:
             raise ValueError(f"layout has unknown cell types {unknown}; legend: {CELL_TYPES}")
-        rewards = dict(DEFAULT_REWARDS if rewards is None else rewards)
+        if all(c == "#" for row in rows for c in row):
+            raise ValueError("layout has no free cell: every cell is a wall '#'")
+        rewards = dict(DEFAULT_REWARDS if rewards is None else _mapping("rewards", rewards))
         bad_keys = sorted(set(rewards) - CELL_TYPES.keys())
         if bad_keys:
             raise ValueError(f"rewards has unknown cell types {bad_keys}; legend: {CELL_TYPES}")
-        if not 0.0 <= slip <= 1.0:
-            raise ValueError(f"slip must be in [0, 1], got {slip}")
+        rewards = {c: _number(f"rewards[{c!r}]", r) for c, r in rewards.items()}
+        step_reward = _number("step_reward", step_reward)
+        if not 0.0 <= _number("slip", slip) <= 1.0:
+            raise ValueError(f"slip must be in [0, 1], got {slip!r}")
+        slip = float(slip)
+        if not isinstance(terminal, str):
+            raise ValueError(f"terminal must be a string of cell types such as 'GT', got {terminal!r}")
         bad_terminal = sorted(set(terminal) - CELL_TYPES.keys())
         if bad_terminal:
             raise ValueError(f"terminal has unknown cell types {bad_terminal}; legend: {CELL_TYPES}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
 
         self.desc = np.asarray([list(row) for row in rows], dtype="<U1")
         self.nrow, self.ncol = self.desc.shape
