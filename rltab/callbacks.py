@@ -22,7 +22,7 @@ from rltab.model import TabularModel
 if TYPE_CHECKING:
     from rltab.recording import RunRecorder
 
-# Lists of ``model.episode_history`` and the curve each one feeds.
+# Fields of ``model.episode_history`` and the curve each one feeds.
 HISTORY_CURVES = (
     ("returns", "episode_return"),
     ("lengths", "episode_length"),
@@ -151,17 +151,14 @@ class RerunCallback(BaseCallback):
     def _collect(self) -> int:
         """Send the curves of the episodes finished since the last call; return the number finished so far."""
         history = self.model.episode_history
-        count = len(history.returns)
+        count = len(history)
         if count < self._read:  # the history was reset
             self._read = 0
         start, self._read = self._read, count
         if count == start:
             return count
-        curves: dict[str, np.ndarray] = {}
-        for attribute, curve in HISTORY_CURVES:
-            values = getattr(history, attribute, None)
-            if values is not None and len(values) >= count:
-                curves[curve] = np.asarray(values[start:count], dtype=np.float64)
+        recent = history.since(start)
+        curves = {curve: recent[attribute] for attribute, curve in HISTORY_CURVES}
         self.recorder.log_curves(np.arange(start + 1, count + 1), curves)
         return count
 
@@ -212,14 +209,14 @@ class RerunCallback(BaseCallback):
                 baseline=self.baseline,
                 n_tables=q_tables.shape[0] if q_tables.ndim == 3 else 1,
             )
-        self._read = len(self.model.episode_history.returns)
+        self._read = len(self.model.episode_history)
         self._next_snapshot = (self._read // self.every + 1) * self.every
         self._last_snapshot = None
         self._pending = []
         self._last_exact = time.monotonic()
 
     def _on_step(self) -> bool:
-        if len(self.model.episode_history.returns) >= self._next_snapshot:
+        if len(self.model.episode_history) >= self._next_snapshot:
             if self.recorder is None:  # called without on_training_start
                 self._on_training_start()
             count = self._collect()

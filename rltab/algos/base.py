@@ -9,8 +9,7 @@ compiled engine when the env is fully described by its model and every callback 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
 from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
@@ -18,6 +17,7 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from rltab.algos import targets
@@ -34,25 +34,57 @@ TRANSPARENT_WRAPPERS = {"TimeLimit", "OrderEnforcing", "PassiveEnvChecker", "Mon
 UNLIMITED = 2**62
 
 
-@dataclass
 class EpisodeHistory:
-    """One entry per finished episode, appended as episodes end (callbacks read it incrementally)."""
+    """One entry per finished episode (return, length, epsilon, learning rate, mean |TD error|).
 
-    returns: list[float] = field(default_factory=list)
-    lengths: list[int] = field(default_factory=list)
-    epsilons: list[float] = field(default_factory=list)
-    learning_rates: list[float] = field(default_factory=list)
-    td_errors: list[float] = field(default_factory=list)
+    The python engine appends episodes one at a time, the compiled engine a chunk of arrays at a time; readers get
+    NumPy arrays. ``since(start)`` touches only the parts added after ``start``, so a callback that reads the new
+    episodes after every chunk costs O(chunk), not O(history).
+    """
+
+    FIELDS = ("returns", "lengths", "epsilons", "learning_rates", "td_errors")
+
+    def __init__(self) -> None:
+        self._parts: list[np.ndarray] = []  # each (n, 5)
+        self._starts: list[int] = []
+        self._rows: list[tuple[float, float, float, float, float]] = []
+        self._count = 0
 
     def __len__(self) -> int:
-        return len(self.returns)
+        return self._count
+
+    def append(self, episode_return: float, length: int, epsilon: float, learning_rate: float, td: float) -> None:
+        self._rows.append((episode_return, length, epsilon, learning_rate, td))
+        self._count += 1
 
     def extend(self, returns, lengths, epsilons, learning_rates, td_errors) -> None:
-        self.returns.extend(returns)
-        self.lengths.extend(lengths)
-        self.epsilons.extend(epsilons)
-        self.learning_rates.extend(learning_rates)
-        self.td_errors.extend(td_errors)
+        self._stack_rows()
+        self._starts.append(self._count)
+        self._parts.append(np.column_stack([returns, lengths, epsilons, learning_rates, td_errors]).astype(np.float64))
+        self._count += len(returns)
+
+    def _stack_rows(self) -> None:
+        """Turn the episodes appended one by one into an array part (they are already counted)."""
+        if self._rows:
+            self._starts.append(self._count - len(self._rows))
+            self._parts.append(np.array(self._rows, dtype=np.float64))
+            self._rows = []
+
+    def since(self, start: int) -> dict[str, np.ndarray]:
+        """The episodes from index ``start`` on, one array per field."""
+        self._stack_rows()
+        first = max(0, int(np.searchsorted(self._starts, start, side="right")) - 1)
+        parts = self._parts[first:]
+        if not parts:
+            return {name: np.zeros(0) for name in self.FIELDS}
+        block = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        block = block[start - self._starts[first] :]
+        return {name: block[:, j] for j, name in enumerate(self.FIELDS)}
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        if name in EpisodeHistory.FIELDS:
+            return self.since(0)[name]
+        raise AttributeError(name)
 
 
 class TabularProgressBar(ProgressBarCallback):
@@ -79,6 +111,12 @@ class TabularProgressBar(ProgressBarCallback):
             self.pbar.update(now - self._seen)
             self._seen = now
         return True
+
+
+def _constant_value(schedule: Schedule) -> float | None:
+    """The value of an SB3 constant schedule (so the loop need not call it every step), else None."""
+    inner = getattr(schedule, "value_schedule", schedule)
+    return float(inner.val) if isinstance(inner, ConstantSchedule) else None
 
 
 def _flatten(callback: BaseCallback) -> Iterator[BaseCallback]:
@@ -255,18 +293,25 @@ class TabularAlgorithm(BaseAlgorithm):
         return self._tabular_model
 
     # ----------------------------------------------------------------------------------------------- acting
-    def _behaviour(self, state: int, epsilon: float) -> int:
-        """Epsilon-greedy on the sum of the tables; greedy ties broken uniformly at random."""
-        random = self._rng.random
-        n_actions = self.action_space.n
-        if random() < epsilon:
-            return min(int(random() * n_actions), n_actions - 1)
-        row = self._tables[0, state].tolist() if self.n_tables == 1 else self._tables[:, state].sum(0).tolist()
-        best = max(row)
-        if row.count(best) == 1:
-            return row.index(best)
-        ties = [a for a, value in enumerate(row) if value == best]
-        return ties[min(int(random() * len(ties)), len(ties) - 1)]
+    def _behaviour_policy(self) -> Callable[[int, float], int]:
+        """Epsilon-greedy on the sum of the tables, greedy ties broken uniformly at random.
+
+        Returned as a closure over the tables and the generator: the python engine calls it every step.
+        """
+        random, n_actions, tables = self._rng.random, int(self.action_space.n), self.q_tables
+        single = tables[0] if self.n_tables == 1 else None
+
+        def behaviour(state: int, epsilon: float) -> int:
+            if random() < epsilon:
+                return min(int(random() * n_actions), n_actions - 1)
+            row = single[state].tolist() if single is not None else tables[:, state].sum(0).tolist()
+            best = max(row)
+            if row.count(best) == 1:
+                return row.index(best)
+            ties = [a for a, value in enumerate(row) if value == best]
+            return ties[min(int(random() * len(ties)), len(ties) - 1)]
+
+        return behaviour
 
     def predict(
         self,
@@ -278,9 +323,9 @@ class TabularAlgorithm(BaseAlgorithm):
         """Greedy (``deterministic=True``, ties to the lowest index) or the epsilon-greedy behaviour policy."""
         if deterministic:
             return self.policy.predict(observation, state, episode_start, deterministic=True)
-        self._tables = self.q_tables
+        behaviour = self._behaviour_policy()
         states = np.asarray(observation, dtype=np.int64)
-        actions = np.array([self._behaviour(int(s), self.exploration_rate) for s in states.reshape(-1)])
+        actions = np.array([behaviour(int(s), self.exploration_rate) for s in states.reshape(-1)])
         return (actions.reshape(states.shape) if states.ndim else actions[0:1].reshape(())), state
 
     # ----------------------------------------------------------------------------------------------- learning
@@ -388,10 +433,11 @@ class TabularAlgorithm(BaseAlgorithm):
         if self._engine_state is not None:  # the compiled engine ran last: the real envs must start afresh
             self._last_obs, self._engine_state = env.reset(), None
         n_envs = env.num_envs
-        self._tables = tables = self.q_tables
+        tables = self.q_tables
+        views = list(tables)  # one (S, A) view per table, made once
         two_tables = self.n_tables == 2
         target = targets.TARGETS[self.target_id].py_func
-        random, gamma, behaviour = self._rng.random, self.gamma, self._behaviour
+        random, gamma, behaviour = self._rng.random, self.gamma, self._behaviour_policy()
         decay, final_eps, linear = self.exploration_decay, self.exploration_final_eps, self.exploration_decay is None
         history = self.episode_history
         obs = [int(s) for s in self._last_obs]
@@ -400,11 +446,17 @@ class TabularAlgorithm(BaseAlgorithm):
         epsilon = self.exploration_rate
         progress_step, progress_episode = self._progress_rates()
         progress = self._progress()
-        while self._budget_left(total_timesteps):
+        constant_rate = _constant_value(self.lr_schedule)
+        alpha = constant_rate
+        # With no callback at all there is nobody to call after each step (SB3 would call an empty one).
+        silent = isinstance(callback, ConvertCallback) and callback.callback is None
+        episode_budget = self._episode_budget or UNLIMITED
+        while self.num_timesteps < total_timesteps and self._episode_num < episode_budget:
             actions = [a if a >= 0 else behaviour(s, epsilon) for s, a in zip(obs, pending)]
             new_obs, rewards, dones, infos = env.step(actions)
             self.num_timesteps += n_envs
-            alpha = self.lr_schedule(self._current_progress_remaining)
+            if constant_rate is None:
+                alpha = self.lr_schedule(self._current_progress_remaining)
             any_done = False
             next_states, reward_list, done_list = new_obs.tolist(), rewards.tolist(), dones.tolist()
             for i in range(n_envs):
@@ -417,11 +469,11 @@ class TabularAlgorithm(BaseAlgorithm):
                     s2, terminated = next_states[i], False
                 a2 = behaviour(s2, epsilon)
                 k = 1 if two_tables and random() >= 0.5 else 0
-                updated = tables[k]
+                updated = views[k]
                 value = r
                 if not terminated:
                     row = updated[s2].tolist()
-                    value += gamma * target(row, tables[1 - k, s2].tolist() if two_tables else row, a2, epsilon)
+                    value += gamma * target(row, views[1 - k][s2].tolist() if two_tables else row, a2, epsilon)
                 delta = value - updated[s, a]
                 updated[s, a] += alpha * delta
                 returns[i] += r
@@ -429,7 +481,7 @@ class TabularAlgorithm(BaseAlgorithm):
                 td_sums[i] += abs(delta)
                 if done_list[i]:
                     self._episode_num += 1
-                    history.extend([returns[i]], [lengths[i]], [epsilon], [alpha], [td_sums[i] / lengths[i]])
+                    history.append(returns[i], lengths[i], epsilon, alpha, td_sums[i] / lengths[i])
                     returns[i], lengths[i], td_sums[i] = 0.0, 0, 0.0
                     if not linear:
                         epsilon = max(final_eps, epsilon * decay)
@@ -443,14 +495,15 @@ class TabularAlgorithm(BaseAlgorithm):
                 epsilon = self._linear_epsilon(progress)
             self.exploration_rate = epsilon
             self._last_obs = new_obs
-            # The names SB3's own loops expose to callbacks (``self.locals``), without copying every local.
-            callback.update_locals(
-                {"self": self, "actions": actions, "new_obs": new_obs, "rewards": rewards, "dones": dones,
-                 "infos": infos, "callback": callback, "total_timesteps": total_timesteps,
-                 "log_interval": log_interval}
-            )  # fmt: skip
-            if not callback.on_step():
-                break
+            if not silent:
+                # The names SB3's own loops expose to callbacks (``self.locals``), without copying every local.
+                callback.update_locals(
+                    {"self": self, "actions": actions, "new_obs": new_obs, "rewards": rewards, "dones": dones,
+                     "infos": infos, "callback": callback, "total_timesteps": total_timesteps,
+                     "log_interval": log_interval}
+                )  # fmt: skip
+                if not callback.on_step():
+                    break
             if any_done:
                 self._update_info_buffer(infos, dones)
                 self._maybe_dump(log_interval)
@@ -488,9 +541,8 @@ class TabularAlgorithm(BaseAlgorithm):
             self._episode_num += chunk.episodes
             self.exploration_rate = chunk.epsilon
             self.episode_history.extend(
-                chunk.returns.tolist(), chunk.lengths.tolist(), chunk.epsilons.tolist(),
-                [alpha] * chunk.episodes, chunk.td_errors.tolist(),
-            )  # fmt: skip
+                chunk.returns, chunk.lengths, chunk.epsilons, np.full(chunk.episodes, alpha), chunk.td_errors
+            )
             window = self._stats_window_size
             self.ep_info_buffer.extend(
                 {"r": r, "l": n} for r, n in zip(chunk.returns[-window:].tolist(), chunk.lengths[-window:].tolist())
@@ -516,8 +568,9 @@ class TabularAlgorithm(BaseAlgorithm):
             self.logger.record("rollout/ep_rew_mean", float(np.mean([ep["r"] for ep in self.ep_info_buffer])))
             self.logger.record("rollout/ep_len_mean", float(np.mean([ep["l"] for ep in self.ep_info_buffer])))
         if len(history):
-            self.logger.record("train/td_error", float(np.mean(history.td_errors[-self._stats_window_size :])))
-            self.logger.record("train/learning_rate", float(history.learning_rates[-1]))
+            recent = history.since(max(0, len(history) - self._stats_window_size))
+            self.logger.record("train/td_error", float(np.mean(recent["td_errors"])))
+            self.logger.record("train/learning_rate", float(recent["learning_rates"][-1]))
         self.logger.record("rollout/exploration_rate", float(self.exploration_rate))
         elapsed = max((time.time_ns() - self.start_time) / 1e9, 1e-9)
         self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")

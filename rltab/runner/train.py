@@ -236,7 +236,7 @@ def _finish(
     print(f"  ({agree} of {model.n_states} states agree with the value-iteration policy)")
     print()
     recent = algorithm.episode_history.returns[-100:]
-    train_return = float(np.mean(recent)) if recent else None
+    train_return = float(np.mean(recent)) if len(recent) else None
     if train_return is not None:
         print(f"Mean return of the last {len(recent)} training episodes: {train_return:.2f}")
     has_goals = model.has_goals
