@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -484,11 +485,22 @@ def test_train_recording_with_open_recorder(tmp_path: Path) -> None:
     np.testing.assert_array_equal(tensor(found[-1][1]), model.q_tables[0])
 
 
-def test_train_recording_cli(tmp_path: Path) -> None:
+def test_train_recording_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
-    argv = ["train", str(CONFIGS / "frozenlake.yaml"), "--out", str(out), "--quiet", "--set", "train.episodes=2000"]
+    argv = ["train", str(CONFIGS / "frozenlake.yaml"), "--out", str(out), "--quiet", "--set", "train.episodes=2000",
+            "--set", "eval.every=500"]  # fmt: skip
     assert main(argv) == 0
+    printed = capsys.readouterr().out
     path = out / "recording.rrd"
+    # The last Q-table in the recording is the one saved in model.zip.
+    from rltab import QLearning
+
+    saved = QLearning.load(out / "model.zip").q_tables
+    np.testing.assert_array_equal(tensor(rows(path, "/learned/q_table", "Tensor:data", "episode")[-1][1]), saved[0])
+    # One success point per greedy evaluation, at its episode, with the value printed on the terminal.
+    episodes, values = scalars(path, "/curves/eval_success")
+    assert list(episodes) == [500, 1000, 1500, 2000]
+    assert [f"{v:.2f}" for v in values] == re.findall(r"Episode +\d+: success = (\d\.\d\d)", printed)
     verify(path)
     names = entities(path)
     assert {"/learned/q_table", "/learned/values", "/learned/policy", "/optimal/values", "/config", "/summary"} <= names
