@@ -9,6 +9,7 @@ compiled engine when the env is fully described by its model and every callback 
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable, Iterator
 from typing import Any, ClassVar, Literal
 
@@ -73,7 +74,7 @@ class EpisodeHistory:
     def since(self, start: int) -> dict[str, np.ndarray]:
         """The episodes from index ``start`` on, one array per field."""
         self._stack_rows()
-        first = max(0, int(np.searchsorted(self._starts, start, side="right")) - 1)
+        first = max(0, bisect.bisect_right(self._starts, start) - 1)
         parts = self._parts[first:]
         if not parts:
             return {name: np.zeros(0) for name in self.FIELDS}

@@ -152,7 +152,7 @@ def run_train(
                 max_episodes=config.train.episodes,
                 callback=callbacks,
                 progress_bar=show_bar,
-                log_interval=config.logging.every,
+                log_interval=config.eval.every,
             )
         except KeyboardInterrupt:
             interrupted = True
