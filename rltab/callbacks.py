@@ -17,7 +17,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter
 
 from rltab import planning
-from rltab.model import TabularModel
 
 if TYPE_CHECKING:
     from rltab.recording import RunRecorder
@@ -32,41 +31,6 @@ HISTORY_CURVES = (
 )
 REQUIRED_ATTRIBUTES = ("q_tables", "tabular_model", "episode_history")
 EXACT_BATCH = 64  # greedy policies evaluated together
-
-
-def exact_success_many(
-    model: TabularModel, policies: np.ndarray, horizon: int, cache: dict[bytes, float] | None = None
-) -> np.ndarray:
-    """``planning.evaluate_policy_exact(model, policy, horizon).success`` for each row of ``policies``.
-
-    Distinct policies are evaluated once (and remembered in ``cache``), all together: one sparse block-diagonal
-    matrix of their non-terminating transitions, built from the model's per-(state, action) lists.
-    """
-    from scipy import sparse
-
-    policies = np.asarray(policies, dtype=np.int64).reshape(-1, model.n_states)
-    cache = {} if cache is None else cache
-    keys = [policy.tobytes() for policy in policies]
-    todo = list(dict.fromkeys(key for key in keys if key not in cache))
-    if todo:
-        fresh = np.stack([np.frombuffer(key, dtype=np.int64) for key in todo])  # (k, S)
-        count, n_states = fresh.shape
-        states = np.arange(n_states)
-        pairs = (states * model.n_actions + fresh).ravel()  # (k*S,) rows of the (s, pi(s)) transitions
-        starts, lengths = model.offsets[pairs], np.diff(model.offsets)[pairs]
-        rows = np.repeat(np.arange(count * n_states), lengths)
-        entries = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
-        columns = model.next_states[entries] + (rows // n_states) * n_states
-        weights = np.where(model.terminated[entries], 0.0, model.probs[entries])
-        p_pi = sparse.csr_matrix((weights, (rows, columns)), shape=(count * n_states, count * n_states))
-        goal_entry = model.goal_entry[states, fresh].ravel()
-        not_goal = np.tile(~model.goal, count)
-        success = np.zeros(count * n_states)
-        for _ in range(int(horizon)):
-            success = goal_entry + p_pi @ (success * not_goal)
-        values = success.reshape(count, n_states) @ model.start
-        cache.update(zip(todo, (float(v) for v in values), strict=True))
-    return np.array([cache[key] for key in keys])
 
 
 class RerunCallback(BaseCallback):
@@ -172,7 +136,7 @@ class RerunCallback(BaseCallback):
         distance = float("nan")
         if self.baseline is not None:
             distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))
-        self._pending.append((episode, planning.greedy(mean), distance))
+        self._pending.append((episode, self.model.greedy_policy(), distance))
         if len(self._pending) >= EXACT_BATCH or time.monotonic() - self._last_exact >= self.recorder.flush_seconds:
             self._evaluate_pending()
         self._last_snapshot = episode
@@ -188,7 +152,9 @@ class RerunCallback(BaseCallback):
         tabular = self.model.tabular_model
         if tabular.has_goals and tabular.time_limit is not None:
             policies = np.stack([item[1] for item in pending])
-            curves["exact_success"] = exact_success_many(tabular, policies, tabular.time_limit, self._exact_cache)
+            curves["exact_success"] = planning.exact_success_many(
+                tabular, policies, tabular.time_limit, self._exact_cache
+            )
         if self.baseline is not None:
             curves["distance_to_optimal"] = np.array([item[2] for item in pending])
         if curves:

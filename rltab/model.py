@@ -15,6 +15,8 @@ import numpy as np
 
 from rltab.errors import RltabError
 
+# gymnasium's own bookkeeping wrappers: they check call order and cut episodes, and change no dynamics.
+BOOKKEEPING_WRAPPERS = {"TimeLimit", "OrderEnforcing", "PassiveEnvChecker"}
 DENSE_LIMIT = 2_000_000  # entries of the (S*A, S) matrix below which a dense array is faster than sparse
 
 # Arrows for each action by its meaning, per environment family (the unwrapped class name).
@@ -186,9 +188,13 @@ def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
     terminated = data[:, 3].astype(bool)
 
     start = np.asarray(getattr(unwrapped, "initial_state_distrib", np.zeros(0)), dtype=np.float64).ravel()
-    if start.shape != (n_states,):
+    if start.shape != (n_states,):  # no distribution given: take a reset's state, from a fresh copy if we can
+        spec = getattr(env, "spec", None)
+        probe = gym.make(spec) if spec is not None else env
         start = np.zeros(n_states)
-        start[int(env.reset(seed=0)[0])] = 1.0
+        start[int(probe.reset(seed=0)[0])] = 1.0
+        if probe is not env:
+            probe.close()
     cells = _cells(unwrapped, n_states)
     if cells is not None and (cells == "G").any():
         goal = (cells == "G").ravel()

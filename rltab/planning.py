@@ -163,3 +163,38 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
         success = (goal_entry + (continuing @ (success * not_goal)).reshape(shape)).max(axis=1)
         returns = (reward + (continuing @ returns).reshape(shape)).max(axis=1)
     return Evaluation(float(model.start @ success), float(model.start @ returns))
+
+
+def exact_success_many(
+    model: TabularModel, policies: np.ndarray, horizon: int, cache: dict[bytes, float] | None = None
+) -> np.ndarray:
+    """``evaluate_policy_exact(model, policy, horizon).success`` for each row of ``policies``, in one batch.
+
+    Distinct policies are evaluated once (and remembered in ``cache``), all together: one sparse block-diagonal
+    matrix of their non-terminating transitions, built from the model's per-(state, action) lists.
+    """
+    from scipy import sparse
+
+    policies = np.asarray(policies, dtype=np.int64).reshape(-1, model.n_states)
+    cache = {} if cache is None else cache
+    keys = [policy.tobytes() for policy in policies]
+    todo = list(dict.fromkeys(key for key in keys if key not in cache))
+    if todo:
+        fresh = np.stack([np.frombuffer(key, dtype=np.int64) for key in todo])  # (k, S)
+        count, n_states = fresh.shape
+        states = np.arange(n_states)
+        pairs = (states * model.n_actions + fresh).ravel()  # (k*S,) rows of the (s, pi(s)) transitions
+        starts, lengths = model.offsets[pairs], np.diff(model.offsets)[pairs]
+        rows = np.repeat(np.arange(count * n_states), lengths)
+        entries = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
+        columns = model.next_states[entries] + (rows // n_states) * n_states
+        weights = np.where(model.terminated[entries], 0.0, model.probs[entries])
+        p_pi = sparse.csr_matrix((weights, (rows, columns)), shape=(count * n_states, count * n_states))
+        goal_entry = model.goal_entry[states, fresh].ravel()
+        not_goal = np.tile(~model.goal, count)
+        success = np.zeros(count * n_states)
+        for _ in range(int(horizon)):
+            success = goal_entry + p_pi @ (success * not_goal)
+        values = success.reshape(count, n_states) @ model.start
+        cache.update(zip(todo, (float(v) for v in values), strict=True))
+    return np.array([cache[key] for key in keys])

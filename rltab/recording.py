@@ -85,12 +85,6 @@ CURVE_COLORS = {
 }
 
 
-def greedy_of(q_tables: np.ndarray) -> np.ndarray:
-    """The greedy policy of the mean of the tables (shape (n_tables, S, A) or (S, A)); ties to the lowest index."""
-    q = np.asarray(q_tables)
-    return np.argmax(q.mean(axis=0) if q.ndim == 3 else q, axis=-1)
-
-
 def sweep_stride(iteration: int) -> int:
     """Solve heat maps: every sweep up to ``DENSE_SWEEPS``, then every 10th up to 10x that, every 100th, ..."""
     stride, limit = 1, DENSE_SWEEPS
@@ -635,7 +629,7 @@ class RunRecorder:
             mean = tables[:, 0] if self.n_tables == 1 else tables.mean(axis=1)
             self._send_heat_maps("learned/values", "episode", episodes, mean.max(axis=2), self._value_range is None)
             if self.grid:
-                self._send_policies(episodes, np.argmax(mean, axis=2))
+                self._send_policies(episodes, planning.greedy(mean))
         for (path, timeline), (times, values) in series.items():
             self._send_series(path, timeline, np.concatenate(times), np.concatenate(values))
 

@@ -96,9 +96,10 @@ def test_auto_engine_picks_compiled_for_known_envs_and_python_for_step_callbacks
 
 def test_compiled_engine_refuses_envs_it_cannot_simulate():
     env = gym.wrappers.TransformReward(frozenlake(), lambda r: 2 * r)
-    model = QLearning("TabularPolicy", env, seed=0, engine="compiled")
     with pytest.raises(RltabError, match="TransformReward"):
-        model.learn(100)
+        QLearning("TabularPolicy", env, seed=0, engine="compiled")
+    with pytest.raises(RltabError, match="fickle_passenger"):
+        QLearning("TabularPolicy", gym.make("Taxi-v4", fickle_passenger=True), engine="compiled")
     auto = QLearning("TabularPolicy", gym.wrappers.TransformReward(frozenlake(), lambda r: 2 * r), seed=0)
     auto.learn(100)
     assert auto.engine_used == "python"
@@ -276,17 +277,21 @@ def test_q_learning_on_the_chapter_grid_recovers_value_iteration():
 
 @pytest.mark.parametrize("cls", ALGOS)
 def test_learning_quality_over_seeds_against_the_exact_optimum(cls):
-    """The chapter's schedule on slippery 4x4 FrozenLake, 12 seeds: judged by the exact success probability."""
+    """The chapter's schedule on slippery 4x4 FrozenLake, 20 seeds: judged by the exact success probability.
+
+    Double Q-learning updates each table half as often and is the least reliable on this schedule (100-seed
+    sweep: median 0.73, but a tenth of the seeds below 0.3), hence its lower bar for the share of good seeds.
+    """
     optimum = 0.7442
     results = []
-    for seed in range(12):
+    for seed in range(20):
         model = cls("TabularPolicy", frozenlake(), seed=seed, engine="compiled")
         model.learn(10**8, max_episodes=10_000)
         results.append(evaluate_policy_exact(model.tabular_model, model.greedy_policy()).success)
     results = np.array(results)
     assert results.max() <= optimum + 1e-9
     assert np.median(results) >= 0.70
-    assert (results >= 0.70).mean() >= 0.6
+    assert (results >= 0.70).mean() >= (0.5 if cls is DoubleQLearning else 0.75)
 
 
 @pytest.mark.parametrize("cls", [QLearning, SARSA])
@@ -306,3 +311,100 @@ def test_both_engines_learn_the_same_distribution(cls):
     assert mannwhitneyu(python[:, 1], compiled[:, 1]).pvalue > 0.01
     spread = np.sqrt(python[:, 0].var() / 16 + compiled[:, 0].var() / 16)
     assert abs(python[:, 0].mean() - compiled[:, 0].mean()) < 4 * spread
+
+
+# ----------------------------------------------------------------------------------------- resuming and edge cases
+
+
+def test_resume_with_a_different_number_of_envs(tmp_path):
+    model = SARSA("TabularPolicy", frozenlake(), seed=0, engine="python")
+    model.learn(500)
+    model.save(tmp_path / "m.zip")
+    resumed = SARSA.load(tmp_path / "m.zip", env=make_vec_env("FrozenLake-v1", n_envs=4, seed=1))
+    resumed.learn(400, reset_num_timesteps=False)
+    assert resumed.num_timesteps >= 900
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_episodes_continue_across_learn_calls(engine):
+    """A continuing grid cut at 100 steps: every recorded episode is 100 steps long, however learn is split."""
+    model = QLearning("TabularPolicy", gym.make("rltab/GridWorld-v0"), seed=0, engine=engine)
+    model.learn(150)
+    model.learn(150, reset_num_timesteps=False)
+    model.learn(250, reset_num_timesteps=False)
+    assert model.episode_history.lengths.tolist() == [100.0] * 5
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_linear_schedules_continue_like_sb3_when_training_continues(engine):
+    """As in SB3, progress is num_timesteps / total_timesteps, the total including the earlier calls' steps."""
+    model = QLearning(
+        "TabularPolicy", frozenlake(), seed=0, engine=engine, exploration_fraction=1.0, exploration_final_eps=0.0
+    )
+    model.learn(2000)
+    assert model.exploration_rate == pytest.approx(0.0, abs=0.01)
+    first = len(model.episode_history)
+    model.learn(2000, reset_num_timesteps=False)  # now 2000 of 4000 steps are done: epsilon resumes at 0.5
+    resumed = model.episode_history.epsilons[first]
+    assert 0.45 < resumed < 0.55
+    assert model.exploration_rate == pytest.approx(0.0, abs=0.01)
+
+
+def test_a_fresh_learn_starts_its_learning_rate_schedule_at_the_start():
+    seen = []
+
+    def schedule(progress_remaining: float) -> float:
+        seen.append(progress_remaining)
+        return 0.1
+
+    model = QLearning("TabularPolicy", frozenlake(), seed=0, learning_rate=schedule, engine="compiled")
+    model.learn(3000)
+    seen.clear()
+    model.learn(3000)
+    assert seen[0] == 1.0
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_rewards_reach_the_update_in_double_precision(engine):
+    env = gym.make("rltab/GridWorld-v0", layout=["G"], rewards={"G": 0.1}, max_episode_steps=10)
+    model = QLearning("TabularPolicy", env, seed=0, engine=engine)
+    model.learn(30)
+    assert model.episode_history.returns.tolist() == [sum([0.1] * 10)] * 3
+
+
+def test_ctrl_c_in_a_callback_still_ends_training_cleanly():
+    class Interrupt(BaseCallback):
+        ended = False
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= 50:
+                raise KeyboardInterrupt
+            return True
+
+        def _on_training_end(self) -> None:
+            Interrupt.ended = True
+
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(10_000, callback=Interrupt())
+    assert Interrupt.ended and model.num_timesteps == 50
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"exploration_decay": 0.0}, "exploration_decay"),
+        ({"exploration_decay": 1.5}, "exploration_decay"),
+        ({"exploration_fraction": 0.0}, "exploration_fraction"),
+        ({"chunk_episodes": 0}, "chunk_episodes"),
+        ({"engine": "gpu"}, "engine"),
+    ],
+)
+def test_bad_constructor_arguments_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        QLearning("TabularPolicy", frozenlake(), **kwargs)
+
+
+def test_max_episodes_must_be_positive():
+    with pytest.raises(ValueError, match="max_episodes"):
+        QLearning("TabularPolicy", frozenlake()).learn(100, max_episodes=0)

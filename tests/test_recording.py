@@ -18,10 +18,11 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from rltab import planning
-from rltab.callbacks import RerunCallback, RerunOutputFormat, exact_success_many
+from rltab.callbacks import RerunCallback, RerunOutputFormat
 from rltab.cli import main
 from rltab.config import validate
 from rltab.model import from_env
+from rltab.planning import exact_success_many
 from rltab.recording import APPLICATION_ID, ARROW_DIRECTIONS, RunRecorder
 
 ROOT = Path(__file__).resolve().parents[1]

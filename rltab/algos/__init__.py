@@ -1,5 +1,7 @@
 """Tabular TD control on SB3's BaseAlgorithm: the config names map to the classes here."""
 
+import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -22,15 +24,13 @@ ALGORITHMS_BY_CLASS = {cls.__name__: cls for cls in ALGORITHMS.values()}
 
 def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
     """Load any rltab model file, whichever algorithm saved it; a bad file is a one-line ``RltabError``."""
-    from stable_baselines3.common.save_util import load_from_zip_file
-
     path = Path(path)
     if not path.is_file():
         raise RltabError(f"{path}: no such model file")
     try:
-        data, _, _ = load_from_zip_file(path, device="cpu", load_data=True, print_system_info=False)
-        algorithm_class = ALGORITHMS_BY_CLASS[data["algorithm"]]
-        return algorithm_class.load(path, env=env, device="cpu")
+        with zipfile.ZipFile(path) as archive:  # SB3 keeps the constructor data as JSON in "data"
+            name = json.loads(archive.read("data"))["algorithm"]
+        return ALGORITHMS_BY_CLASS[name].load(path, env=env, device="cpu")
     except Exception as exc:  # a corrupt or foreign file can fail in zipfile, json, torch or SB3
         raise RltabError(f"{path}: not a valid rltab model file ({type(exc).__name__}: {exc})") from None
 

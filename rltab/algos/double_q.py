@@ -1,11 +1,10 @@
 """Double Q-learning (van Hasselt): two tables, one picks the action, the other values it."""
 
-from rltab.algos import targets
 from rltab.algos.base import TabularAlgorithm
+from rltab.engine import targets
 
 
 class DoubleQLearning(TabularAlgorithm):
     """Double Q-learning (van Hasselt): two tables, one picks the action, the other values it."""
 
-    target_id = targets.TARGETS.index(targets.double_q)
-    n_tables = 2
+    target = targets.DOUBLE_Q

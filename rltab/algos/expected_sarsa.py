@@ -1,11 +1,10 @@
 """Expected SARSA: bootstraps from the epsilon-greedy expectation over next actions."""
 
-from rltab.algos import targets
 from rltab.algos.base import TabularAlgorithm
+from rltab.engine import targets
 
 
 class ExpectedSARSA(TabularAlgorithm):
     """Expected SARSA: bootstraps from the epsilon-greedy expectation over next actions."""
 
-    target_id = targets.TARGETS.index(targets.expected_sarsa)
-    n_tables = 1
+    target = targets.EXPECTED_SARSA

@@ -10,6 +10,8 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from torch import nn
 
+from rltab import planning
+
 
 class TabularPolicy(BasePolicy):
     """Holds ``n_tables`` tables of shape (states, actions); acts greedily on their sum, ties to the lowest index.
@@ -47,6 +49,6 @@ class TabularPolicy(BasePolicy):
         return self._predict(obs, deterministic)
 
     def _predict(self, observation: th.Tensor, deterministic: bool = True) -> th.Tensor:
-        """Greedy actions for a batch of integer states (torch.argmax returns the first maximum)."""
-        values = self.q_table.sum(dim=0)[observation.long().reshape(-1)]
-        return values.argmax(dim=1)
+        """Greedy actions for a batch of integer states; ties to the lowest index, as ``planning.greedy``."""
+        states = observation.long().reshape(-1).cpu().numpy()
+        return th.as_tensor(planning.greedy(self.numpy_tables.sum(axis=0)[states]), device=observation.device)

@@ -2,20 +2,61 @@
 
 The kernel steps ``n_envs`` simulated copies of the environment in turn, exactly as the python engine steps a
 ``VecEnv``: epsilon-greedy behaviour with random tie-breaking, the algorithm's TD target from
-``rltab.algos.targets``, no bootstrap on termination, bootstrap from the true last state on time-limit
+``rltab.engine.targets``, no bootstrap on termination, bootstrap from the true last state on time-limit
 truncation. One call runs until a step or episode budget is spent; the caller chunks training into calls so
 SB3 callbacks, the logger and the progress bar run between chunks.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from numba import njit
 
-from rltab.algos.targets import bootstrap
-from rltab.model import TabularModel
+from rltab.engine.targets import bootstrap
+from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel
+
+# Envs whose step() is exactly a sample from their P table. TimeLimit is simulated from the model's time limit;
+# Monitor only counts (unless it writes a file, which the simulation would not).
+SIMULABLE_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv", "GridWorld"}
+TRANSPARENT_WRAPPERS = BOOKKEEPING_WRAPPERS | {"Monitor"}
+
+
+def why_not_simulable(envs: Sequence[gym.Env]) -> str | None:
+    """Why simulating these envs from the first one's model would not be the same, or None when it would."""
+    first_spec = getattr(envs[0], "spec", None)
+    for env in envs:
+        base = env.unwrapped
+        if type(base).__name__ not in SIMULABLE_ENVS:
+            return f"{type(base).__name__} is not known to follow its P table"
+        if getattr(base, "fickle_passenger", False):
+            return "Taxi with fickle_passenger changes the destination outside its P table"
+        layer: Any = env
+        while isinstance(layer, gym.Wrapper):
+            name = type(layer).__name__
+            if name not in TRANSPARENT_WRAPPERS or getattr(layer, "results_writer", None) is not None:
+                return f"the wrapper {name} may change the dynamics or needs every real step"
+            layer = layer.env
+        spec = getattr(env, "spec", None)
+        if spec is None or first_spec is None or spec.to_json() != first_spec.to_json():
+            return "the vectorised envs are not all made from the same spec"
+    return None
+
+
+@njit(cache=True)
+def _segment_cumsum(probs, offsets):
+    cumulative = np.empty_like(probs)
+    for sa in range(offsets.shape[0] - 1):
+        total = 0.0
+        for k in range(offsets[sa], offsets[sa + 1]):
+            total += probs[k]
+            cumulative[k] = total
+        cumulative[offsets[sa + 1] - 1] = 1.0
+    return cumulative
 
 
 @dataclass
@@ -32,16 +73,12 @@ class Dynamics:
 
     @classmethod
     def from_model(cls, model: TabularModel) -> Dynamics:
-        cumulative = np.empty_like(model.probs)
-        for sa in range(model.n_states * model.n_actions):
-            lo, hi = model.offsets[sa], model.offsets[sa + 1]
-            cumulative[lo:hi] = np.cumsum(model.probs[lo:hi])
-            cumulative[hi - 1] = 1.0
+        offsets = model.offsets.astype(np.int64)
         start_cdf = np.cumsum(model.start)
         start_cdf[-1] = 1.0
         return cls(
-            model.offsets.astype(np.int64),
-            cumulative,
+            offsets,
+            _segment_cumsum(model.probs.astype(np.float64), offsets),
             model.next_states.astype(np.int64),
             model.rewards.astype(np.float64),
             model.terminated.astype(np.bool_),
@@ -52,21 +89,30 @@ class Dynamics:
 
 @dataclass
 class Schedule:
-    """Exploration: per-episode multiplicative ``decay`` (> 0) or, with decay 0, linear over ``fraction``."""
+    """Exploration: multiply by ``decay`` after each episode, or (``linear``) interpolate over ``fraction``."""
 
     initial: float
     final: float
     decay: float
     fraction: float
+    linear: bool
+
+
+@njit(cache=True)
+def linear_epsilon(progress, initial, final, fraction):
+    """SB3 DQN's schedule: from ``initial`` to ``final`` over the first ``fraction`` of training, then flat."""
+    if progress >= fraction:
+        return final
+    return initial + (final - initial) * (progress / fraction)
 
 
 @dataclass
 class EnvState:
-    """Where each simulated env is: the running episode, carried from one kernel call to the next."""
+    """Where each env is in its running episode, carried from one learn call (or chunk) to the next."""
 
     obs: np.ndarray
     steps: np.ndarray = field(init=False)
-    next_actions: np.ndarray = field(init=False)
+    next_actions: np.ndarray = field(init=False)  # -1: draw at the next step
     returns: np.ndarray = field(init=False)
     td_sums: np.ndarray = field(init=False)
 
@@ -101,10 +147,10 @@ def _behaviour(tables, s, epsilon, rng):
 
 @njit(cache=True, nogil=True)
 def run_kernel(
-    target_id, tables, offsets, cumulative, next_states, rewards, terminated, start_cdf, time_limit,
-    obs, ep_steps, next_actions, ep_returns, ep_td,
-    epsilon, eps_initial, eps_final, eps_decay, eps_fraction, progress_at, progress_per_step, progress_per_episode,
-    alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
+    target_id, uses_next_action, tables, offsets, cumulative, next_states, rewards, terminated, start_cdf,
+    time_limit, obs, ep_steps, next_actions, ep_returns, ep_td,
+    epsilon, eps_initial, eps_final, eps_decay, eps_fraction, eps_linear, progress_at, progress_per_step,
+    progress_per_episode, alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
 ):  # fmt: skip
     """Train until ``max_steps`` env steps or ``max_episodes`` episodes; return (steps, episodes, epsilon)."""
     # Work on private copies of the per-env state: these few bytes are written every step, and the caller's
@@ -112,7 +158,8 @@ def run_kernel(
     state_obs, state_steps, state_actions, state_returns, state_td = obs, ep_steps, next_actions, ep_returns, ep_td
     obs, ep_steps, next_actions = obs.copy(), ep_steps.copy(), next_actions.copy()
     ep_returns, ep_td = ep_returns.copy(), ep_td.copy()
-    n_tables, _, n_actions = tables.shape
+    n_tables = tables.shape[0]
+    n_actions = tables.shape[2]
     n_envs = obs.shape[0]
     steps, episodes = 0, 0
     while steps < max_steps and episodes < max_episodes:
@@ -130,7 +177,9 @@ def run_kernel(
             ep_steps[i] += 1
             ep_returns[i] += r
             truncated = (not term) and time_limit > 0 and ep_steps[i] >= time_limit
-            a2 = _behaviour(tables, s2, epsilon, rng)
+            # SARSA's target needs the action the behaviour policy takes next (drawn before the update); the
+            # others draw their next action from the updated table at the next step.
+            a2 = _behaviour(tables, s2, epsilon, rng) if uses_next_action else -1
             updated = 0
             if n_tables == 2 and rng.random() >= 0.5:
                 updated = 1
@@ -147,7 +196,7 @@ def run_kernel(
                 out_td[episodes] = ep_td[i] / ep_steps[i]
                 out_epsilon[episodes] = epsilon
                 episodes += 1
-                if eps_decay > 0.0:
+                if not eps_linear:
                     epsilon = max(eps_final, epsilon * eps_decay)
                 ep_steps[i], ep_returns[i], ep_td[i] = 0, 0.0, 0.0
                 obs[i] = min(np.searchsorted(start_cdf, rng.random(), side="right"), start_cdf.shape[0] - 1)
@@ -156,13 +205,9 @@ def run_kernel(
                 obs[i] = s2
                 next_actions[i] = a2
         steps += n_envs
-        if eps_decay == 0.0:
+        if eps_linear:
             progress = progress_at + steps * progress_per_step + episodes * progress_per_episode
-            epsilon = (
-                eps_final
-                if progress >= eps_fraction
-                else eps_initial + (eps_final - eps_initial) * (progress / eps_fraction)
-            )
+            epsilon = linear_epsilon(progress, eps_initial, eps_final, eps_fraction)
     state_obs[:], state_steps[:], state_actions[:] = obs, ep_steps, next_actions
     state_returns[:], state_td[:] = ep_returns, ep_td
     return steps, episodes, epsilon
@@ -183,6 +228,7 @@ class ChunkResult:
 
 def run_chunk(
     target_id: int,
+    uses_next_action: bool,
     tables: np.ndarray,
     dynamics: Dynamics,
     state: EnvState,
@@ -200,10 +246,10 @@ def run_chunk(
     out_return, out_length = np.zeros(size), np.zeros(size, dtype=np.int64)
     out_epsilon, out_td = np.zeros(size), np.zeros(size)
     steps, episodes, epsilon = run_kernel(
-        target_id, tables, dynamics.offsets, dynamics.cumulative, dynamics.next_states, dynamics.rewards,
-        dynamics.terminated, dynamics.start_cdf, dynamics.time_limit,
+        target_id, uses_next_action, tables, dynamics.offsets, dynamics.cumulative, dynamics.next_states,
+        dynamics.rewards, dynamics.terminated, dynamics.start_cdf, dynamics.time_limit,
         state.obs, state.steps, state.next_actions, state.returns, state.td_sums,
-        epsilon, schedule.initial, schedule.final, schedule.decay, schedule.fraction, *progress,
+        epsilon, schedule.initial, schedule.final, schedule.decay, schedule.fraction, schedule.linear, *progress,
         alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
     )  # fmt: skip
     return ChunkResult(

@@ -2,6 +2,7 @@
 
 The kernel releases the GIL, so a thread pool runs one seed per core. Each seed gets the generator and start
 state a single ``rltab train --seed N`` run with the compiled engine would get, so its Q-table is the same.
+Nothing here imports torch or SB3: the algorithm is known by its TD target.
 """
 
 from __future__ import annotations
@@ -16,9 +17,12 @@ import numpy as np
 
 from rltab import planning
 from rltab.config import Config
-from rltab.engine.compiled import Dynamics, EnvState, Schedule, run_chunk
+from rltab.engine import targets
+from rltab.engine.compiled import Dynamics, EnvState, Schedule, run_chunk, why_not_simulable
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
+
+UNLIMITED = 2**62
 
 
 @dataclass
@@ -53,63 +57,74 @@ def train_many(
     With ``checkpoint_every`` (episodes; needs an episode budget) the greedy policy of every seed is also
     taken at each checkpoint and evaluated exactly: a noise-free learning curve.
     """
-    from rltab.algos import ALGORITHMS
-
-    if config.train is None or config.train.episodes is None and config.train.timesteps is None:
-        raise ConfigError(source, "train", "train_many needs train.episodes or train.timesteps")
-    algo_class = ALGORITHMS[config.algo.name]
+    if config.train is None:
+        raise ConfigError(source, "train", "missing: train_many needs train.episodes or train.timesteps")
+    if workers is not None and workers < 1:
+        raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
+    target = targets.BY_NAME[config.algo.name]
     env, model = make_model(config.env, source)
+    reason = why_not_simulable([env])
+    if reason:
+        env.close()
+        raise ConfigError(source, "env.id", f"the compiled engine cannot simulate it: {reason}")
     dynamics = Dynamics.from_model(model)
     exploration = config.algo.exploration
-    schedule = Schedule(exploration.initial, exploration.final, exploration.decay or 0.0, exploration.fraction or 1.0)
+    linear = exploration.fraction is not None
+    schedule = Schedule(
+        exploration.initial, exploration.final, 1.0 if linear else float(exploration.decay),
+        float(exploration.fraction or 1.0), linear,
+    )  # fmt: skip
     episodes = config.train.episodes
-    steps = config.train.timesteps or 2**62
+    steps = config.train.timesteps or UNLIMITED
     n_envs = config.env.n_envs
-    progress = (0.0, 0.0, 1.0 / episodes) if episodes else (0.0, 1.0 / steps, 0.0)
+    progress_rates = (0.0, 1.0 / episodes) if episodes else (1.0 / steps, 0.0)
     starts = [[int(env.reset(seed=seed + i)[0]) for i in range(n_envs)] for seed in seeds]
     env.close()
     # One allocation per seed (not slices of one array): threads then never write to a shared cache line.
-    tables = [np.zeros((algo_class.n_tables, model.n_states, model.n_actions)) for _ in seeds]
-
-    every = checkpoint_every if checkpoint_every and episodes else (episodes or 2**62)
+    tables = [np.zeros((target.n_tables, model.n_states, model.n_actions)) for _ in seeds]
+    budget = episodes or UNLIMITED
+    every = checkpoint_every if checkpoint_every and episodes else budget
     checkpoints = np.arange(every, episodes + 1, every) if checkpoint_every and episodes else np.zeros(0, int)
 
     def one(index: int) -> tuple[int, np.ndarray, list[np.ndarray]]:
         state, rng = EnvState(np.array(starts[index])), np.random.default_rng(seeds[index])
         epsilon, done, total, returns, policies = exploration.initial, 0, 0, [], []
-        while done < (episodes or 2**62) and total < steps:
+        while done < budget and total < steps:
             chunk = run_chunk(
-                algo_class.target_id, tables[index], dynamics, state, schedule, epsilon, config.algo.learning_rate,
-                config.algo.gamma, rng, -(-(steps - total) // n_envs) * n_envs, min(every, (episodes or 2**62) - done),
-                (done / episodes if episodes else total / steps, *progress[1:]),
+                target.index, target.uses_next_action, tables[index], dynamics, state, schedule, epsilon,
+                config.algo.learning_rate, config.algo.gamma, rng, -(-(steps - total) // n_envs) * n_envs,
+                min(every, budget - done), (done / episodes if episodes else total / steps, *progress_rates),
             )  # fmt: skip
             epsilon, done, total = chunk.epsilon, done + chunk.episodes, total + chunk.steps
             returns.append(chunk.returns)
             if len(checkpoints):
-                policies.append(np.argmax(tables[index].sum(axis=0), axis=1))
+                policies.append(planning.greedy(tables[index].sum(axis=0)))
         return total, np.concatenate(returns), policies
 
     begin = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+    pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
+    try:
         results = list(pool.map(one, range(len(seeds))))
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)  # seeds not yet started never start
+        raise
+    pool.shutdown()
     seconds = time.perf_counter() - begin
 
-    tables = np.stack(tables)
-    policies = np.argmax(tables.sum(axis=1), axis=2)
+    stacked = np.stack(tables)
+    policies = planning.greedy(stacked.sum(axis=1))
     horizon = model.time_limit or config.eval.horizon
     exact = [planning.evaluate_policy_exact(model, policy, horizon) for policy in policies]
-    cache: dict[bytes, float] = {}  # learned policies repeat a lot: evaluate each distinct one once
-
-    def success_of(policy: np.ndarray) -> float:
-        key = policy.tobytes()
-        if key not in cache:
-            cache[key] = planning.evaluate_policy_exact(model, policy, horizon).success
-        return cache[key]
-
-    curve = np.array([[success_of(p) for p in r[2]] for r in results]).reshape(len(seeds), len(checkpoints))
+    cache: dict[bytes, float] = {}  # learned policies repeat a lot: each distinct one is evaluated once
+    curve = np.array(
+        [
+            planning.exact_success_many(model, np.array(r[2]).reshape(-1, model.n_states), horizon, cache)
+            for r in results
+        ]
+    ).reshape(len(seeds), len(checkpoints))
     return ManyResult(
         seeds=list(seeds),
-        q_tables=tables,
+        q_tables=stacked,
         policies=policies,
         timesteps=np.array([r[0] for r in results]),
         episode_returns=[r[1] for r in results],

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-FAST_WRAPPERS = {"TimeLimit", "OrderEnforcing", "PassiveEnvChecker"}
+from rltab.model import BOOKKEEPING_WRAPPERS
 
 
 class TabularVecEnv(VecEnv):
@@ -40,7 +40,7 @@ class TabularVecEnv(VecEnv):
         limit = None
         while isinstance(layer, gym.Wrapper):
             name = type(layer).__name__
-            if name not in FAST_WRAPPERS:
+            if name not in BOOKKEEPING_WRAPPERS:
                 return env.step, None
             if name == "TimeLimit":
                 if limit is not None:
@@ -89,7 +89,7 @@ class TabularVecEnv(VecEnv):
                 state, self.reset_infos[i] = self.envs[i].reset()
             infos[i] = info
             obs[i] = state
-        return obs.copy(), np.array(rewards, dtype=np.float32), np.array(dones), infos
+        return obs.copy(), np.array(rewards, dtype=np.float64), np.array(dones), infos
 
     def close(self) -> None:
         for env in self.envs:

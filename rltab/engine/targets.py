@@ -12,6 +12,9 @@ on lists (``TARGETS[i].py_func``). They are therefore written in the subset both
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 from numba import njit
 
 
@@ -53,13 +56,34 @@ def double_q(q_next, q_other, next_action, epsilon):
     return q_other[best]
 
 
+@dataclass(frozen=True)
+class TDTarget:
+    """What defines a tabular TD method: its bootstrap function, its number of tables, and whether the
+    behaviour policy's next action must be drawn before the update (SARSA: it is part of the target)."""
+
+    name: str
+    function: Callable
+    n_tables: int = 1
+    uses_next_action: bool = False
+
+    @property
+    def index(self) -> int:
+        """The position in ``TARGETS``, on which the compiled engine dispatches."""
+        return TARGETS.index(self)
+
+
+Q_LEARNING = TDTarget("q_learning", q_learning)
+SARSA = TDTarget("sarsa", sarsa, uses_next_action=True)
+EXPECTED_SARSA = TDTarget("expected_sarsa", expected_sarsa)
+DOUBLE_Q = TDTarget("double_q", double_q, n_tables=2)
 # The compiled engine dispatches on the position in this tuple (a literal branch keeps numba's cache valid).
-TARGETS = (q_learning, sarsa, expected_sarsa, double_q)
+TARGETS = (Q_LEARNING, SARSA, EXPECTED_SARSA, DOUBLE_Q)
+BY_NAME = {target.name: target for target in TARGETS}
 
 
 @njit(cache=True, inline="always")
 def bootstrap(target_id, q_next, q_other, next_action, epsilon):
-    """Call ``TARGETS[target_id]`` inside compiled code."""
+    """Call ``TARGETS[target_id].function`` inside compiled code."""
     if target_id == 0:
         return q_learning(q_next, q_other, next_action, epsilon)
     if target_id == 1:
