@@ -23,7 +23,7 @@ from pydantic.fields import FieldInfo
 
 from rltab.errors import ConfigError
 
-ALGORITHMS = ("q_learning", "sarsa", "double_q", "expected_sarsa")
+SECTION_ALIASES = {"baseline": "solve"}  # DESIGN's other name for the exact-solution section
 
 
 class _Section(BaseModel):
@@ -212,6 +212,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
                 source, "", f"--set {item!r}: expected KEY=VALUE with a dotted key, e.g. algo.learning_rate=0.05"
             )
         parts = [p.strip() for p in parts]
+        parts[0] = SECTION_ALIASES.get(parts[0], parts[0])
         key = ".".join(parts)
         try:
             section = _section_at(parts[:-1])
@@ -362,11 +363,11 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(source, "", "the config must be a mapping with sections env, algo, train, eval, solve")
+    for alias, section in SECTION_ALIASES.items():
+        if alias in data:
+            if section in data:
+                raise ConfigError(source, alias, f"give either {section!r} or its alias {alias!r}, not both")
+            data[section] = data.pop(alias)
     data = apply_overrides(data, overrides or [], source)
     data.setdefault("name", path.stem)
     return validate(data, source)
-
-
-def config_stem(path: str | Path) -> str:
-    """The short name used for run directories: the config file's stem."""
-    return Path(path).stem

@@ -165,3 +165,36 @@ def test_a_run_never_overwrites_another(tmp_path):
     dirs = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert len(dirs) == 2 and all(d.startswith("grid-") for d in dirs)
     os.sync()
+
+
+@pytest.mark.parametrize(
+    ("args", "key"),
+    [
+        (("train", "configs/taxi.yaml", "--set", "env.kwargs.fickle_passenger=true", "--set", "algo.engine=compiled"),
+         "algo.engine"),
+        (("sweep", "configs/frozenlake.yaml", "--workers", "0"), "--workers"),
+        (("sweep", "configs/frozenlake.yaml", "--seeds", "0"), "--seeds"),
+        (("sweep", "configs/taxi.yaml", "--set", "env.kwargs.fickle_passenger=true"), "env.id"),
+    ],
+)  # fmt: skip
+def test_refusals_leave_no_run_directory(tmp_path, args, key):
+    out = tmp_path / "never"
+    result = rltab(*args, "--out", str(out))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.count("\n") == 1 and key in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()
+
+
+def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
+    result = rltab("sweep", "configs/frozenlake.yaml", "--seeds", "4", "--set", "train.episodes=1000",
+                   "--out", str(tmp_path / "s"))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["seeds"] == [0, 1, 2, 3] and len(summary["exact_success_rate"]) == 4
+    assert summary["optimal_success_rate"] == pytest.approx(0.7442, abs=5e-5)
+    assert len(summary["curve_episodes"]) == 10
+    single = rltab("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set", "train.episodes=1000",
+                   "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
+    assert single.returncode == 0, single.stderr
+    trained = json.loads((tmp_path / "t" / "summary.json").read_text())
+    assert trained["exact_success_rate"] == summary["exact_success_rate"][2]

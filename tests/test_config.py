@@ -259,3 +259,16 @@ def test_resolved_config_round_trips(tmp_path):
     assert yaml.safe_load(text)["solve"]["threshold"] == 1e-6
     again = load_config(tmp_path / "config.yaml")
     assert again.to_dict() == config.to_dict()
+
+
+def test_baseline_is_an_alias_of_solve(tmp_path):
+    from rltab.config import load_config
+
+    path = tmp_path / "b.yaml"
+    path.write_text("env: {id: FrozenLake-v1}\nbaseline: {gamma: 0.9}\n")
+    assert load_config(path).solve.gamma == 0.9
+    assert load_config(path, ["baseline.threshold=1e-9"]).solve.threshold == 1e-9
+    both = tmp_path / "both.yaml"
+    both.write_text("env: {id: FrozenLake-v1}\nbaseline: {gamma: 0.9}\nsolve: {gamma: 0.8}\n")
+    with pytest.raises(ConfigError, match="baseline"):
+        load_config(both)

@@ -5,12 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from rltab import display, planning
-from rltab.config import EnvConfig, load_config
+from rltab.config import EnvConfig, EvalConfig, load_config
 from rltab.envs.factory import make_model
 from rltab.errors import RltabError
 from rltab.evaluation import report
-
-EVAL_HORIZON = 1000  # for envs without a time limit
 
 
 def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
@@ -31,7 +29,7 @@ def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
     elif algorithm.env_spec is not None:
         spec = algorithm.env_spec
         env_config = EnvConfig(id=spec["id"], kwargs=spec["kwargs"], max_episode_steps=spec["max_episode_steps"])
-        source, horizon = str(path), EVAL_HORIZON
+        source, horizon = str(path), EvalConfig().horizon
     else:
         raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
     env, model = make_model(env_config, source)

@@ -15,6 +15,7 @@ from rltab.model import TabularModel
 from rltab.rundir import create_run_dir, write_config, write_summary
 
 LIST_LIMIT = 100  # print the whole value function up to this many states
+CHAPTER_GRID_STATES = 9  # grids larger than the chapter's get a value heat map beside the arrows
 
 
 def solve_model(model: TabularModel, config: Config, gamma: float, on_sweep=None) -> tuple[planning.Solution, float]:
@@ -41,7 +42,7 @@ def optimum_summary(model: TabularModel, horizon: int | None) -> dict[str, Any]:
 def solution_lines(model: TabularModel, solution: planning.Solution, name: str, color: bool) -> list[str]:
     """The chapter's output: header, policy arrows, value function, iteration count."""
     lines = [f"=== {name} ===", "Optimal policy:"]
-    if model.grid_shape is not None and model.n_states > 9:
+    if model.grid_shape is not None and model.n_states > CHAPTER_GRID_STATES:
         lines += display.policy_and_values(model, solution.policy, solution.values, color)
     else:
         lines += display.policy_lines(model, solution.policy)
@@ -93,6 +94,7 @@ def run_solve(
             summary["policy_return"] = exact.expected_return
             if model.has_goals:
                 summary["policy_success_rate"] = exact.success
+            if model.has_goals and model.terminated.any():  # episodic: reaching the goal is the question
                 print(
                     f"Success within {horizon} steps: this policy {exact.success:.4f}, "
                     f"best possible {summary['optimal_success_rate']:.4f}"

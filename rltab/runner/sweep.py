@@ -9,10 +9,12 @@ import numpy as np
 
 from rltab import planning
 from rltab.config import load_config
+from rltab.engine.compiled import why_not_simulable
 from rltab.engine.many import train_many
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
 from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.runner.solve import solve_model
 
 CURVE_POINTS = 10
 
@@ -30,13 +32,18 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
     """The whole ``sweep`` command; returns the run directory."""
     if seeds < 1:
         raise ConfigError("--seeds", "", f"must be at least 1, got {seeds}")
+    if workers is not None and workers < 1:
+        raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
     config = load_config(config_path, overrides)
     if config.train is None or config.train.episodes is None:
         raise ConfigError(config_path, "train.episodes", "missing: rltab sweep needs an episode budget")
     env, model = make_model(config.env, config_path)
+    reason = why_not_simulable([env])
     env.close()
+    if reason:
+        raise ConfigError(config_path, "env.id", f"the compiled engine cannot simulate it: {reason}")
     horizon = model.time_limit or config.eval.horizon
-    baseline = planning.value_iteration(model, config.baseline_gamma, config.solve.threshold)
+    baseline, _ = solve_model(model, config, config.baseline_gamma)
     optimum = planning.finite_horizon_optimum(model, horizon)
     base_seed = config.train.seed
     every = max(1, config.train.episodes // CURVE_POINTS)
@@ -52,6 +59,8 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
         f"  mean {success.mean():.4f} ± {success.std():.4f} (std), median {np.median(success):.4f}, "
         f"10% quantile {np.quantile(success, 0.1):.4f}, min {success.min():.4f}, max {success.max():.4f}"
     )
+    baseline_eval = planning.evaluate_policy_exact(model, baseline.policy, horizon)
+    online = np.array([returns[-100:].mean() for returns in result.episode_returns])
     summary: dict[str, Any] = {
         "command": "sweep",
         "name": config.name,
@@ -62,18 +71,23 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
         "timesteps": result.timesteps.tolist(),
         "train_seconds": result.seconds,
         "steps_per_second": result.steps_per_second,
-        "exact_success_rate" if model.has_goals else "exact_return": success.tolist(),
         "mean": float(success.mean()),
         "std": float(success.std()),
         "median": float(np.median(success)),
-        "optimal_success_rate" if model.has_goals else "optimal_return": best,
-        "baseline_success_rate": planning.evaluate_policy_exact(model, baseline.policy, horizon).success,
+        "exact_return": result.exact_return.tolist(),
+        "baseline_return": baseline_eval.expected_return,
+        "optimal_return": optimum.expected_return,
+        "train_return_last100": online.tolist(),
     }
-    online = np.array([returns[-100:].mean() for returns in result.episode_returns])
+    if model.has_goals:
+        summary.update(
+            exact_success_rate=success.tolist(),
+            baseline_success_rate=baseline_eval.success,
+            optimal_success_rate=optimum.success,
+        )
     exact_return = result.exact_return
     print(f"  exact return of the greedy policy: mean {exact_return.mean():.3f}, best {optimum.expected_return:.3f}")
     print(f"  return while training (last 100 episodes): mean {online.mean():.3f} ± {online.std():.3f}")
-    summary.update(exact_return=result.exact_return.tolist(), train_return_last100=online.tolist())
     states = np.arange(model.n_states)
     gaps = baseline.values[None, :] - baseline.q_values[states[None, :], result.policies]
     optimal = (gaps <= 1e-6 * np.maximum(1.0, np.abs(baseline.values))).all(axis=1)

@@ -8,24 +8,27 @@ import time
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
 
 from rltab import display, planning
+from rltab.algos import ALGORITHMS, TabularAlgorithm
+from rltab.algos.base import UNLIMITED
 from rltab.config import Config, load_config
+from rltab.engine.vec_env import TabularVecEnv
 from rltab.envs.factory import make_env, make_model
-from rltab.errors import ConfigError
+from rltab.errors import ConfigError, RltabError
 from rltab.evaluation import report, sample_policy, with_horizon
 from rltab.model import TabularModel
 from rltab.rundir import create_run_dir, write_config, write_summary
 from rltab.runner.solve import solve_model
 
 
-def build_algorithm(config: Config, source: str, env: Any, seed: int, tensorboard_log: str | None = None) -> Any:
+def build_algorithm(config: Config, env: Any, seed: int) -> TabularAlgorithm:
     """Config -> algorithm: the SB3-style constructor call for ``config.algo`` on ``env``."""
-    from rltab.algos import ALGORITHMS
-
     algo, exploration = config.algo, config.algo.exploration
-    chunk = math.gcd(config.eval.every, config.logging.every)
     return ALGORITHMS[algo.name](
         "TabularPolicy",
         env,
@@ -36,55 +39,50 @@ def build_algorithm(config: Config, source: str, env: Any, seed: int, tensorboar
         exploration_decay=exploration.decay,
         exploration_fraction=exploration.fraction,
         engine=algo.engine,
-        chunk_episodes=chunk,
+        chunk_episodes=math.gcd(config.eval.every, config.logging.every),
         seed=seed,
-        tensorboard_log=tensorboard_log,
     )
 
 
-def training_env(config: Config, source: str) -> Any:
+def training_env(config: Config, source: str) -> gym.Env | TabularVecEnv:
     """One env, or rltab's lean VecEnv of ``env.n_envs`` copies."""
     if config.env.n_envs == 1:
         return make_env(config.env, source)
-    from rltab.engine.vec_env import TabularVecEnv
-
     return TabularVecEnv([make_env(config.env, source) for _ in range(config.env.n_envs)])
 
 
-def _periodic_evaluation(config: Config, model: TabularModel, eval_env: Any, horizon: int, recorder: Any) -> Any:
-    """A chunk-safe SB3 callback: every ``eval.every`` episodes, sample the greedy policy and print its success."""
-    from stable_baselines3.common.callbacks import BaseCallback
+class PeriodicEvaluation(BaseCallback):
+    """Every ``every`` episodes, sample the greedy policy on ``env`` and print its success (chunk-safe)."""
 
-    class PeriodicEvaluation(BaseCallback):
-        chunk_safe = True
+    chunk_safe = True
 
-        def __init__(self) -> None:
-            super().__init__()
-            self.next_at = config.eval.every
-            self.curve: list[tuple[int, float, float]] = []
-            self.env = with_horizon(eval_env, horizon)
-            self.seeded = False
-            self.seconds = 0.0  # spent evaluating, kept out of the training speed
+    def __init__(
+        self, env: gym.Env, model: TabularModel, every: int, episodes: int, horizon: int, seed: int, recorder: Any
+    ) -> None:
+        super().__init__()
+        self.env, self.tabular, self.every, self.episodes = with_horizon(env, horizon), model, every, episodes
+        self.seed: int | None = seed  # the first evaluation seeds the env; later ones continue its stream
+        self.recorder = recorder
+        self.next_at = every
+        self.curve: list[tuple[int, float, float]] = []
+        self.seconds = 0.0  # spent evaluating, kept out of the training speed
 
-        def _on_step(self) -> bool:
-            started = time.perf_counter()
-            while self.model._episode_num >= self.next_at:
-                episode, self.next_at = self.next_at, self.next_at + config.eval.every
-                seed = None if self.seeded else config.train.seed + 10_000
-                self.seeded = True
-                success, mean_return = sample_policy(
-                    self.env, self.model.greedy_policy(), model.goal, config.eval.episodes, seed
-                )
-                self.curve.append((episode, success, mean_return))
-                value = success if model.has_goals else mean_return
-                label = "success" if model.has_goals else "return"
-                print(f"  Episode {episode:5d}: {label} = {value:.2f}", flush=True)
-                if recorder is not None:
-                    recorder.log_curves(np.array([episode]), {"eval_success": np.array([value])})
-            self.seconds += time.perf_counter() - started
-            return True
-
-    return PeriodicEvaluation()
+    def _on_step(self) -> bool:
+        started = time.perf_counter()
+        while self.model._episode_num >= self.next_at:
+            episode, self.next_at = self.next_at, self.next_at + self.every
+            policy = self.model.greedy_policy()
+            success, mean_return = sample_policy(self.env, policy, self.tabular.goal, self.episodes, self.seed)
+            self.seed = None
+            self.curve.append((episode, success, mean_return))
+            if self.tabular.has_goals:
+                print(f"  Episode {episode:5d}: success = {success:.2f}", flush=True)
+                if self.recorder is not None:
+                    self.recorder.log_curves(np.array([episode]), {"eval_success": np.array([success])})
+            else:
+                print(f"  Episode {episode:5d}: return = {mean_return:.2f}", flush=True)
+        self.seconds += time.perf_counter() - started
+        return True
 
 
 def _rate(value: float | None) -> str:
@@ -115,11 +113,12 @@ def run_train(
     optimum = planning.finite_horizon_optimum(model, horizon)
 
     seed = config.train.seed
-    algorithm = build_algorithm(config, config_path, env, seed)
+    try:
+        algorithm = build_algorithm(config, env, seed)
+    except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
+        raise ConfigError(config_path, "algo.engine", str(exc)) from None
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
     write_config(run_dir, config.to_dict())
-
-    from stable_baselines3.common.logger import configure
 
     formats = list(dict.fromkeys(["csv", *config.logging.formats]))
     logger = configure(str(run_dir), formats)
@@ -135,7 +134,9 @@ def run_train(
         logger.output_formats.append(RerunOutputFormat(recorder))
         callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
     algorithm.set_logger(logger)
-    evaluation = _periodic_evaluation(config, model, eval_env, horizon, recorder)
+    evaluation = PeriodicEvaluation(
+        eval_env, model, config.eval.every, config.eval.episodes, horizon, config.train.seed + 10_000, recorder
+    )
     callbacks.insert(0, evaluation)
 
     print(f"=== {config.name} ===")
@@ -148,7 +149,7 @@ def run_train(
     try:
         try:
             algorithm.learn(
-                total_timesteps=config.train.timesteps or 2**62,
+                total_timesteps=config.train.timesteps or UNLIMITED,
                 max_episodes=config.train.episodes,
                 callback=callbacks,
                 progress_bar=show_bar,
