@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 
 EXIT_BAD_INPUT = 2
@@ -12,7 +13,12 @@ EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line and exit status 2."""
+    """argparse, but a usage error is one line and exit status 2, and flags are never abbreviated
+    (``--seed`` must not silently mean ``--seeds``)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(EXIT_BAD_INPUT, f"rltab: error: {message} (see '{self.prog} --help')\n")
@@ -52,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = commands.add_parser("sweep", help="train one config over many seeds at once and judge them exactly")
     common(sweep, records=False)
     sweep.add_argument("--seeds", type=int, default=100, metavar="N", help="number of seeds (default 100)")
+    sweep.add_argument("--seed", type=int, metavar="N", help="the first seed (overrides train.seed)")
     sweep.add_argument("--workers", type=int, metavar="N", help="parallel workers (default: all cores)")
 
     evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
@@ -61,8 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message: Warning | str, category: type[Warning], *args: object, **kwargs: object) -> str:
+    return f"rltab: warning: {message}\n"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
     from rltab.errors import RltabError
 
     try:
@@ -81,7 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.command == "sweep":
             from rltab.runner.sweep import run_sweep
 
-            run_sweep(args.config, args.overrides, args.seeds, args.out, args.workers)
+            overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
+            run_sweep(args.config, overrides, args.seeds, args.out, args.workers)
         else:
             from rltab.runner.evaluate import run_eval
 

@@ -149,7 +149,19 @@ class Config(_Section):
 
 
 class _Loader(yaml.SafeLoader):
-    """PyYAML's safe loader, but ``1e-6`` (no dot) is a number, as in YAML 1.2, not a string."""
+    """PyYAML's safe loader, but ``1e-6`` (no dot) is a number, as in YAML 1.2, and a key given twice in one
+    mapping is an error (PyYAML would silently keep the last)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"the key {key!r} is given twice", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 _Loader.add_implicit_resolver(
@@ -358,7 +370,9 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""
-        raise ConfigError(source, "", f"not valid YAML{where}") from None
+        problem = getattr(exc, "problem", None)
+        detail = f": {problem}" if problem and "twice" in problem else ""
+        raise ConfigError(source, "", f"not valid YAML{where}{detail}") from None
     if data is None:
         data = {}
     if not isinstance(data, dict):

@@ -120,6 +120,22 @@ def policy_iteration(
     return Solution(values, q_values, greedy(q_values), len(changes), converged, np.asarray(changes, dtype=float))
 
 
+def reachable(model: TabularModel, policy: np.ndarray) -> np.ndarray:
+    """The states the policy acts in, from the start distribution on (mask of shape (S,)).
+
+    States entered only by an episode's last transition are not acted in and do not count.
+    """
+    states = np.arange(model.n_states)
+    step = model.continuing[states * model.n_actions + np.asarray(policy)] != 0
+    seen = model.start > 0
+    frontier = seen.copy()
+    while frontier.any():
+        arrived = np.asarray(step[frontier].sum(axis=0)).ravel() > 0
+        frontier = arrived & ~seen
+        seen |= frontier
+    return seen
+
+
 def _horizon(model: TabularModel, horizon: int | None) -> int:
     if horizon is None:
         horizon = model.time_limit
@@ -165,10 +181,10 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
     return Evaluation(float(model.start @ success), float(model.start @ returns))
 
 
-def exact_success_many(
-    model: TabularModel, policies: np.ndarray, horizon: int, cache: dict[bytes, float] | None = None
+def evaluate_many_exact(
+    model: TabularModel, policies: np.ndarray, horizon: int, cache: dict[bytes, tuple[float, float]] | None = None
 ) -> np.ndarray:
-    """``evaluate_policy_exact(model, policy, horizon).success`` for each row of ``policies``, in one batch.
+    """``evaluate_policy_exact`` for each row of ``policies``, in one batch: an array of (success, return) rows.
 
     Distinct policies are evaluated once (and remembered in ``cache``), all together: one sparse block-diagonal
     matrix of their non-terminating transitions, built from the model's per-(state, action) lists.
@@ -191,10 +207,22 @@ def exact_success_many(
         weights = np.where(model.terminated[entries], 0.0, model.probs[entries])
         p_pi = sparse.csr_matrix((weights, (rows, columns)), shape=(count * n_states, count * n_states))
         goal_entry = model.goal_entry[states, fresh].ravel()
+        reward = model.expected_reward[states, fresh].ravel()
         not_goal = np.tile(~model.goal, count)
         success = np.zeros(count * n_states)
+        returns = np.zeros(count * n_states)
         for _ in range(int(horizon)):
             success = goal_entry + p_pi @ (success * not_goal)
-        values = success.reshape(count, n_states) @ model.start
-        cache.update(zip(todo, (float(v) for v in values), strict=True))
-    return np.array([cache[key] for key in keys])
+            returns = reward + p_pi @ returns
+        values = np.stack(
+            [success.reshape(count, n_states) @ model.start, returns.reshape(count, n_states) @ model.start]
+        )
+        cache.update(zip(todo, ((float(a), float(b)) for a, b in values.T), strict=True))
+    return np.array([cache[key] for key in keys]).reshape(-1, 2)
+
+
+def exact_success_many(
+    model: TabularModel, policies: np.ndarray, horizon: int, cache: dict[bytes, tuple[float, float]] | None = None
+) -> np.ndarray:
+    """The success column of ``evaluate_many_exact``."""
+    return evaluate_many_exact(model, policies, horizon, cache)[:, 0]

@@ -16,7 +16,9 @@ def create_run_dir(out: str | None, base: str, stem: str) -> Path:
     """Create ``out`` (which must not exist or be empty), or a fresh ``base/<stem>-<timestamp>``."""
     if out is not None:
         path = Path(out)
-        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        if path.exists() and not path.is_dir():
+            raise RltabError(f"--out {out}: is a file, not a directory; rltab never overwrites anything")
+        if path.exists() and any(path.iterdir()):
             raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
         try:
             path.mkdir(parents=True, exist_ok=path.is_dir())  # an empty directory is fine; a racing run is not

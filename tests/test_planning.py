@@ -10,6 +10,7 @@ import pytest
 
 import rltab  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab import model as model_module
+from rltab import planning
 from rltab.model import from_env
 from rltab.planning import (
     evaluate_policy_exact,
@@ -355,3 +356,20 @@ def test_sparse_model_gives_the_same_answers(monkeypatch):
         ea, eb = evaluate_policy_exact(dense, a.policy), evaluate_policy_exact(sparse, a.policy)
         assert ea.success == pytest.approx(eb.success, abs=1e-12)
     assert finite_horizon_optimum(sparse).success == pytest.approx(finite_horizon_optimum(dense).success, abs=1e-12)
+
+
+def test_batched_exact_evaluation_and_reachability_agree_with_the_single_versions():
+    env = gym.make("FrozenLake-v1", reward_schedule=(1, -1, 0))
+    model = from_env(env)
+    rng = np.random.default_rng(0)
+    policies = rng.integers(0, 4, size=(6, 16))
+    batched = planning.evaluate_many_exact(model, policies, 100)
+    for policy, (success, expected_return) in zip(policies, batched):
+        single = planning.evaluate_policy_exact(model, policy, 100)
+        assert success == pytest.approx(single.success, abs=1e-12)
+        assert expected_return == pytest.approx(single.expected_return, abs=1e-12)
+    # Always LEFT from the start only ever bounces in cell 0 (slips go up, i.e. nowhere, or down to cell 4).
+    left = np.zeros(16, dtype=int)
+    reached = planning.reachable(model, left)
+    assert reached[0] and reached[4] and not reached[15]
+    assert not reached[5]  # a hole is entered by a last transition, never acted in

@@ -31,8 +31,12 @@ def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
         with zipfile.ZipFile(path) as archive:  # SB3 keeps the constructor data as JSON in "data"
             name = json.loads(archive.read("data"))["algorithm"]
         return ALGORITHMS_BY_CLASS[name].load(path, env=env, device="cpu")
-    except Exception as exc:  # a corrupt or foreign file can fail in zipfile, json, torch or SB3
-        raise RltabError(f"{path}: not a valid rltab model file ({type(exc).__name__}: {exc})") from None
+    except zipfile.BadZipFile:
+        raise RltabError(f"{path}: not a model file (not a zip archive)") from None
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise RltabError(f"{path}: not a model saved by rltab (missing or unreadable {exc})") from None
+    except Exception as exc:  # a damaged archive can fail anywhere in torch or SB3
+        raise RltabError(f"{path}: the model file is damaged ({type(exc).__name__}: {exc})") from None
 
 
 __all__ = [

@@ -200,11 +200,20 @@ class TabularAlgorithm(BaseAlgorithm):
 
     @property
     def tabular_model(self) -> TabularModel | None:
-        """The exact model of the training env (None when it exposes no ``P`` table)."""
+        """The exact model of the training env, or of the env the model was saved with when loaded without one.
+
+        None when the env exposes no ``P`` table (or none is known).
+        """
         if self._tabular_model is None and self.env is not None:
             first = self.env.envs[0] if hasattr(self.env, "envs") else None
             if first is not None and isinstance(getattr(first.unwrapped, "P", None), dict):
                 self._tabular_model = from_env(first)
+        elif self._tabular_model is None and self.env_spec is not None:
+            spec = self.env_spec
+            env = gym.make(spec["id"], max_episode_steps=spec["max_episode_steps"], **spec["kwargs"])
+            if isinstance(getattr(env.unwrapped, "P", None), dict):
+                self._tabular_model = from_env(env)
+            env.close()
         return self._tabular_model
 
     # ----------------------------------------------------------------------------------------------- acting

@@ -261,3 +261,11 @@ def run_chunk(
         out_epsilon[:episodes],
         out_td[:episodes],
     )
+
+
+def load_kernel() -> None:
+    """Load (or, on first use after installing, compile) the kernel now, so later timings measure training only."""
+    one, offsets, zero = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64)
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, np.zeros(1, dtype=np.bool_), one, 0)
+    run_chunk(0, False, np.zeros((1, 1, 1)), dynamics, EnvState(np.zeros(1)), Schedule(1.0, 0.0, 1.0, 1.0, False),
+              0.0, 0.0, 0.0, np.random.default_rng(0), 0, 0)  # fmt: skip

@@ -114,22 +114,19 @@ def train_many(
     stacked = np.stack(tables)
     policies = planning.greedy(stacked.sum(axis=1))
     horizon = model.time_limit or config.eval.horizon
-    exact = [planning.evaluate_policy_exact(model, policy, horizon) for policy in policies]
-    cache: dict[bytes, float] = {}  # learned policies repeat a lot: each distinct one is evaluated once
-    curve = np.array(
-        [
-            planning.exact_success_many(model, np.array(r[2]).reshape(-1, model.n_states), horizon, cache)
-            for r in results
-        ]
-    ).reshape(len(seeds), len(checkpoints))
+    cache: dict[bytes, tuple[float, float]] = {}  # learned policies repeat a lot: each is evaluated once
+    exact = planning.evaluate_many_exact(model, policies, horizon, cache)
+    taken = [np.array(r[2]).reshape(-1, model.n_states) for r in results]
+    curve = np.array([planning.evaluate_many_exact(model, p, horizon, cache)[:, 0] for p in taken])
+    curve = curve.reshape(len(seeds), len(checkpoints))
     return ManyResult(
         seeds=list(seeds),
         q_tables=stacked,
         policies=policies,
         timesteps=np.array([r[0] for r in results]),
         episode_returns=[r[1] for r in results],
-        exact_success=np.array([e.success if model.has_goals else np.nan for e in exact]),
-        exact_return=np.array([e.expected_return for e in exact]),
+        exact_success=exact[:, 0] if model.has_goals else np.full(len(seeds), np.nan),
+        exact_return=exact[:, 1],
         seconds=seconds,
         checkpoints=checkpoints,
         checkpoint_success=curve,

@@ -23,6 +23,8 @@ def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
         if (path / "config.yaml").is_file():
             run_config = load_config(path / "config.yaml")
         path = path / "model.zip"
+        if not path.is_file():
+            raise RltabError(f"{target}: this run has no model.zip (solve and sweep runs save no model)")
     algorithm = load_model(path)
     if run_config is not None:
         env_config, source, horizon = run_config.env, str(Path(target) / "config.yaml"), run_config.eval.horizon

@@ -50,8 +50,8 @@ def solution_lines(model: TabularModel, solution: planning.Solution, name: str, 
     if model.n_states <= LIST_LIMIT:
         lines.append(f"Value function: {display.value_list(solution.values)}")
     else:
-        start = int(np.argmax(model.start))
-        lines.append(f"Value function: {model.n_states} states, V(start={start}) = {solution.values[start]:.2f}")
+        expected = float(model.start @ solution.values)
+        lines.append(f"Value function: {model.n_states} states; expected V from the start distribution {expected:.2f}")
     lines.append(f"Iterations: {solution.iterations}" + ("" if solution.converged else " (max_iterations reached)"))
     return lines
 

@@ -35,6 +35,8 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
     if workers is not None and workers < 1:
         raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
     config = load_config(config_path, overrides)
+    if config.algo.engine == "python":
+        print("Note: rltab sweep always trains with the compiled engine (algo.engine is ignored).")
     if config.train is None or config.train.episodes is None:
         raise ConfigError(config_path, "train.episodes", "missing: rltab sweep needs an episode budget")
     env, model = make_model(config.env, config_path)
@@ -86,13 +88,18 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
             optimal_success_rate=optimum.success,
         )
     exact_return = result.exact_return
-    print(f"  exact return of the greedy policy: mean {exact_return.mean():.3f}, best {optimum.expected_return:.3f}")
+    best_return = optimum.expected_return
+    print(f"  exact return of the greedy policy: mean {exact_return.mean():.3f}, best possible {best_return:.3f}")
     print(f"  return while training (last 100 episodes): mean {online.mean():.3f} ± {online.std():.3f}")
     states = np.arange(model.n_states)
     gaps = baseline.values[None, :] - baseline.q_values[states[None, :], result.policies]
-    optimal = (gaps <= 1e-6 * np.maximum(1.0, np.abs(baseline.values))).all(axis=1)
+    suboptimal = gaps > 1e-6 * np.maximum(1.0, np.abs(baseline.values))
+    reached = np.stack([planning.reachable(model, policy) for policy in result.policies])
+    optimal = ~(suboptimal & reached).any(axis=1)
     gamma = config.baseline_gamma
-    print(f"  seeds whose greedy policy is optimal (gamma {gamma}) in every state: {optimal.sum()} of {seeds}")
+    print(
+        f"  seeds whose greedy policy is optimal (gamma {gamma}) in every state it reaches: {optimal.sum()} of {seeds}"
+    )
     summary["optimal_policy_seeds"] = int(optimal.sum())
     if model.has_goals:
         reached = int((success >= 0.95 * best).sum())

@@ -17,6 +17,7 @@ from rltab import display, planning
 from rltab.algos import ALGORITHMS, TabularAlgorithm
 from rltab.algos.base import UNLIMITED
 from rltab.config import Config, load_config
+from rltab.engine.compiled import load_kernel
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.envs.factory import make_env, make_model
 from rltab.errors import ConfigError, RltabError
@@ -64,6 +65,7 @@ class PeriodicEvaluation(BaseCallback):
         self.seed: int | None = seed  # the first evaluation seeds the env; later ones continue its stream
         self.recorder = recorder
         self.next_at = every
+        self.width = 5  # the chapter's "Episode  1000"; wider once the counts need it
         self.curve: list[tuple[int, float, float]] = []
         self.seconds = 0.0  # spent evaluating, kept out of the training speed
 
@@ -76,11 +78,11 @@ class PeriodicEvaluation(BaseCallback):
             self.seed = None
             self.curve.append((episode, success, mean_return))
             if self.tabular.has_goals:
-                print(f"  Episode {episode:5d}: success = {success:.2f}", flush=True)
+                print(f"  Episode {episode:{self.width}d}: success = {success:.2f}", flush=True)
                 if self.recorder is not None:
                     self.recorder.log_curves(np.array([episode]), {"eval_success": np.array([success])})
             else:
-                print(f"  Episode {episode:5d}: return = {mean_return:.2f}", flush=True)
+                print(f"  Episode {episode:{self.width}d}: return = {mean_return:.2f}", flush=True)
         self.seconds += time.perf_counter() - started
         return True
 
@@ -137,6 +139,7 @@ def run_train(
     evaluation = PeriodicEvaluation(
         eval_env, model, config.eval.every, config.eval.episodes, horizon, config.train.seed + 10_000, recorder
     )
+    evaluation.width = max(5, len(str(config.train.episodes or 0)))
     callbacks.insert(0, evaluation)
 
     print(f"=== {config.name} ===")
@@ -144,6 +147,8 @@ def run_train(
     print()
     print("Training:", flush=True)
     show_bar = config.logging.progress_bar and not quiet and sys.stderr.isatty()
+    if config.algo.engine != "python":
+        load_kernel()  # numba's load (or first compile) is not training time
     interrupted = False
     started = time.perf_counter()
     try:
