@@ -241,12 +241,13 @@ def sb3_vec_env(n: int) -> Callable[[], object]:
 FIRST_CALL = """
 import sys, time
 import gymnasium, rltab
+t0 = time.perf_counter(); import rltab.engine.compiled; imported = time.perf_counter() - t0  # numba, no torch
 model = rltab.QLearning("TabularPolicy", gymnasium.make("FrozenLake-v1"), seed=0, engine="compiled")
 model.tabular_model
-t0 = time.perf_counter(); import rltab.engine.compiled; t1 = time.perf_counter()
+t1 = time.perf_counter()
 model.learn(2**62, max_episodes=10); t2 = time.perf_counter()
 model.learn(2**62, max_episodes=10); t3 = time.perf_counter()
-print(t1 - t0, t2 - t1, t3 - t2)
+print(imported, t2 - t1, t3 - t2)
 """
 
 
