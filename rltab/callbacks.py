@@ -128,9 +128,7 @@ class RerunCallback(BaseCallback):
 
     def _snapshot(self, episode: int) -> None:
         """Log the Q-tables at ``episode``; queue the greedy policy and distance to V* for the batched curves."""
-        q_tables = np.asarray(self.model.q_tables, dtype=np.float64)
-        if q_tables.ndim == 2:
-            q_tables = q_tables[None]
+        q_tables = self.model.q_tables  # (n_tables, S, A); the recorder copies what it keeps
         self.recorder.log_snapshot(episode, q_tables)
         mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
         distance = float("nan")
@@ -167,13 +165,12 @@ class RerunCallback(BaseCallback):
         if self.recorder is None or (self._owns and self.recorder.closed):
             from rltab.recording import RunRecorder
 
-            q_tables = np.asarray(self.model.q_tables)
             self.recorder = RunRecorder.for_train(
                 self._open_path(),
                 self.model.tabular_model,
                 self._describe_model(),
                 baseline=self.baseline,
-                n_tables=q_tables.shape[0] if q_tables.ndim == 3 else 1,
+                n_tables=self.model.q_tables.shape[0],
             )
         self._read = len(self.model.episode_history)
         self._next_snapshot = (self._read // self.every + 1) * self.every

@@ -26,14 +26,13 @@ from rltab.algos.history import EpisodeHistory
 from rltab.algos.policy import TabularPolicy
 from rltab.algos.progress import TabularProgressBar, is_chunk_safe, is_empty
 from rltab.engine import targets
-from rltab.engine.compiled import EnvState, linear_epsilon, why_not_simulable
+from rltab.engine.compiled import UNLIMITED, Dynamics, EnvState, linear_epsilon, run_chunk, why_not_simulable
 from rltab.engine.compiled import Schedule as Exploration
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.errors import RltabError
 from rltab.model import TabularModel, check_tabular, from_env
 
 Engine = Literal["auto", "python", "compiled"]
-UNLIMITED = 2**62
 EPISODE_STEP_CAP = 10_000  # compiled chunks of envs without a time limit: steps allowed per episode of the chunk
 
 
@@ -437,8 +436,6 @@ class TabularAlgorithm(BaseAlgorithm):
 
     def _learn_compiled(self, callback: BaseCallback, total_timesteps: int, log_interval: int) -> None:
         """Chunks of ``chunk_episodes`` episodes in the numba kernel, with callbacks between chunks."""
-        from rltab.engine.compiled import Dynamics, run_chunk
-
         model = self.tabular_model
         assert model is not None and self._last_obs is not None
         dynamics = Dynamics.from_model(model)

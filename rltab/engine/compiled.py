@@ -20,6 +20,7 @@ from numba import njit
 from rltab.engine.targets import bootstrap
 from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel
 
+UNLIMITED = 2**62  # "no budget" for step and episode counts
 # Envs whose step() is exactly a sample from their P table. TimeLimit is simulated from the model's time limit;
 # Monitor only counts (unless it writes a file, which the simulation would not).
 SIMULABLE_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv", "GridWorld"}

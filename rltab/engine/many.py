@@ -18,11 +18,9 @@ import numpy as np
 from rltab import planning
 from rltab.config import Config
 from rltab.engine import targets
-from rltab.engine.compiled import Dynamics, EnvState, Schedule, run_chunk, why_not_simulable
+from rltab.engine.compiled import UNLIMITED, Dynamics, EnvState, Schedule, run_chunk, why_not_simulable
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
-
-UNLIMITED = 2**62
 
 
 @dataclass

@@ -18,7 +18,9 @@ LIST_LIMIT = 100  # print the whole value function up to this many states
 CHAPTER_GRID_STATES = 9  # grids larger than the chapter's get a value heat map beside the arrows
 
 
-def solve_model(model: TabularModel, config: Config, gamma: float, on_sweep=None) -> tuple[planning.Solution, float]:
+def solve_model(
+    model: TabularModel, config: Config, gamma: float, on_sweep: planning.SweepCallback | None = None
+) -> tuple[planning.Solution, float]:
     """Run the configured planner; return the solution and the seconds spent in the solver alone."""
     start = time.perf_counter()
     if config.solve.method == "policy_iteration":
