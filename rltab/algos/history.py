@@ -65,22 +65,8 @@ class EpisodeHistory:
         block = block[start - self._starts[first] :]
         return {name: block[:, j] for j, name in enumerate(self.FIELDS)}
 
-    @property
-    def returns(self) -> np.ndarray:
-        return self.since(0)["returns"]
-
-    @property
-    def lengths(self) -> np.ndarray:
-        return self.since(0)["lengths"]
-
-    @property
-    def epsilons(self) -> np.ndarray:
-        return self.since(0)["epsilons"]
-
-    @property
-    def learning_rates(self) -> np.ndarray:
-        return self.since(0)["learning_rates"]
-
-    @property
-    def td_errors(self) -> np.ndarray:
-        return self.since(0)["td_errors"]
+    returns = property(lambda self: self.since(0)["returns"], doc="Return of each episode.")
+    lengths = property(lambda self: self.since(0)["lengths"], doc="Length of each episode, in steps.")
+    epsilons = property(lambda self: self.since(0)["epsilons"], doc="Epsilon during each episode.")
+    learning_rates = property(lambda self: self.since(0)["learning_rates"], doc="Step size during each episode.")
+    td_errors = property(lambda self: self.since(0)["td_errors"], doc="Mean |TD error| of each episode.")
