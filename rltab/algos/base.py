@@ -488,9 +488,10 @@ class TabularAlgorithm(BaseAlgorithm):
     def dump_logs(self) -> None:
         """Write the SB3 logger's records: episode statistics, exploration, learning rate, |TD error|, speed."""
         history = self.episode_history
-        if self.ep_info_buffer:
-            self.logger.record("rollout/ep_rew_mean", float(np.mean([ep["r"] for ep in self.ep_info_buffer])))
-            self.logger.record("rollout/ep_len_mean", float(np.mean([ep["l"] for ep in self.ep_info_buffer])))
+        episodes = self.ep_info_buffer
+        if episodes:  # plain sums: np.mean costs more than the arithmetic on 100 numbers
+            self.logger.record("rollout/ep_rew_mean", sum(ep["r"] for ep in episodes) / len(episodes))
+            self.logger.record("rollout/ep_len_mean", sum(ep["l"] for ep in episodes) / len(episodes))
         if len(history):
             recent = history.since(max(0, len(history) - self._stats_window_size))
             self.logger.record("train/td_error", float(np.mean(recent["td_errors"])))
