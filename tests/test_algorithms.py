@@ -408,3 +408,40 @@ def test_bad_constructor_arguments_are_refused(kwargs, message):
 def test_max_episodes_must_be_positive():
     with pytest.raises(ValueError, match="max_episodes"):
         QLearning("TabularPolicy", frozenlake()).learn(100, max_episodes=0)
+
+
+def test_envs_built_without_a_spec_or_with_array_kwargs_still_use_the_compiled_engine():
+    from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
+
+    bare = gym.wrappers.TimeLimit(FrozenLakeEnv(), 100)
+    QLearning("TabularPolicy", bare, engine="compiled", seed=0).learn(500)
+    desc = np.array([list("SFFF"), list("FHFH"), list("FFFH"), list("HFFG")])
+    model = QLearning("TabularPolicy", gym.make("FrozenLake-v1", desc=desc), seed=0)
+    model.learn(500)
+    assert model.engine_used == "compiled"
+
+
+def test_ctrl_c_as_a_compiled_chunk_returns_still_counts_that_chunk(monkeypatch):
+    """Ctrl-C is delivered when compiled code returns: the chunk it ends has trained and must be booked."""
+    from rltab.engine import compiled
+
+    real = compiled.run_kernel
+    calls = []
+
+    def interrupted_after_third(*args):
+        real(*args)
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(compiled, "run_kernel", interrupted_after_third)
+    model = QLearning("TabularPolicy", frozenlake(), seed=0, engine="compiled", chunk_episodes=50)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(10**8, max_episodes=1000)
+    monkeypatch.setattr(compiled, "run_kernel", real)
+    reference = QLearning("TabularPolicy", frozenlake(), seed=0, engine="compiled", chunk_episodes=50)
+    reference.learn(10**8, max_episodes=150)
+    assert model._episode_num == 150 == len(model.episode_history)
+    assert model.num_timesteps == reference.num_timesteps
+    assert model.exploration_rate == reference.exploration_rate
+    assert np.array_equal(model.q_tables, reference.q_tables)

@@ -175,6 +175,8 @@ def test_a_run_never_overwrites_another(tmp_path):
         (("sweep", "configs/frozenlake.yaml", "--workers", "0"), "--workers"),
         (("sweep", "configs/frozenlake.yaml", "--seeds", "0"), "--seeds"),
         (("sweep", "configs/taxi.yaml", "--set", "env.kwargs.fickle_passenger=true"), "env.id"),
+        (("sweep", "configs/frozenlake.yaml", "--set", "train.timesteps=5000"), "train.timesteps"),
+        (("sweep", "configs/frozenlake.yaml", "--seed", "3", "--seeds", "2", "--workers", "-1"), "--workers"),
     ],
 )  # fmt: skip
 def test_refusals_leave_no_run_directory(tmp_path, args, key):

@@ -272,3 +272,19 @@ def test_baseline_is_an_alias_of_solve(tmp_path):
     both.write_text("env: {id: FrozenLake-v1}\nbaseline: {gamma: 0.9}\nsolve: {gamma: 0.8}\n")
     with pytest.raises(ConfigError, match="baseline"):
         load_config(both)
+
+
+def test_yaml_merge_keys_work_and_duplicate_keys_are_refused(tmp_path):
+    from rltab.config import load_config
+
+    merged = tmp_path / "m.yaml"
+    merged.write_text("env: &e {id: FrozenLake-v1}\neval: {every: 10}\nsolve: {gamma: 0.9}\n")
+    assert load_config(merged).env.id == "FrozenLake-v1"
+    anchors = tmp_path / "a.yaml"
+    anchors.write_text("env:\n  <<: {id: Taxi-v4}\n  n_envs: 2\n")
+    config = load_config(anchors)
+    assert config.env.id == "Taxi-v4" and config.env.n_envs == 2
+    twice = tmp_path / "d.yaml"
+    twice.write_text("env: {id: FrozenLake-v1}\nenv: {id: Taxi-v4}\n")
+    with pytest.raises(ConfigError, match="given twice"):
+        load_config(twice)

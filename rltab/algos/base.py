@@ -26,7 +26,16 @@ from rltab.algos.history import EpisodeHistory
 from rltab.algos.policy import TabularPolicy
 from rltab.algos.progress import TabularProgressBar, is_chunk_safe, is_empty
 from rltab.engine import targets
-from rltab.engine.compiled import UNLIMITED, Dynamics, EnvState, linear_epsilon, run_chunk, why_not_simulable
+from rltab.engine.compiled import (
+    UNLIMITED,
+    ChunkInterrupted,
+    ChunkResult,
+    Dynamics,
+    EnvState,
+    linear_epsilon,
+    run_chunk,
+    why_not_simulable,
+)
 from rltab.engine.compiled import Schedule as Exploration
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.errors import RltabError
@@ -296,13 +305,8 @@ class TabularAlgorithm(BaseAlgorithm):
         return 1.0 / max(1, self._total_timesteps), 0.0
 
     def _exploration(self) -> Exploration:
-        linear = self.exploration_fraction is not None
-        return Exploration(
-            self.exploration_initial_eps,
-            self.exploration_final_eps,
-            1.0 if linear else float(self.exploration_decay),
-            float(self.exploration_fraction or 1.0),
-            linear,
+        return Exploration.of(
+            self.exploration_initial_eps, self.exploration_final_eps, self.exploration_decay, self.exploration_fraction
         )
 
     def learn(
@@ -430,9 +434,13 @@ class TabularAlgorithm(BaseAlgorithm):
                 if any_done:
                     self._update_info_buffer(infos, dones)
                     self._maybe_dump(log_interval)
-        finally:  # keep the running episodes (also on Ctrl-C) so the next learn call continues them
-            state.obs[:], state.next_actions[:] = obs, pending
-            state.returns[:], state.steps[:], state.td_sums[:] = returns, lengths, td_sums
+        except BaseException:
+            # Interrupted mid-step (Ctrl-C), the envs may be a step ahead of what was learned: start afresh next time.
+            self._env_state, self._last_obs = None, None
+            raise
+        # Keep the running episodes so the next learn call continues them.
+        state.obs[:], state.next_actions[:] = obs, pending
+        state.returns[:], state.steps[:], state.td_sums[:] = returns, lengths, td_sums
 
     def _learn_compiled(self, callback: BaseCallback, total_timesteps: int, log_interval: int) -> None:
         """Chunks of ``chunk_episodes`` episodes in the numba kernel, with callbacks between chunks."""
@@ -457,27 +465,35 @@ class TabularAlgorithm(BaseAlgorithm):
             steps = -(-steps // n_envs) * n_envs
             alpha = self.lr_schedule(self._current_progress_remaining)
             per_step, per_episode = self._progress_rates()
-            chunk = run_chunk(
-                self.target.index, self.target.uses_next_action, tables, dynamics, state, schedule,
-                self.exploration_rate, alpha, self.gamma, self._rng, steps, episodes,
-                (self._progress(), per_step, per_episode),
-            )  # fmt: skip
-            self.num_timesteps += chunk.steps
-            self._episode_num += chunk.episodes
-            self.exploration_rate = chunk.epsilon
-            self.episode_history.extend(
-                chunk.returns, chunk.lengths, chunk.epsilons, np.full(chunk.episodes, alpha), chunk.td_errors
-            )
-            window = self._stats_window_size
-            self.ep_info_buffer.extend(
-                {"r": r, "l": n} for r, n in zip(chunk.returns[-window:].tolist(), chunk.lengths[-window:].tolist())
-            )
-            self._last_obs = state.obs.copy()
-            self._current_progress_remaining = 1.0 - self._progress()
+            try:
+                chunk = run_chunk(
+                    self.target.index, self.target.uses_next_action, tables, dynamics, state, schedule,
+                    self.exploration_rate, alpha, self.gamma, self._rng, steps, episodes,
+                    (self._progress(), per_step, per_episode),
+                )  # fmt: skip
+            except ChunkInterrupted as interrupted:  # the chunk ran: count it before stopping
+                self._account(interrupted.chunk, alpha, state)
+                raise KeyboardInterrupt from None
+            self._account(chunk, alpha, state)
             callback.update_locals(locals())
             if not callback.on_step():
                 break
             self._maybe_dump(log_interval)
+
+    def _account(self, chunk: ChunkResult, alpha: float, state: EnvState) -> None:
+        """Book a compiled chunk: counters, epsilon, episode history and SB3's episode buffer."""
+        self.num_timesteps += chunk.steps
+        self._episode_num += chunk.episodes
+        self.exploration_rate = chunk.epsilon
+        self.episode_history.extend(
+            chunk.returns, chunk.lengths, chunk.epsilons, np.full(chunk.episodes, alpha), chunk.td_errors
+        )
+        window = self._stats_window_size
+        self.ep_info_buffer.extend(
+            {"r": r, "l": n} for r, n in zip(chunk.returns[-window:].tolist(), chunk.lengths[-window:].tolist())
+        )
+        self._last_obs = state.obs.copy()
+        self._current_progress_remaining = 1.0 - self._progress()
 
     # ----------------------------------------------------------------------------------------------- logging
     def _maybe_dump(self, log_interval: int) -> None:

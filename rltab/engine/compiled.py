@@ -4,7 +4,8 @@ The kernel steps ``n_envs`` simulated copies of the environment in turn, exactly
 ``VecEnv``: epsilon-greedy behaviour with random tie-breaking, the algorithm's TD target from
 ``rltab.engine.targets``, no bootstrap on termination, bootstrap from the true last state on time-limit
 truncation. One call runs until a step or episode budget is spent; the caller chunks training into calls so
-SB3 callbacks, the logger and the progress bar run between chunks.
+SB3 callbacks, the logger and the progress bar run between chunks. The one difference from the python engine:
+a learning-rate schedule is read once per chunk, not once per step.
 """
 
 from __future__ import annotations
@@ -42,10 +43,19 @@ def why_not_simulable(envs: Sequence[gym.Env]) -> str | None:
             if name not in TRANSPARENT_WRAPPERS or getattr(layer, "results_writer", None) is not None:
                 return f"the wrapper {name} may change the dynamics or needs every real step"
             layer = layer.env
-        spec = getattr(env, "spec", None)
-        if spec is None or first_spec is None or spec.to_json() != first_spec.to_json():
+        if env is not envs[0] and not _same_spec(getattr(env, "spec", None), first_spec):
             return "the vectorised envs are not all made from the same spec"
     return None
+
+
+def _same_spec(a: Any, b: Any) -> bool:
+    """Whether two env specs make the same env (kwargs may hold arrays, which ``==`` cannot always compare)."""
+    if a is None or b is None or (a.id, a.max_episode_steps) != (b.id, b.max_episode_steps):
+        return False
+    try:
+        return bool(a.kwargs == b.kwargs)
+    except (TypeError, ValueError):
+        return repr(a.kwargs) == repr(b.kwargs)
 
 
 @njit(cache=True)
@@ -97,6 +107,12 @@ class Schedule:
     decay: float
     fraction: float
     linear: bool
+
+    @classmethod
+    def of(cls, initial: float, final: float, decay: float | None, fraction: float | None) -> Schedule:
+        """From the algorithms' parameters: a ``fraction`` means the linear schedule, else ``decay``."""
+        linear = fraction is not None
+        return cls(initial, final, 1.0 if linear else float(decay), float(fraction or 1.0), linear)
 
 
 @njit(cache=True)
@@ -152,8 +168,13 @@ def run_kernel(
     time_limit, obs, ep_steps, next_actions, ep_returns, ep_td,
     epsilon, eps_initial, eps_final, eps_decay, eps_fraction, eps_linear, progress_at, progress_per_step,
     progress_per_episode, alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
+    out_counts,
 ):  # fmt: skip
-    """Train until ``max_steps`` env steps or ``max_episodes`` episodes; return (steps, episodes, epsilon)."""
+    """Train until ``max_steps`` env steps or ``max_episodes`` episodes.
+
+    Writes (steps, episodes, epsilon, 1.0) into ``out_counts`` when done, so a caller interrupted right after the
+    call (Ctrl-C is delivered when compiled code returns) can still account for the chunk.
+    """
     # Work on private copies of the per-env state: these few bytes are written every step, and the caller's
     # small arrays of different threads may share a cache line (false sharing halves many-seed throughput).
     state_obs, state_steps, state_actions, state_returns, state_td = obs, ep_steps, next_actions, ep_returns, ep_td
@@ -164,11 +185,12 @@ def run_kernel(
     n_envs = obs.shape[0]
     steps, episodes = 0, 0
     while steps < max_steps and episodes < max_episodes:
+        for i in range(n_envs):  # a VecEnv step: every env's action first, from the same table and epsilon
+            if next_actions[i] < 0:
+                next_actions[i] = _behaviour(tables, obs[i], epsilon, rng)
         for i in range(n_envs):
             s = obs[i]
             a = next_actions[i]
-            if a < 0:
-                a = _behaviour(tables, s, epsilon, rng)
             sa = s * n_actions + a
             u = rng.random()
             k, last = offsets[sa], offsets[sa + 1] - 1
@@ -211,7 +233,7 @@ def run_kernel(
             epsilon = linear_epsilon(progress, eps_initial, eps_final, eps_fraction)
     state_obs[:], state_steps[:], state_actions[:] = obs, ep_steps, next_actions
     state_returns[:], state_td[:] = ep_returns, ep_td
-    return steps, episodes, epsilon
+    out_counts[0], out_counts[1], out_counts[2], out_counts[3] = steps, episodes, epsilon, 1.0
 
 
 @dataclass
@@ -225,6 +247,14 @@ class ChunkResult:
     lengths: np.ndarray
     epsilons: np.ndarray
     td_errors: np.ndarray
+
+
+class ChunkInterrupted(KeyboardInterrupt):
+    """Ctrl-C arrived as a kernel call returned: the chunk ran (tables and state advanced); here is its result."""
+
+    def __init__(self, chunk: ChunkResult) -> None:
+        super().__init__()
+        self.chunk = chunk
 
 
 def run_chunk(
@@ -242,31 +272,40 @@ def run_chunk(
     max_episodes: int,
     progress: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> ChunkResult:
-    """Run the kernel once; ``progress`` is (now, per step, per episode) for linear exploration."""
+    """Run the kernel once; ``progress`` is (now, per step, per episode) for linear exploration.
+
+    Raises ``ChunkInterrupted`` (a KeyboardInterrupt) carrying the result when Ctrl-C lands after the kernel ran.
+    """
     size = max_episodes + len(state.obs)
     out_return, out_length = np.zeros(size), np.zeros(size, dtype=np.int64)
     out_epsilon, out_td = np.zeros(size), np.zeros(size)
-    steps, episodes, epsilon = run_kernel(
-        target_id, uses_next_action, tables, dynamics.offsets, dynamics.cumulative, dynamics.next_states,
-        dynamics.rewards, dynamics.terminated, dynamics.start_cdf, dynamics.time_limit,
-        state.obs, state.steps, state.next_actions, state.returns, state.td_sums,
-        epsilon, schedule.initial, schedule.final, schedule.decay, schedule.fraction, schedule.linear, *progress,
-        alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
-    )  # fmt: skip
-    return ChunkResult(
-        int(steps),
-        int(episodes),
-        float(epsilon),
-        out_return[:episodes],
-        out_length[:episodes],
-        out_epsilon[:episodes],
-        out_td[:episodes],
-    )
+    counts = np.zeros(4)
+
+    def result() -> ChunkResult:
+        steps, episodes = int(counts[0]), int(counts[1])
+        return ChunkResult(
+            steps, episodes, float(counts[2]), out_return[:episodes], out_length[:episodes], out_epsilon[:episodes],
+            out_td[:episodes],
+        )  # fmt: skip
+
+    try:
+        run_kernel(
+            target_id, uses_next_action, tables, dynamics.offsets, dynamics.cumulative, dynamics.next_states,
+            dynamics.rewards, dynamics.terminated, dynamics.start_cdf, dynamics.time_limit,
+            state.obs, state.steps, state.next_actions, state.returns, state.td_sums,
+            epsilon, schedule.initial, schedule.final, schedule.decay, schedule.fraction, schedule.linear, *progress,
+            alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td, counts,
+        )  # fmt: skip
+    except KeyboardInterrupt:
+        if counts[3]:
+            raise ChunkInterrupted(result()) from None
+        raise
+    return result()
 
 
 def load_kernel() -> None:
     """Load (or, on first use after installing, compile) the kernel now, so later timings measure training only."""
     one, offsets, zero = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64)
     dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, np.zeros(1, dtype=np.bool_), one, 0)
-    run_chunk(0, False, np.zeros((1, 1, 1)), dynamics, EnvState(np.zeros(1)), Schedule(1.0, 0.0, 1.0, 1.0, False),
+    run_chunk(0, False, np.zeros((1, 1, 1)), dynamics, EnvState(np.zeros(1)), Schedule.of(1.0, 0.0, 1.0, None),
               0.0, 0.0, 0.0, np.random.default_rng(0), 0, 0)  # fmt: skip

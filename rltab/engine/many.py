@@ -8,6 +8,7 @@ Nothing here imports torch or SB3: the algorithm is known by its TD target.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -21,6 +22,8 @@ from rltab.engine import targets
 from rltab.engine.compiled import UNLIMITED, Dynamics, EnvState, Schedule, run_chunk, why_not_simulable
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
+
+MAX_CHUNK_EPISODES = 10_000  # episodes per kernel call: bounds memory and how long Ctrl-C waits
 
 
 @dataclass
@@ -67,44 +70,45 @@ def train_many(
         raise ConfigError(source, "env.id", f"the compiled engine cannot simulate it: {reason}")
     dynamics = Dynamics.from_model(model)
     exploration = config.algo.exploration
-    linear = exploration.fraction is not None
-    schedule = Schedule(
-        exploration.initial, exploration.final, 1.0 if linear else float(exploration.decay),
-        float(exploration.fraction or 1.0), linear,
-    )  # fmt: skip
+    schedule = Schedule.of(exploration.initial, exploration.final, exploration.decay, exploration.fraction)
     episodes = config.train.episodes
     steps = config.train.timesteps or UNLIMITED
     n_envs = config.env.n_envs
-    progress_rates = (0.0, 1.0 / episodes) if episodes else (1.0 / steps, 0.0)
+    rates = (0.0, 1.0 / episodes) if episodes else (1.0 / steps, 0.0)
     starts = [[int(env.reset(seed=seed + i)[0]) for i in range(n_envs)] for seed in seeds]
     env.close()
     # One allocation per seed (not slices of one array): threads then never write to a shared cache line.
     tables = [np.zeros((target.n_tables, model.n_states, model.n_actions)) for _ in seeds]
     budget = episodes or UNLIMITED
-    every = checkpoint_every if checkpoint_every and episodes else budget
-    checkpoints = np.arange(every, episodes + 1, every) if checkpoint_every and episodes else np.zeros(0, int)
+    checkpoints = np.arange(checkpoint_every, episodes + 1, checkpoint_every) if checkpoint_every and episodes else []
+    checkpoints = np.asarray(checkpoints, dtype=np.int64)
+    stop = threading.Event()  # set on Ctrl-C: every seed stops at its next chunk boundary
 
     def one(index: int) -> tuple[int, np.ndarray, list[np.ndarray]]:
         state, rng = EnvState(np.array(starts[index])), np.random.default_rng(seeds[index])
         epsilon, done, total, returns, policies = exploration.initial, 0, 0, [], []
-        while done < budget and total < steps:
+        while done < budget and total < steps and not stop.is_set():
+            upcoming = checkpoints[len(policies)] if len(policies) < len(checkpoints) else budget
             chunk = run_chunk(
                 target.index, target.uses_next_action, tables[index], dynamics, state, schedule, epsilon,
                 config.algo.learning_rate, config.algo.gamma, rng, -(-(steps - total) // n_envs) * n_envs,
-                min(every, budget - done), (done / episodes if episodes else total / steps, *progress_rates),
+                min(upcoming - done, MAX_CHUNK_EPISODES), (done / episodes if episodes else total / steps, *rates),
             )  # fmt: skip
             epsilon, done, total = chunk.epsilon, done + chunk.episodes, total + chunk.steps
             returns.append(chunk.returns)
-            if len(checkpoints):
+            while len(policies) < len(checkpoints) and done >= checkpoints[len(policies)]:
                 policies.append(planning.greedy(tables[index].sum(axis=0)))
-        return total, np.concatenate(returns), policies
+        # A step budget can end training before the last checkpoints: they show the final policy.
+        policies += [planning.greedy(tables[index].sum(axis=0))] * (len(checkpoints) - len(policies))
+        return total, np.concatenate(returns) if returns else np.zeros(0), policies
 
     begin = time.perf_counter()
     pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
     try:
         results = list(pool.map(one, range(len(seeds))))
     except KeyboardInterrupt:
-        pool.shutdown(wait=False, cancel_futures=True)  # seeds not yet started never start
+        stop.set()
+        pool.shutdown(wait=True, cancel_futures=True)  # running seeds stop within a chunk, queued ones never start
         raise
     pool.shutdown()
     seconds = time.perf_counter() - begin

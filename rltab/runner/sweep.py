@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -9,7 +10,6 @@ import numpy as np
 
 from rltab import planning
 from rltab.config import load_config
-from rltab.engine.compiled import why_not_simulable
 from rltab.engine.many import train_many
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
@@ -32,26 +32,27 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
     """The whole ``sweep`` command; returns the run directory."""
     if seeds < 1:
         raise ConfigError("--seeds", "", f"must be at least 1, got {seeds}")
-    if workers is not None and workers < 1:
-        raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
     config = load_config(config_path, overrides)
     if config.algo.engine == "python":
         print("Note: rltab sweep always trains with the compiled engine (algo.engine is ignored).")
     if config.train is None or config.train.episodes is None:
         raise ConfigError(config_path, "train.episodes", "missing: rltab sweep needs an episode budget")
+    if config.train.timesteps is not None:
+        raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
     env, model = make_model(config.env, config_path)
-    reason = why_not_simulable([env])
     env.close()
-    if reason:
-        raise ConfigError(config_path, "env.id", f"the compiled engine cannot simulate it: {reason}")
     horizon = model.time_limit or config.eval.horizon
     baseline, _ = solve_model(model, config, config.baseline_gamma)
     optimum = planning.finite_horizon_optimum(model, horizon)
     base_seed = config.train.seed
     every = max(1, config.train.episodes // CURVE_POINTS)
     run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
-    write_config(run_dir, config.to_dict())
-    result = train_many(config, list(range(base_seed, base_seed + seeds)), workers, config_path, every)
+    try:
+        write_config(run_dir, config.to_dict())
+        result = train_many(config, list(range(base_seed, base_seed + seeds)), workers, config_path, every)
+    except BaseException:  # refused or interrupted before any result: leave no half-written run behind
+        shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     success = result.exact_success if model.has_goals else result.exact_return
     what = "success" if model.has_goals else "return"
     best = optimum.success if model.has_goals else optimum.expected_return

@@ -118,6 +118,8 @@ def run_train(
         algorithm = build_algorithm(config, env, seed)
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
+    if config.algo.engine != "python" and algorithm.simulable() is None:
+        load_kernel()  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
     write_config(run_dir, config.to_dict())
 
@@ -146,8 +148,6 @@ def run_train(
     print()
     print("Training:", flush=True)
     show_bar = config.logging.progress_bar and not quiet and sys.stderr.isatty()
-    if config.algo.engine != "python":
-        load_kernel()  # numba's load (or first compile) is not training time
     interrupted = False
     started = time.perf_counter()
     try:
