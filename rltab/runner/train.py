@@ -102,11 +102,9 @@ def run_train(
     config = load_config(config_path, overrides)
     if config.train is None:
         raise ConfigError(config_path, "train", "missing: rltab train needs train.episodes or train.timesteps")
-    probe_env, model = make_model(config.env, config_path)
-    probe_env.close()
+    eval_env, model = make_model(config.env, config_path)  # the env the model was read from evaluates too
     horizon = model.time_limit or config.eval.horizon
     env = training_env(config, config_path)
-    eval_env = make_env(config.env, config_path)
 
     # Exact baseline on the same env: value iteration with the run's discount, and the finite-horizon optimum.
     baseline, _ = solve_model(model, config, config.baseline_gamma)
