@@ -22,6 +22,7 @@ from rltab.engine import targets
 from rltab.engine.compiled import UNLIMITED, Dynamics, EnvState, Schedule, run_chunk, why_not_simulable
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
+from rltab.model import TabularModel
 
 MAX_CHUNK_EPISODES = 10_000  # episodes per kernel call: bounds memory and how long Ctrl-C waits
 
@@ -40,6 +41,7 @@ class ManyResult:
     seconds: float  # training alone, wall clock
     checkpoints: np.ndarray  # (C,) episode counts at which greedy policies were taken
     checkpoint_success: np.ndarray  # (seeds, C) exact success of the greedy policy at each checkpoint
+    model: TabularModel  # the env's exact model, which all of the above was judged against
 
     @property
     def steps_per_second(self) -> float:
@@ -122,6 +124,7 @@ def train_many(
     curve = np.array([planning.evaluate_many_exact(model, p, horizon, cache)[:, 0] for p in taken])
     curve = curve.reshape(len(seeds), len(checkpoints))
     return ManyResult(
+        model=model,
         seeds=list(seeds),
         q_tables=stacked,
         policies=policies,

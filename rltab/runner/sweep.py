@@ -11,7 +11,6 @@ import numpy as np
 from rltab import planning
 from rltab.config import load_config
 from rltab.engine.many import train_many
-from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
 from rltab.rundir import create_run_dir, write_config, write_summary
 from rltab.runner.solve import solve_model
@@ -39,11 +38,6 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
         raise ConfigError(config_path, "train.episodes", "missing: rltab sweep needs an episode budget")
     if config.train.timesteps is not None:
         raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
-    env, model = make_model(config.env, config_path)
-    env.close()
-    horizon = model.time_limit or config.eval.horizon
-    baseline, _ = solve_model(model, config, config.baseline_gamma)
-    optimum = planning.finite_horizon_optimum(model, horizon)
     base_seed = config.train.seed
     every = max(1, config.train.episodes // CURVE_POINTS)
     run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
@@ -53,6 +47,10 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
     except BaseException:  # refused or interrupted before any result: leave no half-written run behind
         shutil.rmtree(run_dir, ignore_errors=True)
         raise
+    model = result.model
+    horizon = model.time_limit or config.eval.horizon
+    baseline, _ = solve_model(model, config, config.baseline_gamma)
+    optimum = planning.finite_horizon_optimum(model, horizon)
     success = result.exact_success if model.has_goals else result.exact_return
     what = "success" if model.has_goals else "return"
     best = optimum.success if model.has_goals else optimum.expected_return
