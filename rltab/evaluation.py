@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from rltab import planning
-from rltab.model import TabularModel
+from rltab.model import TabularModel, time_limit_wrapper
 
 
 @dataclass
@@ -46,12 +46,7 @@ def sample_policy(
 
 def with_horizon(env: gym.Env, horizon: int) -> gym.Env:
     """Add a ``TimeLimit`` where the env has none, so a greedy policy that loops still ends."""
-    layer = env
-    while isinstance(layer, gym.Wrapper):
-        if isinstance(layer, gym.wrappers.TimeLimit):
-            return env
-        layer = layer.env
-    return gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
+    return env if time_limit_wrapper(env) is not None else gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
 
 
 def report(

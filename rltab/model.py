@@ -103,13 +103,21 @@ class TabularModel:
         return [labels[int(a)] for a in policy]
 
 
-def _time_limit(env: gym.Env) -> int | None:
-    """The ``TimeLimit`` in the wrapper chain, or the spec's ``max_episode_steps``."""
+def time_limit_wrapper(env: gym.Env) -> gym.wrappers.TimeLimit | None:
+    """The ``TimeLimit`` in the env's wrapper chain, if any."""
     layer: Any = env
     while isinstance(layer, gym.Wrapper):
         if isinstance(layer, gym.wrappers.TimeLimit):
-            return int(layer._max_episode_steps)
+            return layer
         layer = layer.env
+    return None
+
+
+def _time_limit(env: gym.Env) -> int | None:
+    """The ``TimeLimit`` in the wrapper chain, or the spec's ``max_episode_steps``."""
+    wrapper = time_limit_wrapper(env)
+    if wrapper is not None:
+        return int(wrapper._max_episode_steps)
     spec = getattr(env, "spec", None)
     return spec.max_episode_steps if spec is not None and spec.max_episode_steps else None
 
