@@ -2,7 +2,8 @@
 
 ``model.learn(total_timesteps, callback=RerunCallback("run.rrd"))`` records any rltab tabular algorithm: its
 Q-table snapshots and greedy policy every ``every`` episodes, and per-episode curves. ``RerunOutputFormat``
-forwards the scalars of ``logger.record(...)`` into a recording, on the ``step`` timeline.
+forwards the scalars of ``logger.record(...)`` into a recording, on the ``step`` timeline. ``PeriodicEvaluation``
+is ``rltab train``'s greedy evaluation every ``eval.every`` episodes, which also feeds the recording.
 """
 
 from __future__ import annotations
@@ -12,11 +13,14 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter
 
 from rltab import planning
+from rltab.evaluation import sample_policy, with_horizon
+from rltab.model import TabularModel
 
 if TYPE_CHECKING:
     from rltab.recording import RunRecorder
@@ -231,3 +235,38 @@ class RerunOutputFormat(KVWriter):
 
     def close(self) -> None:
         """Nothing to release: the recording belongs to whoever created it."""
+
+
+class PeriodicEvaluation(BaseCallback):
+    """Every ``every`` episodes, sample the greedy policy on ``env`` and print its success (chunk-safe)."""
+
+    chunk_safe = True
+
+    def __init__(
+        self, env: gym.Env, model: TabularModel, every: int, episodes: int, horizon: int, seed: int, recorder: Any
+    ) -> None:
+        super().__init__()
+        self.env, self.tabular, self.every, self.episodes = with_horizon(env, horizon), model, every, episodes
+        self.seed: int | None = seed  # the first evaluation seeds the env; later ones continue its stream
+        self.recorder = recorder
+        self.next_at = every
+        self.width = 5  # the chapter's "Episode  1000"; wider once the counts need it
+        self.curve: list[tuple[int, float, float]] = []
+        self.seconds = 0.0  # spent evaluating, kept out of the training speed
+
+    def _on_step(self) -> bool:
+        started = time.perf_counter()
+        while self.model._episode_num >= self.next_at:
+            episode, self.next_at = self.next_at, self.next_at + self.every
+            policy = self.model.greedy_policy()
+            success, mean_return = sample_policy(self.env, policy, self.tabular.goal, self.episodes, self.seed)
+            self.seed = None
+            self.curve.append((episode, success, mean_return))
+            if self.tabular.has_goals:
+                print(f"  Episode {episode:{self.width}d}: success = {success:.2f}", flush=True)
+                if self.recorder is not None:
+                    self.recorder.log_curves(np.array([episode]), {"eval_success": np.array([success])})
+            else:
+                print(f"  Episode {episode:{self.width}d}: return = {mean_return:.2f}", flush=True)
+        self.seconds += time.perf_counter() - started
+        return True

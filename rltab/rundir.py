@@ -12,14 +12,22 @@ import yaml
 from rltab.errors import RltabError
 
 
+def check_out(out: str | None) -> None:
+    """Refuse an ``--out`` that is a file or a non-empty directory; commands call this before any heavy work."""
+    if out is None:
+        return
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise RltabError(f"--out {out}: is a file, not a directory; rltab never overwrites anything")
+    if path.exists() and any(path.iterdir()):
+        raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
+
+
 def create_run_dir(out: str | None, base: str, stem: str) -> Path:
     """Create ``out`` (which must not exist or be empty), or a fresh ``base/<stem>-<timestamp>``."""
     if out is not None:
+        check_out(out)
         path = Path(out)
-        if path.exists() and not path.is_dir():
-            raise RltabError(f"--out {out}: is a file, not a directory; rltab never overwrites anything")
-        if path.exists() and any(path.iterdir()):
-            raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
         try:
             path.mkdir(parents=True, exist_ok=path.is_dir())  # an empty directory is fine; a racing run is not
         except FileExistsError:

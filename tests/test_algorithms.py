@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -216,13 +218,29 @@ def test_make_vec_env_with_eight_envs(engine):
 
 def test_sb3_logger_formats(tmp_path):
     model = QLearning("TabularPolicy", frozenlake(), seed=0)
-    model.set_logger(configure(str(tmp_path), ["stdout", "csv", "tensorboard"]))
+    model.set_logger(configure(str(tmp_path), ["stdout", "csv", "json"]))
     model.learn(10**8, max_episodes=500, log_interval=100)
     header, *rows = (tmp_path / "progress.csv").read_text().splitlines()
     assert len(rows) == 5
     for key in ("rollout/ep_rew_mean", "rollout/exploration_rate", "train/td_error", "time/total_timesteps"):
         assert key in header.split(",")
-    assert list(tmp_path.glob("events.out.tfevents.*"))
+    records = [json.loads(line) for line in (tmp_path / "progress.json").read_text().splitlines()]
+    assert [r["time/episodes"] for r in records] == [100, 200, 300, 400, 500]
+
+
+def test_sb3_tensorboard_format_writes_the_scalars(tmp_path):
+    """Where the optional ``rltab[tensorboard]`` extra is installed: SB3's tensorboard writer gets the scalars."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    model.set_logger(configure(str(tmp_path), ["tensorboard"]))
+    model.learn(10**8, max_episodes=300, log_interval=100)
+    model.logger.close()
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    steps = [event.step for event in events.Scalars("rollout/exploration_rate")]
+    assert len(steps) == 3 and steps == sorted(steps) and steps[-1] == model.num_timesteps
 
 
 # ----------------------------------------------------------------------------------------- bootstrapping

@@ -219,6 +219,8 @@ def test_solve_and_help_do_not_import_torch_or_sb3(tmp_path):
 # --- bad input -----------------------------------------------------------------------------------------------
 
 GRID3 = (CONFIGS / "grid3.yaml").read_text(encoding="utf-8")
+FROZENLAKE = (CONFIGS / "frozenlake.yaml").read_text(encoding="utf-8")
+HEAVY = {"torch", "stable_baselines3", "numba", "rerun"}  # bad input is reported before any of these loads
 CARTPOLE = "env:\n  id: CartPole-v1\n"
 
 # name: (extra files in the working directory, arguments after "rltab", the exact line on stderr)
@@ -314,6 +316,23 @@ BAD_INPUT = {
         ["solve"],
         "rltab: error: the following arguments are required: CONFIG (see 'rltab solve --help')",
     ),
+    "train-missing-file": ({}, ["train", "nope.yaml"], "rltab: error: nope.yaml: no such file"),
+    "train-unknown-key": (
+        {"exp.yaml": FROZENLAKE.replace("episodes:", "episdes:", 1)},
+        ["train", "exp.yaml"],
+        "rltab: error: exp.yaml: train.episdes: unknown key; allowed: episodes, timesteps, seed",
+    ),
+    "train-solve-only-config": (
+        {"exp.yaml": GRID3},
+        ["train", "exp.yaml"],
+        "rltab: error: exp.yaml: train: missing: rltab train needs train.episodes or train.timesteps",
+    ),
+    "train-unknown-env-id": (
+        {"exp.yaml": FROZENLAKE.replace("FrozenLake-v1", "FrozenLake-v9")},
+        ["train", "exp.yaml"],
+        "rltab: error: exp.yaml: env.id: unknown environment 'FrozenLake-v9'; did you mean FrozenLake-v1, "
+        "FrozenLake8x8-v1?",
+    ),
     "unknown-command": (
         {},
         ["sovle", "exp.yaml"],
@@ -336,8 +355,10 @@ def _bad_run(base: Path, name: str, with_out: bool):
         (cwd / filename).write_text(text, encoding="utf-8")
     before = listing(cwd)
     extra = ["--out", str(cwd / "must_not_appear")] if with_out else []
-    result = run_rltab(*args, *extra, cwd=cwd)
-    return result, before, listing(cwd)
+    result = run_rltab(*args, *extra, cwd=cwd, python_flags=("-X", "importtime"))
+    modules = imported_modules(result.stderr)
+    result.stderr = "".join(line for line in result.stderr.splitlines(True) if not line.startswith("import time:"))
+    return result, modules, before, listing(cwd)
 
 
 @pytest.fixture(scope="module")
@@ -353,9 +374,10 @@ def bad_runs(tmp_path_factory):
 @pytest.mark.parametrize("with_out", [True, False], ids=["out", "default-location"])
 @pytest.mark.parametrize("name", list(BAD_INPUT))
 def test_bad_input(bad_runs, name, with_out):
-    result, before, after = bad_runs[(name, with_out)]
+    result, modules, before, after = bad_runs[(name, with_out)]
     expected = BAD_INPUT[name][2]
     assert result.returncode == 2, result.stderr
+    assert not modules & HEAVY
     assert "Traceback" not in result.stderr
     if isinstance(expected, re.Pattern):  # argparse's wording differs between Python versions
         assert expected.fullmatch(result.stderr.rstrip("\n")) and result.stderr.count("\n") == 1
@@ -364,6 +386,23 @@ def test_bad_input(bad_runs, name, with_out):
     assert result.stdout == ""
     assert after == before  # no run directory, no runs/, nothing touched
     assert "must_not_appear" not in after and "runs" not in after
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["eval", "nope"], "rltab: error: nope: no such run directory or model file"),
+        (["eval", "nope", "--episodes", "0"], "rltab: error: --episodes: must be at least 1, got 0"),
+        (["eval", "configs"], "rltab: error: configs: this run has no model.zip (solve and sweep runs save no model)"),
+        (["train", "configs/frozenlake.yaml", "--out", "configs"],
+         "rltab: error: --out configs: already exists and is not empty; rltab never overwrites a run"),
+    ],
+)  # fmt: skip
+def test_eval_and_train_refuse_bad_paths_before_heavy_imports(args, expected):
+    result = run_rltab(*args, python_flags=("-X", "importtime"))
+    assert result.returncode == 2
+    assert not imported_modules(result.stderr) & HEAVY
+    assert [line for line in result.stderr.splitlines() if not line.startswith("import time:")] == [expected]
 
 
 def test_out_pointing_at_a_non_empty_directory_is_refused_and_left_alone(tmp_path):

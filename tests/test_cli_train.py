@@ -200,3 +200,19 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
     assert trained["exact_success_rate"] == summary["exact_success_rate"][2]
+
+
+def test_tensorboard_format_without_tensorboard_names_the_extra(tmp_path, monkeypatch, capsys):
+    """``logging.formats: [tensorboard]`` without the optional package: one line naming the extra, no run dir."""
+    from rltab.cli import main
+
+    monkeypatch.setitem(sys.modules, "tensorboard", None)  # what Python sees when tensorboard is not installed
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "never"
+    status = main(["train", "configs/frozenlake.yaml", "--set", "logging.formats=[csv,tensorboard]", "--out", str(out)])
+    assert status == 2
+    assert capsys.readouterr().err == (
+        "rltab: error: configs/frozenlake.yaml: logging.formats: tensorboard is not installed; "
+        "install it with pip install 'rltab[tensorboard]'\n"
+    )
+    assert not out.exists()

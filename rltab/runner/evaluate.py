@@ -13,8 +13,6 @@ from rltab.evaluation import report
 
 def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
     """Evaluate ``RUN_DIR`` (its model.zip and config.yaml) or a bare ``MODEL.zip`` (its saved env spec)."""
-    from rltab.algos import load_model
-
     if episodes < 1:
         raise RltabError(f"--episodes: must be at least 1, got {episodes}")
     path = Path(target)
@@ -25,6 +23,10 @@ def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
         path = path / "model.zip"
         if not path.is_file():
             raise RltabError(f"{target}: this run has no model.zip (solve and sweep runs save no model)")
+    elif not path.is_file():
+        raise RltabError(f"{target}: no such run directory or model file")
+    from rltab.algos import load_model  # torch and SB3: only once the arguments are known to be good
+
     algorithm = load_model(path)
     if run_config is not None:
         env_config, source, horizon = run_config.env, str(Path(target) / "config.yaml"), run_config.eval.horizon

@@ -2,32 +2,36 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import configure
 
 from rltab import display, planning
-from rltab.algos import ALGORITHMS, TabularAlgorithm
 from rltab.config import Config, load_config
-from rltab.engine.compiled import UNLIMITED, load_kernel
-from rltab.engine.vec_env import TabularVecEnv
 from rltab.envs.factory import make_env, make_model
 from rltab.errors import ConfigError, RltabError
-from rltab.evaluation import report, sample_policy, with_horizon
+from rltab.evaluation import report
 from rltab.model import TabularModel
-from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.rundir import check_out, create_run_dir, write_config, write_summary
 from rltab.runner.solve import solve_model
+
+if TYPE_CHECKING:  # torch, SB3 and numba load only once the config, the env and --out have been checked
+    from rltab.algos import TabularAlgorithm
+    from rltab.engine.vec_env import TabularVecEnv
+
+OPTIONAL_FORMATS = {"tensorboard": "tensorboard"}  # SB3 logger format -> the rltab extra that provides it
 
 
 def build_algorithm(config: Config, env: Any, seed: int) -> TabularAlgorithm:
     """Config -> algorithm: the SB3-style constructor call for ``config.algo`` on ``env``."""
+    from rltab.algos import ALGORITHMS
+
     algo, exploration = config.algo, config.algo.exploration
     return ALGORITHMS[algo.name](
         "TabularPolicy",
@@ -46,44 +50,21 @@ def build_algorithm(config: Config, env: Any, seed: int) -> TabularAlgorithm:
 
 def training_env(config: Config, source: str) -> gym.Env | TabularVecEnv:
     """One env, or rltab's lean VecEnv of ``env.n_envs`` copies."""
+    from rltab.engine.vec_env import TabularVecEnv
+
     if config.env.n_envs == 1:
         return make_env(config.env, source)
     return TabularVecEnv([make_env(config.env, source) for _ in range(config.env.n_envs)])
 
 
-class PeriodicEvaluation(BaseCallback):
-    """Every ``every`` episodes, sample the greedy policy on ``env`` and print its success (chunk-safe)."""
-
-    chunk_safe = True
-
-    def __init__(
-        self, env: gym.Env, model: TabularModel, every: int, episodes: int, horizon: int, seed: int, recorder: Any
-    ) -> None:
-        super().__init__()
-        self.env, self.tabular, self.every, self.episodes = with_horizon(env, horizon), model, every, episodes
-        self.seed: int | None = seed  # the first evaluation seeds the env; later ones continue its stream
-        self.recorder = recorder
-        self.next_at = every
-        self.width = 5  # the chapter's "Episode  1000"; wider once the counts need it
-        self.curve: list[tuple[int, float, float]] = []
-        self.seconds = 0.0  # spent evaluating, kept out of the training speed
-
-    def _on_step(self) -> bool:
-        started = time.perf_counter()
-        while self.model._episode_num >= self.next_at:
-            episode, self.next_at = self.next_at, self.next_at + self.every
-            policy = self.model.greedy_policy()
-            success, mean_return = sample_policy(self.env, policy, self.tabular.goal, self.episodes, self.seed)
-            self.seed = None
-            self.curve.append((episode, success, mean_return))
-            if self.tabular.has_goals:
-                print(f"  Episode {episode:{self.width}d}: success = {success:.2f}", flush=True)
-                if self.recorder is not None:
-                    self.recorder.log_curves(np.array([episode]), {"eval_success": np.array([success])})
-            else:
-                print(f"  Episode {episode:{self.width}d}: return = {mean_return:.2f}", flush=True)
-        self.seconds += time.perf_counter() - started
-        return True
+def check_formats(config: Config, source: str) -> None:
+    """Refuse SB3 logger formats whose optional package is not installed, naming the extra that provides it."""
+    for name in config.logging.formats:
+        extra = OPTIONAL_FORMATS.get(name)
+        if extra is not None and importlib.util.find_spec(name) is None:
+            raise ConfigError(
+                source, "logging.formats", f"{name} is not installed; install it with pip install 'rltab[{extra}]'"
+            )
 
 
 def _rate(value: float | None) -> str:
@@ -102,6 +83,8 @@ def run_train(
     config = load_config(config_path, overrides)
     if config.train is None:
         raise ConfigError(config_path, "train", "missing: rltab train needs train.episodes or train.timesteps")
+    check_formats(config, config_path)
+    check_out(out)
     eval_env, model = make_model(config.env, config_path)  # the env the model was read from evaluates too
     horizon = model.time_limit or config.eval.horizon
     env = training_env(config, config_path)
@@ -110,6 +93,11 @@ def run_train(
     baseline, _ = solve_model(model, config, config.baseline_gamma)
     baseline_eval = planning.evaluate_policy_exact(model, baseline.policy, horizon)
     optimum = planning.finite_horizon_optimum(model, horizon)
+
+    from stable_baselines3.common.logger import configure
+
+    from rltab.callbacks import PeriodicEvaluation
+    from rltab.engine.compiled import UNLIMITED, load_kernel
 
     seed = config.train.seed
     try:
