@@ -11,6 +11,7 @@ import pytest
 import rltab  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab import model as model_module
 from rltab import planning
+from rltab.evaluation import sample_policy, with_horizon
 from rltab.model import from_env
 from rltab.planning import (
     evaluate_policy_exact,
@@ -332,6 +333,35 @@ def test_evaluate_policy_exact_matches_monte_carlo():
         assert abs(sample.mean() - value) < 4 * standard_error
     # With a hole penalty the return is P(goal) - P(hole): strictly below the success probability.
     assert exact.expected_return < exact.success
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"),
+    [
+        ("FrozenLake-v1", {"is_slippery": True}),
+        ("FrozenLake8x8-v1", {"is_slippery": False}),
+        ("CliffWalking-v1", {"is_slippery": True}),
+        ("Taxi-v4", {"is_rainy": True}),
+    ],
+)
+def test_sampled_evaluation_is_the_same_as_stepping_the_env(env_id, kwargs):
+    """sample_policy draws toy-text steps from P itself: same figures and same random stream as env.step."""
+    model = from_env(gym.make(env_id, **kwargs))
+    policies = [value_iteration(model, 0.95, threshold=1e-8).policy]
+    policies.append(np.random.default_rng(0).integers(model.n_actions, size=model.n_states))
+    for seed, policy in enumerate(policies):
+        replayed = with_horizon(gym.make(env_id, **kwargs), 100)
+        # A wrapper that is not pure bookkeeping makes sample_policy step the env itself.
+        stepped = gym.wrappers.RecordEpisodeStatistics(with_horizon(gym.make(env_id, **kwargs), 100))
+        for episodes, rng_seed in ((60, seed), (20, None)):  # seeded, then continuing the env's stream
+            fast = sample_policy(replayed, policy, model.goal, episodes, rng_seed)
+            slow = sample_policy(stepped, policy, model.goal, episodes, rng_seed)
+            assert fast == slow
+        assert replayed.unwrapped.np_random.random() == stepped.unwrapped.np_random.random()
+    assert (
+        sample_policy(replayed, policies[0], model.goal, 50, 1)[1]
+        != sample_policy(replayed, policies[1], model.goal, 50, 1)[1]
+    )
 
 
 # --- dense and sparse models agree ---------------------------------------------------------------------------
