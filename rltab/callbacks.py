@@ -42,13 +42,15 @@ class RerunCallback(BaseCallback):
 
     Every ``every`` finished episodes: a snapshot of the Q-table(s) and greedy policy, the exact success of the
     greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*|.
-    Per-episode return, length, epsilon, learning rate and TD error go to curves. Works whether ``on_step``
-    comes once per env step or once per chunk of episodes (``chunk_safe``).
+    Episode return, length, epsilon, learning rate and TD error go to curves as means over blocks of
+    ``curve_every`` consecutive episodes, each point at the block's last episode (the last block of a run may be
+    shorter). Works whether ``on_step`` comes once per env step or once per chunk of episodes (``chunk_safe``).
 
     :param path_or_recorder: an ``.rrd`` path (the callback then owns the recording and closes it at the end of
         training; a later ``learn`` writes ``<name>-2.rrd``, ...) or an open ``RunRecorder`` (left open).
     :param every: snapshot interval in episodes.
     :param baseline: the exact solution to compare with (value iteration), or None.
+    :param curve_every: episodes per curve point; default ``every // 10`` (at least 1); 1 records every episode.
     """
 
     chunk_safe = True
@@ -59,11 +61,15 @@ class RerunCallback(BaseCallback):
         every: int = 100,
         baseline: planning.Solution | None = None,
         verbose: int = 0,
+        curve_every: int | None = None,
     ) -> None:
         super().__init__(verbose)
         if every < 1:
             raise ValueError(f"every must be >= 1, got {every}")
+        if curve_every is not None and curve_every < 1:
+            raise ValueError(f"curve_every must be >= 1, got {curve_every}")
         self.every = int(every)
+        self.curve_every = int(curve_every or max(1, self.every // 10))
         self.baseline = baseline
         if isinstance(path_or_recorder, (str, Path)):
             self.path = Path(path_or_recorder)
@@ -107,6 +113,7 @@ class RerunCallback(BaseCallback):
             if isinstance(value, (numbers.Number, str)) and not isinstance(value, bool):
                 description[key] = value.item() if isinstance(value, np.generic) else value
         description["snapshot_every_episodes"] = self.every
+        description["curve_every_episodes"] = self.curve_every
         return description
 
     def _open_path(self) -> Path:
@@ -116,32 +123,49 @@ class RerunCallback(BaseCallback):
             return self.path
         return self.path.with_name(f"{self.path.stem}-{self._runs}{self.path.suffix}")
 
-    def _collect(self) -> int:
-        """Send the curves of the episodes finished since the last call; return the number finished so far."""
+    def _hand_over(self, final: bool = False) -> int:
+        """Give the writer thread the episodes finished since the last call (whole blocks of ``curve_every``; with
+        ``final`` also the last partial one) and, when there are new episodes, a copy of the Q-tables. The training
+        thread only slices and copies; the writer computes the curve points and the snapshot's curves. Returns the
+        number of episodes finished so far."""
         history = self.model.episode_history
         count = len(history)
         if count < self._read:  # the history was reset
             self._read = 0
-        start, self._read = self._read, count
-        if count == start:
-            return count
-        recent = history.since(start)
-        curves = {curve: recent[attribute] for attribute, curve in HISTORY_CURVES}
-        self.recorder.log_curves(np.arange(start + 1, count + 1), curves)
+        start = self._read
+        end = count if final else start + (count - start) // self.curve_every * self.curve_every
+        recent: dict[str, np.ndarray] = {}
+        if end > start:
+            new = history.since(start)
+            recent = {curve: new[attribute][: end - start] for attribute, curve in HISTORY_CURVES}
+            self._read = end
+        q_tables = self.model.q_tables.copy() if count != self._last_snapshot else None
+        self._last_snapshot = count
+        self.recorder.defer(self._record, start, recent, count, q_tables, final)
         return count
 
-    def _snapshot(self, episode: int) -> None:
-        """Log the Q-tables at ``episode``; queue the greedy policy and distance to V* for the batched curves."""
-        q_tables = self.model.q_tables  # (n_tables, S, A); the recorder copies what it keeps
-        self.recorder.log_snapshot(episode, q_tables)
-        mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
-        distance = float("nan")
-        if self.baseline is not None:
-            distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))
-        self._pending.append((episode, self.model.greedy_policy(), distance))
-        if len(self._pending) >= EXACT_BATCH or time.monotonic() - self._last_exact >= self.recorder.flush_seconds:
+    def _record(
+        self, start: int, recent: dict[str, np.ndarray], episode: int, q_tables: np.ndarray | None, final: bool
+    ) -> None:
+        """On the writer thread: the curve points of ``recent`` (block means, each at its block's last episode),
+        the snapshot of ``q_tables`` at ``episode``, and the batched curves of the snapshots so far."""
+        if recent:
+            size, count = self.curve_every, len(next(iter(recent.values())))
+            ends = np.arange(start + size, start + count + 1, size)
+            if count % size:
+                ends = np.append(ends, start + count)
+            self.recorder.log_curves(ends, {curve: _block_means(values, size) for curve, values in recent.items()})
+        if q_tables is not None:
+            self.recorder.log_snapshot(episode, q_tables)
+            mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
+            distance = float("nan")
+            if self.baseline is not None:
+                distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))
+            # The algorithm's greedy_policy() at this snapshot: greedy in the sum of the tables.
+            self._pending.append((episode, planning.greedy(q_tables.sum(axis=0)), distance))
+        waited = time.monotonic() - self._last_exact
+        if final or len(self._pending) >= EXACT_BATCH or waited >= self.recorder.flush_seconds:
             self._evaluate_pending()
-        self._last_snapshot = episode
 
     def _evaluate_pending(self) -> None:
         """The curves of the queued snapshots: exact success of their greedy policies (in one batch), distance."""
@@ -179,6 +203,9 @@ class RerunCallback(BaseCallback):
         self._read = len(self.model.episode_history)
         self._next_snapshot = (self._read // self.every + 1) * self.every
         self._last_snapshot = None
+        self.recorder.defer(self._start_batch)
+
+    def _start_batch(self) -> None:
         self._pending = []
         self._last_exact = time.monotonic()
 
@@ -186,8 +213,7 @@ class RerunCallback(BaseCallback):
         if len(self.model.episode_history) >= self._next_snapshot:
             if self.recorder is None:  # called without on_training_start
                 self._on_training_start()
-            count = self._collect()
-            self._snapshot(count)
+            count = self._hand_over()
             self._next_snapshot = (count // self.every + 1) * self.every
         return True
 
@@ -195,14 +221,20 @@ class RerunCallback(BaseCallback):
         if self.recorder is None or self.recorder.closed:
             return
         try:
-            count = self._collect()
-            if self._last_snapshot != count:
-                self._snapshot(count)
-            self._evaluate_pending()
+            self._hand_over(final=True)
             self.recorder.flush()
         finally:
             if self._owns:
                 self.recorder.close()
+
+
+def _block_means(values: np.ndarray, size: int) -> np.ndarray:
+    """Means of consecutive blocks of ``size`` values; the last block may be shorter."""
+    if size == 1:
+        return values
+    full = len(values) // size * size
+    means = values[:full].reshape(-1, size).mean(axis=1)
+    return np.append(means, values[full:].mean()) if full < len(values) else means
 
 
 class RerunOutputFormat(KVWriter):

@@ -3,7 +3,9 @@
 A recording holds the map (cell types), the resolved config, and either the sweeps of an exact solve or the
 snapshots and curves of a training run next to the exact baseline, plus a default blueprint that lays the views
 out. Per-snapshot data and curves are buffered and sent in columns (one ``send_columns`` per entity and flush),
-so recording costs little next to training. Every exit path closes the stream, which writes the file's footer.
+and everything that talks to the SDK runs in order on one writer thread, so recording costs little next to
+training (the compiled engine trains without the GIL meanwhile). Every exit path closes the stream, which waits
+for the writer and writes the file's footer.
 
 Entity paths
     ``map`` (annotation context), ``map/cells`` (cell types), ``map/markers`` (outlines of special cells),
@@ -18,11 +20,13 @@ from __future__ import annotations
 import atexit
 import math
 import os
+import queue
 import sys
+import threading
 import time
 import uuid
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -63,6 +67,7 @@ DENSE_SWEEPS = 200  # solve: the value heat map of every sweep up to this one, t
 SWEEP_VALUE_BUDGET = 4_000_000  # solve: at most this many logged values (frames x states) in the heat maps
 FLUSH_SECONDS = 2.0  # train: send buffered snapshots and curves at least this often (0.5 s with a live viewer)
 FLUSH_BYTES = 32 * 2**20  # ... or when this much is buffered
+FLUSH_SNAPSHOTS = 50  # ... or this many snapshots (the writer thread sends them while training goes on)
 FLUSH_TIMEOUT = 10.0  # seconds to wait for the sinks when closing
 
 CURVE_LABELS = {
@@ -241,6 +246,8 @@ class RunRecorder:
         self._pending_snapshots: list[tuple[int, np.ndarray]] = []
         self._pending_bytes = 0
         self._last_flush = time.monotonic()
+        self._flush_queued = False
+        self._lock = threading.RLock()  # the buffers are filled from the caller's thread and the writer's
         self._fast_tensors = True
         self._fast_scalars = True
         self._sweep_frames: list[tuple[int, np.ndarray]] = []
@@ -263,12 +270,19 @@ class RunRecorder:
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        blueprint = self._solve_blueprint() if kind == "solve" else self._train_blueprint()
-        self._open_sinks(blueprint, spawn)
+        self._tasks: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...]] | None] = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        # A daemon thread: an unclosed recorder must not hold up interpreter exit (its atexit close still joins it).
+        self._writer = threading.Thread(target=self._write, name="rltab-rerun", daemon=True)
+        self._writer.start()
         atexit.register(self.close)
         try:
-            self.rec.send_recording_name(f"{kind}: {self.name}")
-            self._log_static(config)
+            if spawn:  # starting a viewer may warn: do it here, where the caller sees the warning
+                self._open_sinks(spawn)
+            else:
+                self.defer(self._open_sinks, spawn)
+            self.defer(self.rec.send_recording_name, f"{kind}: {self.name}")
+            self.defer(self._log_static, config)
         except BaseException:
             self.close()
             raise
@@ -297,7 +311,41 @@ class RunRecorder:
 
     # ----------------------------------------------------------------------------------------------- setup
 
-    def _open_sinks(self, blueprint: rrb.Blueprint, spawn: bool) -> None:
+    def defer(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` on the recorder's writer thread, after everything handed to it before.
+
+        ``RerunCallback`` computes its curves and snapshots there, so the training thread only copies the data.
+        ``close`` waits for all of it; an error is raised again by the next call or by ``close``.
+        """
+        self._raise_error()
+        if self._writer.is_alive() and threading.current_thread() is not self._writer:
+            self._tasks.put((fn, args))
+        else:  # the writer itself, or after close: run it here, in order
+            fn(*args)
+
+    def _write(self) -> None:
+        """The writer thread: run the deferred calls in order until ``close`` sends None; keep the first error."""
+        while (task := self._tasks.get()) is not None:
+            fn, args = task
+            try:
+                fn(*args)
+            except BaseException as exc:  # raised again on the caller's thread
+                self._error = self._error or exc
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _wait(self) -> None:
+        """Wait for the writer thread to finish everything handed to it; re-raise the first error."""
+        if self._writer.is_alive():
+            self._tasks.put(None)
+            self._writer.join()
+        self._raise_error()
+
+    def _open_sinks(self, spawn: bool) -> None:
+        blueprint = self._solve_blueprint() if self.kind == "solve" else self._train_blueprint()
         if spawn and not _has_display():
             warnings.warn(f"no display for a Rerun viewer; recording to {self.path} only", stacklevel=4)
         elif spawn:
@@ -528,13 +576,16 @@ class RunRecorder:
 
     def log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         """The final values heat map, the policy's arrows, Q(s, a) and the summary text."""
+        self.defer(self._log_solution, solution, dict(summary))
+
+    def _log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         self._flush_sweeps(solution.values, solution.iterations)
         self.rec.set_time("iteration", sequence=int(solution.iterations))
         arrows = self._arrows(solution.policy, None)
         if arrows is not None:
             self.rec.log("solve/policy", arrows)
         self.rec.log("solve/q_values", rr.Tensor(np.asarray(solution.q_values), dim_names=("state", "action")))
-        self.log_summary(summary)
+        self._log_summary(summary)
 
     # ----------------------------------------------------------------------------------------------- train
 
@@ -556,8 +607,9 @@ class RunRecorder:
                 f"q_tables has shape {q.shape}; expected ({self.n_tables}, {self.model.n_states}, "
                 f"{self.model.n_actions})"
             )
-        self._pending_snapshots.append((int(episode), q))
-        self._pending_bytes += q.nbytes
+        with self._lock:
+            self._pending_snapshots.append((int(episode), q))
+            self._pending_bytes += q.nbytes
         self._maybe_flush()
 
     def log_curves(
@@ -567,19 +619,21 @@ class RunRecorder:
         episodes = np.asarray(episodes, dtype=np.int64).ravel()
         if episodes.size == 0:
             return
-        for name, values in curves.items():
-            values = np.asarray(values, dtype=np.float64).ravel()
+        arrays = {name: np.asarray(values, dtype=np.float64).ravel() for name, values in curves.items()}
+        for name, values in arrays.items():
             if values.shape != episodes.shape:
                 raise ValueError(f"curve {name!r}: {values.size} values for {episodes.size} episodes")
-            keep = np.isfinite(values)
-            if keep.all():
-                self._buffer_series(f"curves/{name}", "episode", episodes, values, name)
-            elif keep.any():
-                self._buffer_series(f"curves/{name}", "episode", episodes[keep], values[keep], name)
-        if self._baseline_success is not None and ("eval_success" in curves or "exact_success" in curves):
-            ends = np.unique(episodes[[0, -1]])
-            values = np.full(ends.size, self._baseline_success)
-            self._buffer_series("curves/baseline_success", "episode", ends, values, "baseline_success")
+        with self._lock:
+            for name, values in arrays.items():
+                keep = np.isfinite(values)
+                if keep.all():
+                    self._buffer_series(f"curves/{name}", "episode", episodes, values, name)
+                elif keep.any():
+                    self._buffer_series(f"curves/{name}", "episode", episodes[keep], values[keep], name)
+            if self._baseline_success is not None and ("eval_success" in curves or "exact_success" in curves):
+                ends = np.unique(episodes[[0, -1]])
+                values = np.full(ends.size, self._baseline_success)
+                self._buffer_series("curves/baseline_success", "episode", ends, values, "baseline_success")
         self._maybe_flush()
 
     def log_scalars(self, step: int, scalars: Mapping[str, float], prefix: str = "logs") -> None:
@@ -589,7 +643,8 @@ class RunRecorder:
             if math.isfinite(value):
                 parts = [rr.escape_entity_path_part(p) for p in str(key).split("/") if p]
                 path = "/".join([prefix, *parts])
-                self._buffer_series(path, "step", np.array([int(step)]), np.array([value]), str(key), curve=False)
+                with self._lock:
+                    self._buffer_series(path, "step", np.array([int(step)]), np.array([value]), str(key), False)
         self._maybe_flush()
 
     def _buffer_series(
@@ -608,19 +663,35 @@ class RunRecorder:
 
     def log_summary(self, summary: Mapping[str, Any]) -> None:
         """The final summary as a markdown table (static: shown at every time)."""
+        self.defer(self._log_summary, dict(summary))
+
+    def _log_summary(self, summary: Mapping[str, Any]) -> None:
         text = summary_markdown(summary, f"Summary: {self.name}")
         self.rec.log("summary", rr.TextDocument(text, media_type="text/markdown"), static=True)
 
     def _maybe_flush(self) -> None:
-        if self._pending_bytes >= FLUSH_BYTES or time.monotonic() - self._last_flush >= self.flush_seconds:
-            self.flush()
+        with self._lock:
+            due = not self._flush_queued and (
+                self._pending_bytes >= FLUSH_BYTES
+                or len(self._pending_snapshots) >= FLUSH_SNAPSHOTS
+                or time.monotonic() - self._last_flush >= self.flush_seconds
+            )
+            self._flush_queued |= due
+        if due:
+            self.defer(self._send)
 
     def flush(self) -> None:
-        """Send the buffered snapshots and curves to the recording now."""
-        self._last_flush = time.monotonic()
-        snapshots, self._pending_snapshots = self._pending_snapshots, []
-        series, self._pending_series = self._pending_series, {}
-        self._pending_bytes = 0
+        """Send the buffered snapshots and curves: on the writer thread, after everything handed to it before."""
+        with self._lock:
+            self._flush_queued = True
+        self.defer(self._send)
+
+    def _send(self) -> None:
+        """The writer's side of ``flush``: the buffers in columns, one ``send_columns`` per entity."""
+        with self._lock:
+            snapshots, self._pending_snapshots = self._pending_snapshots, []
+            series, self._pending_series = self._pending_series, {}
+            self._pending_bytes, self._flush_queued, self._last_flush = 0, False, time.monotonic()
         if snapshots:
             episodes = np.array([episode for episode, _ in snapshots], dtype=np.int64)
             tables = np.stack([q for _, q in snapshots])  # (k, n_tables, S, A)
@@ -739,15 +810,18 @@ class RunRecorder:
         atexit.unregister(self.close)
         try:
             if self.kind == "solve":
-                self._flush_sweeps()
+                self.defer(self._flush_sweeps)
             self.flush()
         finally:
             try:
-                self.rec.flush(timeout_sec=FLUSH_TIMEOUT)
-            except Exception as exc:  # a live viewer that never connected: the file sink is still written
-                warnings.warn(f"Rerun: {exc}", stacklevel=2)
+                self._wait()
             finally:
-                self.rec.disconnect()
+                try:
+                    self.rec.flush(timeout_sec=FLUSH_TIMEOUT)
+                except Exception as exc:  # a live viewer that never connected: the file sink is still written
+                    warnings.warn(f"Rerun: {exc}", stacklevel=2)
+                finally:
+                    self.rec.disconnect()
 
     def __enter__(self) -> RunRecorder:
         return self

@@ -420,12 +420,16 @@ def _check_train_recording(model, callback, path: Path) -> None:
     history = model.episode_history
     count = len(history.returns)
     assert count > 200
+    # Curves: means over blocks of curve_every (every // 10 = 10) episodes, at each block's last episode.
+    size = callback.curve_every
+    assert size == 10
+    ends = [*range(size, count + 1, size)] + ([count] if count % size else [])
     times, returns = scalars(path, "/curves/episode_return")
-    assert list(times) == list(range(1, count + 1))
-    np.testing.assert_array_equal(returns, history.returns)
-    np.testing.assert_array_equal(scalars(path, "/curves/episode_length")[1], history.lengths)
-    np.testing.assert_allclose(scalars(path, "/curves/epsilon")[1], history.epsilons)
-    np.testing.assert_allclose(scalars(path, "/curves/td_error")[1], history.td_errors)
+    assert list(times) == ends
+    for name, values in (("episode_return", history.returns), ("episode_length", history.lengths),
+                         ("epsilon", history.epsilons), ("td_error", history.td_errors)):  # fmt: skip
+        blocks = [values[end - size : end] if end % size == 0 else values[end - end % size : end] for end in ends]
+        np.testing.assert_allclose(scalars(path, f"/curves/{name}")[1], [block.mean() for block in blocks])
 
     paths = ["/learned/q_table"] if model.q_tables.shape[0] == 1 else ["/learned/q_table/a", "/learned/q_table/b"]
     for index, entity in enumerate(paths):
@@ -460,6 +464,20 @@ def test_train_recording_double_q_tables(tmp_path: Path) -> None:
     model, callback, path, _ = _learn_with_callback(tmp_path, algorithm="DoubleQLearning")
     assert model.q_tables.shape[0] == 2
     _check_train_recording(model, callback, path)
+
+
+def test_train_recording_every_episode_with_curve_every_one(tmp_path: Path) -> None:
+    import rltab
+
+    env, _, baseline = frozen_lake()
+    model = rltab.QLearning("TabularPolicy", env, seed=0)
+    path = tmp_path / "all.rrd"
+    model.learn(total_timesteps=3_000, callback=RerunCallback(path, every=50, baseline=baseline, curve_every=1))
+    history = model.episode_history
+    times, returns = scalars(path, "/curves/episode_return")
+    assert list(times) == list(range(1, len(history) + 1))
+    np.testing.assert_array_equal(returns, history.returns)
+    np.testing.assert_array_equal(scalars(path, "/curves/episode_length")[1], history.lengths)
 
 
 def test_train_recording_second_learn_gets_its_own_file(tmp_path: Path) -> None:
@@ -506,4 +524,4 @@ def test_train_recording_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     names = entities(path)
     assert {"/learned/q_table", "/learned/values", "/learned/policy", "/optimal/values", "/config", "/summary"} <= names
     assert {"/curves/eval_success", "/curves/exact_success", "/curves/episode_return"} <= names
-    assert len(scalars(path, "/curves/episode_return")[0]) == 2000
+    assert list(scalars(path, "/curves/episode_return")[0]) == list(range(10, 2001, 10))  # blocks of every // 10
