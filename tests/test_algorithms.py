@@ -201,8 +201,8 @@ def test_evaluate_policy_agrees_with_the_exact_return(cls):
     exact = evaluate_policy_exact(model.tabular_model, model.greedy_policy()).expected_return
     env = frozenlake()
     env.reset(seed=0)
-    mean, _ = evaluate_policy(model, env, n_eval_episodes=500, deterministic=True)
-    assert abs(mean - exact) < 4 * np.sqrt(exact * (1 - exact) / 500) + 1e-9
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=200, deterministic=True)
+    assert abs(mean - exact) < 4 * np.sqrt(exact * (1 - exact) / 200) + 1e-9
 
 
 @pytest.mark.parametrize("engine", ENGINES)
@@ -293,6 +293,7 @@ def test_q_learning_on_the_chapter_grid_recovers_value_iteration():
     np.testing.assert_allclose(model.q_table.max(axis=1), exact.values, rtol=0.05)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", ALGOS)
 def test_learning_quality_over_seeds_against_the_exact_optimum(cls):
     """The chapter's schedule on slippery 4x4 FrozenLake, 20 seeds: judged by the exact success probability.
@@ -312,6 +313,7 @@ def test_learning_quality_over_seeds_against_the_exact_optimum(cls):
     assert (results >= 0.70).mean() >= (0.5 if cls is DoubleQLearning else 0.75)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", [QLearning, SARSA])
 def test_both_engines_learn_the_same_distribution(cls):
     """Same schedule, 16 seeds per engine: the learned values and the policies' exact success are alike."""

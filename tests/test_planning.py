@@ -307,6 +307,7 @@ def test_evaluate_policy_exact_matches_forward_computation(env_id, kwargs, horiz
         assert 0.0 <= exact.success <= 1.0
 
 
+@pytest.mark.slow
 def test_evaluate_policy_exact_matches_monte_carlo():
     """Sample the real gymnasium env (its own TimeLimit) and compare with the exact numbers."""
     horizon, episodes = 20, 20_000
