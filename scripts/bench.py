@@ -5,6 +5,7 @@ Run from the repository root:
     python scripts/bench.py               # the full run (about 3 minutes on 2 cores)
     python scripts/bench.py --quick       # a short smoke run
     python scripts/bench.py --repeats 9   # more repeats per figure
+    python scripts/bench.py --only startup train-startup   # some sections only
 
 Every figure is the median over ``--repeats`` runs; baselines and the rltab measurements they are compared
 with are interleaved repeat by repeat, so drift of a shared machine hits both alike. Ratios are computed from
@@ -19,6 +20,7 @@ import gc
 import io
 import os
 import platform
+import resource
 import shutil
 import statistics
 import subprocess
@@ -527,10 +529,14 @@ def rltab_command() -> list[str]:
     return [found] if found else [sys.executable, "-m", "rltab"]
 
 
-def wall(command: list[str]) -> float:
+def wall(command: list[str], check: bool = True) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of the child process) of running ``command``."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.perf_counter() - start
+    subprocess.run(command, cwd=ROOT, check=check, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    elapsed = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return elapsed, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
 
 
 def bench_startup(report: Report, repeats: int, quick: bool) -> None:
@@ -546,6 +552,7 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
         tasks = {
             "python": lambda: wall([sys.executable, "-c", "pass"]),
             "help": lambda: wall([*rltab, "--help"]),
+            "bad": lambda: wall([*rltab, "train", "configs/frozenlake.yaml", "--set", "algo.gamma=2"], check=False),
             "plain": lambda: wall(solve("--no-rerun")),
             "rerun": lambda: wall(solve()),
         }
@@ -553,21 +560,62 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
         if on_path and Path(on_path).resolve() != Path(rltab[0]).resolve():
             tasks["path"] = lambda: wall([on_path, "--help"])
         runs = interleaved(repeats, tasks)
-    base, t_help, t_plain, t_rerun = (median(runs[name]) for name in ("python", "help", "plain", "rerun"))
-    report.row("8", "python -c pass (interpreter start-up)", seconds(base))
-    report.row("8a", "rltab --help", seconds(t_help), t_help / base, "row 8")
-    report.row("8b", "rltab solve configs/grid3.yaml --no-rerun", seconds(t_plain), t_plain / base, "row 8")
-    report.row(
-        "8c", "rltab solve configs/grid3.yaml (with recording.rrd)", seconds(t_rerun), t_rerun / t_plain, "row 8b"
+    (base, t_help, t_bad, t_plain, t_rerun), (c_base, c_help, c_bad, c_plain, c_rerun) = (
+        [median([r[i] for r in runs[n]]) for n in ("python", "help", "bad", "plain", "rerun")] for i in (0, 1)
     )
+    report.row("8", "python -c pass (interpreter start-up)", seconds(base))
+    report.row("8a", "rltab --help", seconds(t_help), t_help / base, "row 8", c_help / c_base)
+    report.row("8e", "rltab train with a bad config value (exit 2)", seconds(t_bad), t_bad / t_help, "row 8a",
+               c_bad / c_help)  # fmt: skip
+    report.row("8b", "rltab solve configs/grid3.yaml --no-rerun", seconds(t_plain), t_plain / base, "row 8",
+               c_plain / c_base)  # fmt: skip
+    report.row("8c", "rltab solve configs/grid3.yaml (with recording.rrd)", seconds(t_rerun), t_rerun / t_plain,
+               "row 8b", c_rerun / c_plain)  # fmt: skip
     if "path" in runs:
-        t_path = median(runs["path"])
+        t_path = median([r[0] for r in runs["path"]])
         report.row("8d", f"rltab --help through PATH ({on_path})", seconds(t_path), t_path / t_help, "row 8a")
     report.goal("rltab --help < 0.3 s", seconds(t_help), t_help < 0.3)
     report.goal("rltab solve grid3 --no-rerun < 0.5 s", seconds(t_plain), t_plain < 0.5)
+    report.goal("rltab solve grid3 with its recording ≤ 0.6 s", seconds(t_rerun), t_rerun <= 0.6)
+    ratio = t_bad / t_help
+    report.goal("a bad train config fails about as fast as --help (≤ 1.5×)", f"{ratio:.2f}×", ratio <= 1.5)
+
+
+# ----------------------------------------------------------------------------------------------- 9. train budget
+def bench_train_startup(report: Report, repeats: int, quick: bool) -> None:
+    """The whole ``rltab train configs/frozenlake.yaml`` process against the floor every SB3 command pays."""
+    rltab = rltab_command()
+    log(f"row 9: whole-process rltab train configs/frozenlake.yaml vs import stable_baselines3, {repeats} repeats")
+    with tempfile.TemporaryDirectory(prefix="rltab-bench-") as tmp:
+        counter = iter(range(10**9))
+
+        def train() -> tuple[float, float]:
+            return wall([*rltab, "train", "configs/frozenlake.yaml", "--quiet", "--out", f"{tmp}/t{next(counter)}"])
+
+        train()  # numba's cache and the file cache warm, as for any run after the first
+        runs = interleaved(repeats, {"floor": lambda: wall([sys.executable, "-c", "import stable_baselines3"]),
+                                     "train": train})  # fmt: skip
+    (floor, whole), (c_floor, c_whole) = ([median([r[i] for r in runs[n]]) for n in ("floor", "train")] for i in (0, 1))
+    report.row("9", 'python -c "import stable_baselines3" (the floor of any SB3 command)', seconds(floor))
+    report.row(
+        "9a", "rltab train configs/frozenlake.yaml, whole process, with its recording",
+        f"{seconds(whole)} (+{seconds(whole - floor)}; CPU time +{seconds(c_whole - c_floor)})", whole / floor,
+        "row 9", c_whole / c_floor,
+    )  # fmt: skip
+    report.goal("rltab train frozenlake ≤ floor + 1.0 s", f"+{seconds(whole - floor)}", whole - floor <= 1.0)
 
 
 # ----------------------------------------------------------------------------------------------- main
+SECTIONS = {
+    "engines": bench_engines,
+    "many": bench_many,
+    "rerun": bench_rerun,
+    "planning": bench_planning,
+    "startup": bench_startup,
+    "train-startup": bench_train_startup,
+}
+
+
 def render(report: Report, started: float, repeats: int, quick: bool) -> str:
     lines = [
         "## rltab benchmarks" + (" (--quick smoke run)" if quick else ""),
@@ -575,7 +623,8 @@ def render(report: Report, started: float, repeats: int, quick: bool) -> str:
         f"Machine: {machine_line()}",
         "",
         f"Medians over {repeats} repeat(s), baseline and measurement interleaved; ratios from medians measured in "
-        "this run. Ratio: by wall time (the figures); ratio (CPU time): by CPU time of this process, all threads, "
+        "this run. Ratio: by wall time (the figures); ratio (CPU time): by CPU time of this process (rows 8-9: of the "
+        "command run), all threads, "
         "which a busy shared machine disturbs less.",
         "",
         "| # | what | median | ratio | ratio (CPU time) | vs |",
@@ -602,6 +651,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a short smoke run (small workloads, 1 repeat)")
     parser.add_argument("--repeats", type=int, default=None, metavar="N", help="repeats per figure (default 5)")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        choices=list(SECTIONS),
+        help="run only these sections",
+    )
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 5)
     if repeats < 1:
@@ -610,8 +665,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     report = Report()
     load_before = load_average()
-    for section in (bench_engines, bench_many, bench_rerun, bench_planning, bench_startup):
-        section(report, repeats, args.quick)
+    for name in args.only or list(SECTIONS):
+        SECTIONS[name](report, repeats, args.quick)
     report.notes.append(f"load average (1 min) before the run: {load_before}, after: {load_average()}")
     print(render(report, started, repeats, args.quick))
     return 0
