@@ -23,6 +23,20 @@ def rltab(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.fixture
+def rltab_here(capsys, monkeypatch):
+    """The command line run in this process, which imports torch once for every test that uses it."""
+    from rltab.cli import main
+
+    def run(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+        monkeypatch.chdir(cwd)
+        status = main(list(args))
+        captured = capsys.readouterr()
+        return subprocess.CompletedProcess(["rltab", *args], status, captured.out, captured.err)
+
+    return run
+
+
 @pytest.fixture(scope="module")
 def chapter_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
     out = tmp_path_factory.mktemp("train") / "run"
@@ -79,18 +93,18 @@ def test_model_zip_reloads_with_the_learned_policy(chapter_run):
     assert "rollout/ep_rew_mean" in header
 
 
-def test_eval_reports_the_same_exact_success(chapter_run):
+def test_eval_reports_the_same_exact_success(chapter_run, rltab_here):
     _, out = chapter_run
     summary = json.loads((out / "summary.json").read_text())
     for target in (out, out / "model.zip"):
-        result = rltab("eval", str(target), "--episodes", "200")
+        result = rltab_here("eval", str(target), "--episodes", "200")
         assert result.returncode == 0, result.stderr
         assert f"Exact success within 100 steps: {summary['exact_success_rate']:.4f}" in result.stdout
 
 
-def test_same_seed_same_results_and_seed_flag(tmp_path):
+def test_same_seed_same_results_and_seed_flag(tmp_path, rltab_here):
     short = ("--no-rerun", "--set", "train.episodes=500", "--set", "eval.every=500")
-    runs = [rltab("train", "configs/frozenlake.yaml", *short, "--out", str(tmp_path / n), *extra)
+    runs = [rltab_here("train", "configs/frozenlake.yaml", *short, "--out", str(tmp_path / n), *extra)
             for n, extra in (("a", ()), ("b", ()), ("c", ("--seed", "5")))]  # fmt: skip
     assert all(r.returncode == 0 for r in runs), [r.stderr for r in runs]
     summaries = [json.loads((tmp_path / n / "summary.json").read_text()) for n in "abc"]
@@ -103,9 +117,9 @@ def test_same_seed_same_results_and_seed_flag(tmp_path):
     assert summaries[0]["eval_curve"] == summaries[1]["eval_curve"]
 
 
-def test_q_learning_on_the_grid_recovers_the_optimal_policy(tmp_path):
+def test_q_learning_on_the_grid_recovers_the_optimal_policy(tmp_path, rltab_here):
     """Practice problem (f): the learned greedy policy is value iteration's (gamma 0.9), state for state."""
-    result = rltab("train", "configs/grid3_qlearning.yaml", "--no-rerun", "--out", str(tmp_path / "f"))
+    result = rltab_here("train", "configs/grid3_qlearning.yaml", "--no-rerun", "--out", str(tmp_path / "f"))
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "f" / "summary.json").read_text())
     assert summary["policy"] == summary["baseline_policy"] == [1, 2, 2, 1, 2, 2, 1, 1, 1]
@@ -119,10 +133,10 @@ def test_train_refuses_a_solve_only_config_without_writing_anything(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
-def test_eval_refuses_a_corrupt_model(tmp_path):
+def test_eval_refuses_a_corrupt_model(tmp_path, rltab_here):
     bad = tmp_path / "model.zip"
     bad.write_bytes(b"not a zip")
-    result = rltab("eval", str(bad))
+    result = rltab_here("eval", str(bad))
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and str(bad) in result.stderr and "Traceback" not in result.stderr
 
@@ -156,11 +170,11 @@ def test_ctrl_c_saves_the_model_and_a_valid_recording(tmp_path, engine):
     assert stdout.rstrip().endswith(f"Run saved to {out}")
 
 
-def test_a_run_never_overwrites_another(tmp_path):
+def test_a_run_never_overwrites_another(tmp_path, rltab_here):
     config = tmp_path / "grid.yaml"
     config.write_text((ROOT / "configs" / "grid3_qlearning.yaml").read_text())
-    first = rltab("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
-    second = rltab("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
+    first = rltab_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
+    second = rltab_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
     assert first.returncode == second.returncode == 0
     dirs = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert len(dirs) == 2 and all(d.startswith("grid-") for d in dirs)
@@ -187,7 +201,7 @@ def test_refusals_leave_no_run_directory(tmp_path, args, key):
     assert not out.exists()
 
 
-def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
+def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path, rltab_here):
     result = rltab("sweep", "configs/frozenlake.yaml", "--seeds", "4", "--set", "train.episodes=1000",
                    "--out", str(tmp_path / "s"))  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -195,7 +209,7 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
     assert summary["seeds"] == [0, 1, 2, 3] and len(summary["exact_success_rate"]) == 4
     assert summary["optimal_success_rate"] == pytest.approx(0.7442, abs=5e-5)
     assert len(summary["curve_episodes"]) == 10
-    single = rltab("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set", "train.episodes=1000",
+    single = rltab_here("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set", "train.episodes=1000",
                    "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
