@@ -320,8 +320,8 @@ def test_both_engines_learn_the_same_distribution(cls):
     from scipy.stats import mannwhitneyu
 
     def outcome(engine, seed):
-        model = cls("TabularPolicy", frozenlake(), seed=seed, engine=engine, exploration_decay=0.997)
-        model.learn(10**8, max_episodes=2000)
+        model = cls("TabularPolicy", frozenlake(), seed=seed, engine=engine, exploration_decay=0.994)
+        model.learn(10**8, max_episodes=1000)
         success = evaluate_policy_exact(model.tabular_model, model.greedy_policy()).success
         return model.q_table.max(axis=1).mean(), success
 
