@@ -213,6 +213,8 @@ class RunRecorder:
 
     Use the constructors ``for_solve`` and ``for_train``, and always ``close()`` (or use it as a context manager;
     an unclosed recorder is closed at interpreter exit). Training data is buffered: ``flush()`` sends it now.
+    Everything that talks to the SDK runs in order on the recorder's writer thread (``defer`` queues more work
+    there); ``close()`` waits for it and raises a failure of that work again.
     """
 
     def __init__(

@@ -334,6 +334,22 @@ def test_recording_valid_after_exception(tmp_path: Path) -> None:
     assert len(scalars(path, "/curves/episode_return")[0]) == 2
 
 
+def test_writer_thread_keeps_order_and_raises_its_failure_on_close(tmp_path: Path) -> None:
+    """Work deferred to the writer thread runs in order after what was logged before; its error reaches close."""
+    _, model, baseline = frozen_lake()
+    path = tmp_path / "deferred.rrd"
+    recorder = RunRecorder.for_train(path, model, None, baseline)
+    recorder.log_curves([1, 2], {"episode_return": [0.0, 1.0]})
+    recorder.defer(recorder.log_curves, [3], {"episode_return": [0.5]})
+    recorder.defer(lambda: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        recorder.close()
+    assert recorder.closed
+    verify(path)
+    times, returns = scalars(path, "/curves/episode_return")
+    assert list(times) == [1, 2, 3] and list(returns) == [0.0, 1.0, 0.5]
+
+
 def test_recording_valid_after_keyboard_interrupt(tmp_path: Path) -> None:
     _, model, _ = frozen_lake()
     path = tmp_path / "interrupt.rrd"
