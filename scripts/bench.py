@@ -160,6 +160,7 @@ def machine_line() -> str:
         f"SciPy {version('scipy')}",
         f"gymnasium {version('gymnasium')}",
         f"SB3 {version('stable_baselines3')}",
+        f"torch {version('torch')}",
         f"rerun-sdk {version('rerun-sdk')}",
         f"rltab {version('rltab')}",
     ]
