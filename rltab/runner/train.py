@@ -130,12 +130,12 @@ def run_train(
     from rltab.callbacks import PeriodicEvaluation
     from rltab.engine.compiled import UNLIMITED, load_kernel
 
-    preloaded()  # before the algorithm can refuse the config: exiting while that thread is in LLVM may crash
     seed = config.train.seed
     try:
         algorithm = build_algorithm(config, env, seed)
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
+    preloaded()
     if config.algo.engine != "python" and algorithm.simulable() is None:
         load_kernel()  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
