@@ -5,9 +5,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import sys
-import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -59,33 +57,6 @@ def training_env(config: Config, source: str) -> gym.Env | TabularVecEnv:
     return TabularVecEnv([make_env(config.env, source) for _ in range(config.env.n_envs)])
 
 
-def preload(kernel: bool, recording: bool) -> Callable[[], None]:
-    """Load numba's cached kernel and import Rerun on a thread while the caller imports torch and SB3; the parts
-    that release the GIL (LLVM, file reads) overlap. Returns a function that waits for it and raises its error."""
-    errors: list[BaseException] = []
-
-    def load() -> None:
-        try:
-            if kernel:
-                from rltab.engine.compiled import load_kernel
-
-                load_kernel()
-            if recording:
-                import rltab.recording  # noqa: F401
-        except BaseException as exc:  # raised again by the caller
-            errors.append(exc)
-
-    thread = threading.Thread(target=load, name="rltab-preload", daemon=True)
-    thread.start()
-
-    def wait() -> None:
-        thread.join()
-        if errors:
-            raise errors[0]
-
-    return wait
-
-
 def check_formats(config: Config, source: str) -> None:
     """Refuse SB3 logger formats whose optional package is not installed, naming the extra that provides it."""
     for name in config.logging.formats:
@@ -115,8 +86,6 @@ def run_train(
     check_formats(config, config_path)
     check_out(out)
     eval_env, model = make_model(config.env, config_path)  # the env the model was read from evaluates too
-    recording = rerun and config.logging.rerun
-    preloaded = preload(kernel=config.algo.engine != "python", recording=recording)  # while torch loads here
     horizon = model.time_limit or config.eval.horizon
     env = training_env(config, config_path)
 
@@ -135,7 +104,6 @@ def run_train(
         algorithm = build_algorithm(config, env, seed)
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
-    preloaded()
     if config.algo.engine != "python" and algorithm.simulable() is None:
         load_kernel()  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
@@ -145,7 +113,7 @@ def run_train(
     logger = configure(str(run_dir), formats)
     recorder = None
     callbacks: list[Any] = []
-    if recording:
+    if rerun and config.logging.rerun:
         from rltab.callbacks import RerunCallback, RerunOutputFormat
         from rltab.recording import RunRecorder
 
