@@ -1,16 +1,16 @@
 """TabularAlgorithm: the one learn loop of every tabular TD method, on SB3's ``BaseAlgorithm``.
 
-A subclass only names its TD target (``rltab.engine.targets``). Training runs on one of two engines with the
-same semantics: ``"python"`` steps the real (vectorised) gymnasium envs through SB3's standard loop, calling
-callbacks after every env step; ``"compiled"`` simulates the env from its TabularModel in numba
-(``rltab.engine.compiled``) and calls callbacks once per chunk of ``chunk_episodes`` episodes. ``"auto"`` picks
-the compiled engine when the env is fully described by its model and every callback is chunk-safe.
+A subclass only names its TD target (``rltab.engine.core``). This class keeps SB3's plumbing (set-up, seeding,
+save/load, predict, callbacks, logger) and hands training to an engine (``rltab.algos.engines``), both running the
+same TD core: ``"python"`` steps the real (vectorised) gymnasium envs through SB3's standard loop, calling
+callbacks after every env step; ``"compiled"`` simulates the env from its TabularModel in numba and calls
+callbacks once per chunk of ``chunk_episodes`` episodes. ``"auto"`` picks the compiled engine when the env is
+fully described by its model and every callback is chunk-safe.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
@@ -22,33 +22,18 @@ from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from rltab import planning
+from rltab.algos.engines import CompiledEngine, PythonEngine
 from rltab.algos.history import EpisodeHistory
 from rltab.algos.policy import TabularPolicy
-from rltab.algos.progress import TabularProgressBar, is_chunk_safe, is_empty
-from rltab.engine import targets
-from rltab.engine.compiled import (
-    UNLIMITED,
-    ChunkInterrupted,
-    ChunkResult,
-    Dynamics,
-    EnvState,
-    linear_epsilon,
-    run_chunk,
-    why_not_simulable,
-)
-from rltab.engine.compiled import Schedule as Exploration
+from rltab.algos.progress import TabularProgressBar, is_chunk_safe
+from rltab.engine import core
+from rltab.engine.compiled import why_not_simulable
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.errors import RltabError
 from rltab.model import TabularModel, check_tabular, from_env
 
 Engine = Literal["auto", "python", "compiled"]
-EPISODE_STEP_CAP = 10_000  # compiled chunks of envs without a time limit: steps allowed per episode of the chunk
-
-
-def _constant_value(schedule: Schedule) -> float | None:
-    """The value of an SB3 constant schedule (so the loop need not call it every step), else None."""
-    inner = getattr(schedule, "value_schedule", schedule)
-    return float(inner.val) if isinstance(inner, ConstantSchedule) else None
+ENGINES = {engine.name: engine for engine in (PythonEngine(), CompiledEngine())}
 
 
 class TabularAlgorithm(BaseAlgorithm):
@@ -68,7 +53,7 @@ class TabularAlgorithm(BaseAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[TabularPolicy]]] = {"TabularPolicy": TabularPolicy}
     policy: TabularPolicy
-    target: ClassVar[targets.TDTarget] = targets.Q_LEARNING
+    target: ClassVar[core.TDTarget] = core.Q_LEARNING
     n_tables: ClassVar[int] = 1
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
@@ -134,11 +119,12 @@ class TabularAlgorithm(BaseAlgorithm):
         self.algorithm = type(self).__name__  # saved with the model, so rltab.algos.load_model finds the class
         self.env_spec = self._spec_of(self.env)
         self.episode_history = EpisodeHistory()
-        self._rng: np.random.Generator | None = None
+        self._rng: np.random.Generator | None = None  # training: behaviour policy, Double Q's coin, simulation
+        self._predict_rng: np.random.Generator | None = None  # predict(deterministic=False): never the training one
         self._tabular_model: TabularModel | None = None
         self._env_state: EnvState | None = None  # the running episodes, carried across learn calls
         self._env_state_engine: str | None = None
-        self._episode_budget = 0
+        self._episode_budget = 0  # episodes to reach in this learn call (0: no episode budget)
         if engine == "compiled" and self.env is not None:
             reason = self.simulable()
             if reason:
@@ -169,7 +155,10 @@ class TabularAlgorithm(BaseAlgorithm):
         self._setup_lr_schedule()
         BaseAlgorithm.set_random_seed(self, self.seed)
         if self._rng is None:
-            self._rng = np.random.default_rng(self.seed)
+            self._seed_generators(self.seed)
+        self.exploration_schedule = core.Exploration.of(
+            self.exploration_initial_eps, self.exploration_final_eps, self.exploration_decay, self.exploration_fraction
+        )
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, n_tables=self.n_tables, **self.policy_kwargs
         ).to(self.device)
@@ -178,7 +167,12 @@ class TabularAlgorithm(BaseAlgorithm):
         """Seed SB3's generators, the env and rltab's own generator (behaviour policy and simulation)."""
         super().set_random_seed(seed)
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
+            self._seed_generators(seed)
+
+    def _seed_generators(self, seed: int | None) -> None:
+        """Training and ``predict`` get independent streams, so evaluating between learn calls changes nothing."""
+        training, predicting = np.random.SeedSequence(seed).spawn(2) if seed is None else (seed, [seed, 1])
+        self._rng, self._predict_rng = np.random.default_rng(training), np.random.default_rng(predicting)
 
     def _excluded_save_params(self) -> list[str]:
         # The running episodes belong to the env they ran in, which is not saved.
@@ -225,26 +219,6 @@ class TabularAlgorithm(BaseAlgorithm):
         return self._tabular_model
 
     # ----------------------------------------------------------------------------------------------- acting
-    def _behaviour_policy(self) -> Callable[[int, float], int]:
-        """Epsilon-greedy on the sum of the tables, greedy ties broken uniformly at random.
-
-        Returned as a closure over the tables and the generator: the python engine calls it every step.
-        """
-        random, n_actions, tables = self._rng.random, int(self.action_space.n), self.q_tables
-        single = tables[0] if self.n_tables == 1 else None
-
-        def behaviour(state: int, epsilon: float) -> int:
-            if random() < epsilon:
-                return min(int(random() * n_actions), n_actions - 1)
-            row = single[state].tolist() if single is not None else tables[:, state].sum(0).tolist()
-            best = max(row)
-            if row.count(best) == 1:
-                return row.index(best)
-            ties = [a for a, value in enumerate(row) if value == best]
-            return ties[min(int(random() * len(ties)), len(ties) - 1)]
-
-        return behaviour
-
     def predict(
         self,
         observation: np.ndarray | int,
@@ -252,12 +226,13 @@ class TabularAlgorithm(BaseAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Greedy (``deterministic=True``, ties to the lowest index) or the epsilon-greedy behaviour policy."""
+        """Greedy (``deterministic=True``, ties to the lowest index) or the epsilon-greedy behaviour policy, drawn
+        from a generator of its own (training's stream is left as it was)."""
         if deterministic:
             return self.policy.predict(observation, state, episode_start, deterministic=True)
-        behaviour = self._behaviour_policy()
+        tables, epsilon, rng = self.q_tables, self.exploration_rate, self._predict_rng
         states = np.asarray(observation, dtype=np.int64)
-        actions = np.array([behaviour(int(s), self.exploration_rate) for s in states.reshape(-1)])
+        actions = np.array([core.PYTHON.behaviour(tables, int(s), epsilon, rng) for s in states.reshape(-1)])
         return (actions.reshape(states.shape) if states.ndim else actions[0:1].reshape(())), state
 
     # ----------------------------------------------------------------------------------------------- engines
@@ -289,25 +264,21 @@ class TabularAlgorithm(BaseAlgorithm):
             return "compiled"
         return "python" if reason or not is_chunk_safe(callback) else "compiled"
 
-    def _progress(self) -> float:
-        """Fraction of training done, as SB3 counts it: by episodes under an episode budget, else by timesteps.
+    def _clock(self) -> core.Clock:
+        """Training's progress as SB3 counts it (``num_timesteps / total_timesteps``), or by episodes when the
+        episode budget is the only one (``total_timesteps`` at least ``UNLIMITED``)."""
+        by_episodes = bool(self._episode_budget) and self._total_timesteps >= core.UNLIMITED
+        total = self._episode_budget if by_episodes else max(1, self._total_timesteps)
+        return core.Clock(self.num_timesteps, self._episode_num, float(total), by_episodes)
 
-        ``learn(reset_num_timesteps=False)`` continues the fraction (and so the schedules) where it was.
-        """
-        if self._episode_budget:
-            return min(1.0, self._episode_num / self._episode_budget)
-        return min(1.0, self.num_timesteps / max(1, self._total_timesteps))
+    @property
+    def _episode_limit(self) -> int:
+        return self._episode_budget or core.UNLIMITED
 
-    def _progress_rates(self) -> tuple[float, float]:
-        """How much one step and one episode advance ``_progress``."""
-        if self._episode_budget:
-            return 0.0, 1.0 / self._episode_budget
-        return 1.0 / max(1, self._total_timesteps), 0.0
-
-    def _exploration(self) -> Exploration:
-        return Exploration.of(
-            self.exploration_initial_eps, self.exploration_final_eps, self.exploration_decay, self.exploration_fraction
-        )
+    def constant_learning_rate(self) -> float | None:
+        """The value of an SB3 constant schedule (so a loop need not call it every step), else None."""
+        inner = getattr(self.lr_schedule, "value_schedule", self.lr_schedule)
+        return float(inner.val) if isinstance(inner, ConstantSchedule) else None
 
     def learn(
         self,
@@ -335,165 +306,17 @@ class TabularAlgorithm(BaseAlgorithm):
             self.exploration_rate = self.exploration_initial_eps
             self.episode_history = EpisodeHistory()
         self._episode_budget = self._episode_num + max_episodes if max_episodes is not None else 0
-        self._current_progress_remaining = 1.0 - self._progress()
+        self._current_progress_remaining = 1.0 - core.PYTHON.progress(self._clock(), 0, 0)
         self.engine_used = self._select_engine(callback)
         self._last_dump = self._episode_num
         callback.on_training_start(locals(), globals())
         try:
-            if self.engine_used == "compiled":
-                self._learn_compiled(callback, total_timesteps, log_interval)
-            else:
-                self._learn_python(callback, total_timesteps, log_interval)
+            callback.on_rollout_start()
+            ENGINES[self.engine_used].run(self, callback, total_timesteps, log_interval)
+            callback.on_rollout_end()
         finally:  # also on Ctrl-C: callbacks flush and close what they hold
             callback.on_training_end()
         return self
-
-    def _learn_python(self, callback: BaseCallback, total_timesteps: int, log_interval: int) -> None:
-        """SB3's standard loop over a VecEnv: one ``env.step`` of all envs, then one callback call."""
-        env = self.env
-        assert env is not None and self._last_obs is not None
-        if self._env_state is None or self._env_state_engine != "python":
-            if self._env_state is not None:  # the compiled engine ran last: the real envs must start afresh
-                self._last_obs = env.reset()
-            self._env_state = EnvState(np.asarray(self._last_obs))
-        state, self._env_state_engine = self._env_state, "python"
-        n_envs = env.num_envs
-        tables = self.q_tables
-        views = list(tables)  # one (S, A) view per table, made once
-        two_tables = self.n_tables == 2
-        target, uses_next_action = self.target.function.py_func, self.target.uses_next_action
-        random, gamma, behaviour = self._rng.random, self.gamma, self._behaviour_policy()
-        decay, final_eps, linear = self.exploration_decay, self.exploration_final_eps, self.exploration_decay is None
-        schedule = self._exploration()
-        history = self.episode_history
-        obs, pending = state.obs.tolist(), state.next_actions.tolist()
-        returns, lengths, td_sums = state.returns.tolist(), state.steps.tolist(), state.td_sums.tolist()
-        epsilon = self.exploration_rate
-        progress_step, progress_episode = self._progress_rates()
-        progress = self._progress()
-        constant_rate = _constant_value(self.lr_schedule)
-        alpha = constant_rate
-        silent = is_empty(callback)  # no callback at all: nobody to call after each step
-        episode_budget = self._episode_budget or UNLIMITED
-        try:
-            while self.num_timesteps < total_timesteps and self._episode_num < episode_budget:
-                actions = [a if a >= 0 else behaviour(s, epsilon) for s, a in zip(obs, pending)]
-                new_obs, rewards, dones, infos = env.step(actions)
-                self.num_timesteps += n_envs
-                if constant_rate is None:
-                    alpha = self.lr_schedule(self._current_progress_remaining)
-                any_done = False
-                next_states, reward_list, done_list = new_obs.tolist(), rewards.tolist(), dones.tolist()
-                for i in range(n_envs):
-                    s, a, r = obs[i], actions[i], reward_list[i]
-                    if done_list[i]:
-                        any_done = True
-                        s2 = int(infos[i]["terminal_observation"])
-                        terminated = not infos[i].get("TimeLimit.truncated", False)
-                    else:
-                        s2, terminated = next_states[i], False
-                    # SARSA's target needs the action taken next, drawn before the update; the others draw it
-                    # from the updated table at the next step.
-                    a2 = behaviour(s2, epsilon) if uses_next_action else -1
-                    k = 1 if two_tables and random() >= 0.5 else 0
-                    updated = views[k]
-                    value = r
-                    if not terminated:
-                        row = updated[s2].tolist()
-                        value += gamma * target(row, views[1 - k][s2].tolist() if two_tables else row, a2, epsilon)
-                    delta = value - updated[s, a]
-                    updated[s, a] += alpha * delta
-                    returns[i] += r
-                    lengths[i] += 1
-                    td_sums[i] += abs(delta)
-                    if done_list[i]:
-                        self._episode_num += 1
-                        history.append(returns[i], lengths[i], epsilon, alpha, td_sums[i] / lengths[i])
-                        returns[i], lengths[i], td_sums[i] = 0.0, 0, 0.0
-                        if not linear:
-                            epsilon = max(final_eps, epsilon * decay)
-                        obs[i], pending[i] = next_states[i], -1
-                        progress += progress_episode
-                    else:
-                        obs[i], pending[i] = s2, a2
-                progress += progress_step * n_envs
-                self._current_progress_remaining = max(0.0, 1.0 - progress)
-                if linear:
-                    epsilon = linear_epsilon.py_func(progress, schedule.initial, schedule.final, schedule.fraction)
-                self.exploration_rate = epsilon
-                self._last_obs = new_obs
-                if not silent:
-                    # The names SB3's own loops expose to callbacks (``self.locals``), without copying every local.
-                    callback.update_locals(
-                        {"self": self, "actions": actions, "new_obs": new_obs, "rewards": rewards, "dones": dones,
-                         "infos": infos, "callback": callback, "total_timesteps": total_timesteps,
-                         "log_interval": log_interval}
-                    )  # fmt: skip
-                    if not callback.on_step():
-                        break
-                if any_done:
-                    self._update_info_buffer(infos, dones)
-                    self._maybe_dump(log_interval)
-        except BaseException:
-            # Interrupted mid-step (Ctrl-C), the envs may be a step ahead of what was learned: start afresh next time.
-            self._env_state, self._last_obs = None, None
-            raise
-        # Keep the running episodes so the next learn call continues them.
-        state.obs[:], state.next_actions[:] = obs, pending
-        state.returns[:], state.steps[:], state.td_sums[:] = returns, lengths, td_sums
-
-    def _learn_compiled(self, callback: BaseCallback, total_timesteps: int, log_interval: int) -> None:
-        """Chunks of ``chunk_episodes`` episodes in the numba kernel, with callbacks between chunks."""
-        model = self.tabular_model
-        assert model is not None and self._last_obs is not None
-        dynamics = Dynamics.from_model(model)
-        if self._env_state is None:
-            self._env_state = EnvState(np.asarray(self._last_obs))
-        # Running episodes of the python engine continue here (same states); the reverse needs a reset.
-        state, self._env_state_engine = self._env_state, "compiled"
-        schedule = self._exploration()
-        tables = self.q_tables
-        n_envs = len(state.obs)
-        steps_per_episode = model.time_limit or EPISODE_STEP_CAP
-        while self.num_timesteps < total_timesteps and (
-            not self._episode_budget or self._episode_num < self._episode_budget
-        ):
-            episodes = self.chunk_episodes
-            if self._episode_budget:
-                episodes = min(episodes, self._episode_budget - self._episode_num)
-            steps = min(total_timesteps - self.num_timesteps, episodes * steps_per_episode * n_envs)
-            steps = -(-steps // n_envs) * n_envs
-            alpha = self.lr_schedule(self._current_progress_remaining)
-            per_step, per_episode = self._progress_rates()
-            try:
-                chunk = run_chunk(
-                    self.target.index, self.target.uses_next_action, tables, dynamics, state, schedule,
-                    self.exploration_rate, alpha, self.gamma, self._rng, steps, episodes,
-                    (self._progress(), per_step, per_episode),
-                )  # fmt: skip
-            except ChunkInterrupted as interrupted:  # the chunk ran: count it before stopping
-                self._account(interrupted.chunk, alpha, state)
-                raise KeyboardInterrupt from None
-            self._account(chunk, alpha, state)
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            self._maybe_dump(log_interval)
-
-    def _account(self, chunk: ChunkResult, alpha: float, state: EnvState) -> None:
-        """Book a compiled chunk: counters, epsilon, episode history and SB3's episode buffer."""
-        self.num_timesteps += chunk.steps
-        self._episode_num += chunk.episodes
-        self.exploration_rate = chunk.epsilon
-        self.episode_history.extend(
-            chunk.returns, chunk.lengths, chunk.epsilons, np.full(chunk.episodes, alpha), chunk.td_errors
-        )
-        window = self._stats_window_size
-        self.ep_info_buffer.extend(
-            {"r": r, "l": n} for r, n in zip(chunk.returns[-window:].tolist(), chunk.lengths[-window:].tolist())
-        )
-        self._last_obs = state.obs.copy()
-        self._current_progress_remaining = 1.0 - self._progress()
 
     # ----------------------------------------------------------------------------------------------- logging
     def _maybe_dump(self, log_interval: int) -> None:

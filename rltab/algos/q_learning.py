@@ -1,10 +1,10 @@
 """Q-learning (Watkins): bootstraps from the greedy value of the next state."""
 
 from rltab.algos.base import TabularAlgorithm
-from rltab.engine import targets
+from rltab.engine import core
 
 
 class QLearning(TabularAlgorithm):
     """Q-learning (Watkins): bootstraps from the greedy value of the next state."""
 
-    target = targets.Q_LEARNING
+    target = core.Q_LEARNING

@@ -1,27 +1,45 @@
 """The compiled engine: the whole TD loop, environment dynamics included, in numba over a TabularModel.
 
-The kernel steps ``n_envs`` simulated copies of the environment in turn, exactly as the python engine steps a
-``VecEnv``: epsilon-greedy behaviour with random tie-breaking, the algorithm's TD target from
-``rltab.engine.targets``, no bootstrap on termination, bootstrap from the true last state on time-limit
-truncation. One call runs until a step or episode budget is spent; the caller chunks training into calls so
-SB3 callbacks, the logger and the progress bar run between chunks. The one difference from the python engine:
-a learning-rate schedule is read once per chunk, not once per step.
+The kernel is a loop over the TD core (``rltab.engine.core``), the very functions the python engine runs as plain
+Python: it steps ``n_envs`` simulated copies of the environment in turn, exactly as the python engine steps a
+``VecEnv``, sampling each transition from the model. One call runs until a step or episode budget is spent; the
+caller chunks training into calls so SB3 callbacks, the logger and the progress bar run between chunks. The one
+difference from the python engine: a learning-rate schedule is read once per chunk, not once per step.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+import functools
+import hashlib
+import inspect
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 from numba import njit
+from numba.core.caching import FunctionCache
+from numba.core.registry import CPUDispatcher
 
-from rltab.engine.targets import bootstrap
+from rltab.engine.core import (
+    UNLIMITED,
+    Clock,
+    EnvState,
+    Exploration,
+    Learner,
+    behaviour,
+    epsilon_after_episode,
+    epsilon_at,
+    finish_episode,
+    next_action,
+    progress,
+    record_step,
+    td_update,
+)
 from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel
 
-UNLIMITED = 2**62  # "no budget" for step and episode counts
 # Envs whose step() is exactly a sample from their P table. TimeLimit is simulated from the model's time limit;
 # Monitor only counts (unless it writes a file, which the simulation would not).
 SIMULABLE_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv", "GridWorld"}
@@ -70,8 +88,7 @@ def _segment_cumsum(probs, offsets):
     return cumulative
 
 
-@dataclass
-class Dynamics:
+class Dynamics(NamedTuple):
     """The model's arrays in the layout the kernel samples from."""
 
     offsets: np.ndarray
@@ -80,6 +97,8 @@ class Dynamics:
     rewards: np.ndarray
     terminated: np.ndarray
     start_cdf: np.ndarray
+    single_start: int  # the start state when there is only one, else -1
+    n_actions: int
     time_limit: int  # 0: none
 
     @classmethod
@@ -87,6 +106,7 @@ class Dynamics:
         offsets = model.offsets.astype(np.int64)
         start_cdf = np.cumsum(model.start)
         start_cdf[-1] = 1.0
+        starts = np.flatnonzero(model.start)
         return cls(
             offsets,
             _segment_cumsum(model.probs.astype(np.float64), offsets),
@@ -94,146 +114,130 @@ class Dynamics:
             model.rewards.astype(np.float64),
             model.terminated.astype(np.bool_),
             start_cdf,
+            int(starts[0]) if len(starts) == 1 else -1,
+            model.n_actions,
             int(model.time_limit or 0),
         )
 
 
-@dataclass
-class Schedule:
-    """Exploration: multiply by ``decay`` after each episode, or (``linear``) interpolate over ``fraction``."""
+class Outputs(NamedTuple):
+    """Per finished episode its return, length, epsilon and mean |TD|; ``counts`` = (steps, episodes, epsilon,
+    done), written when the kernel returns."""
 
-    initial: float
-    final: float
-    decay: float
-    fraction: float
-    linear: bool
+    returns: np.ndarray
+    lengths: np.ndarray
+    epsilons: np.ndarray
+    td_errors: np.ndarray
+    counts: np.ndarray
 
     @classmethod
-    def of(cls, initial: float, final: float, decay: float | None, fraction: float | None) -> Schedule:
-        """From the algorithms' parameters: a ``fraction`` means the linear schedule, else ``decay``."""
-        linear = fraction is not None
-        return cls(initial, final, 1.0 if linear else float(decay), float(fraction or 1.0), linear)
+    def allocate(cls, episodes: int) -> Outputs:
+        return cls(np.zeros(episodes), np.zeros(episodes, dtype=np.int64), np.zeros(episodes), np.zeros(episodes),
+                   np.zeros(4))  # fmt: skip
 
 
 @njit(cache=True)
-def linear_epsilon(progress, initial, final, fraction):
-    """SB3 DQN's schedule: from ``initial`` to ``final`` over the first ``fraction`` of training, then flat."""
-    if progress >= fraction:
-        return final
-    return initial + (final - initial) * (progress / fraction)
+def sample_transition(dynamics, s, a, rng):
+    """Draw (s2, r, terminated) for taking ``a`` in ``s``; a deterministic transition draws nothing."""
+    sa = s * dynamics.n_actions + a
+    k, last = dynamics.offsets[sa], dynamics.offsets[sa + 1] - 1
+    if k < last:
+        u = rng.random()
+        while k < last and u >= dynamics.cumulative[k]:
+            k += 1
+    return dynamics.next_states[k], dynamics.rewards[k], dynamics.terminated[k]
 
 
-@dataclass
-class EnvState:
-    """Where each env is in its running episode, carried from one learn call (or chunk) to the next."""
-
-    obs: np.ndarray
-    steps: np.ndarray = field(init=False)
-    next_actions: np.ndarray = field(init=False)  # -1: draw at the next step
-    returns: np.ndarray = field(init=False)
-    td_sums: np.ndarray = field(init=False)
-
-    def __post_init__(self) -> None:
-        n = len(self.obs)
-        self.obs = np.asarray(self.obs, dtype=np.int64).copy()
-        self.steps = np.zeros(n, dtype=np.int64)
-        self.next_actions = np.full(n, -1, dtype=np.int64)
-        self.returns = np.zeros(n)
-        self.td_sums = np.zeros(n)
+@njit(cache=True)
+def sample_start(dynamics, rng):
+    """Draw a start state; a single start state draws nothing."""
+    if dynamics.single_start >= 0:
+        return dynamics.single_start
+    cdf = dynamics.start_cdf
+    return min(np.searchsorted(cdf, rng.random(), side="right"), cdf.shape[0] - 1)
 
 
-@njit(cache=True, inline="always")
-def _behaviour(tables, s, epsilon, rng):
-    """Epsilon-greedy on the sum of the tables, greedy ties broken uniformly at random."""
-    n_actions = tables.shape[2]
-    if rng.random() < epsilon:
-        return min(int(rng.random() * n_actions), n_actions - 1)
-    best, count, choice = -np.inf, 0, 0
-    for a in range(n_actions):
-        value = 0.0
-        for t in range(tables.shape[0]):
-            value += tables[t, s, a]
-        if value > best:
-            best, count, choice = value, 1, a
-        elif value == best:
-            count += 1
-            if rng.random() * count < 1.0:
-                choice = a
-    return choice
+def _sources_digest(func: Callable) -> str:
+    """A hash of every file whose functions ``func`` compiles in, and of the constants they read: numba freezes
+    both into the machine code it caches."""
+    digest, seen, files, stack = hashlib.sha256(), set(), set(), [func]
+    while stack:
+        py_func = stack.pop()
+        if py_func in seen:
+            continue
+        seen.add(py_func)
+        files.add(inspect.getsourcefile(py_func))
+        for name in sorted(py_func.__code__.co_names):
+            value = py_func.__globals__.get(name)
+            if isinstance(value, CPUDispatcher):
+                stack.append(value.py_func)
+            elif isinstance(value, int | float | bool | str):
+                digest.update(f"{name}={value!r};".encode())
+    for path in sorted(files):
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()
 
 
-@njit(cache=True, nogil=True)
-def run_kernel(
-    target_id, uses_next_action, tables, offsets, cumulative, next_states, rewards, terminated, start_cdf,
-    time_limit, obs, ep_steps, next_actions, ep_returns, ep_td,
-    epsilon, eps_initial, eps_final, eps_decay, eps_fraction, eps_linear, progress_at, progress_per_step,
-    progress_per_episode, alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td,
-    out_counts,
-):  # fmt: skip
-    """Train until ``max_steps`` env steps or ``max_episodes`` episodes.
+class _KernelCache(FunctionCache):
+    """numba's on-disk cache, keyed also on every file the kernel compiles in.
 
-    Writes (steps, episodes, epsilon, 1.0) into ``out_counts`` when done, so a caller interrupted right after the
+    numba keys a cached function on its own file only, so editing a function it calls from another file (the TD
+    core) would leave the old machine code running, and the engines would silently disagree.
+    """
+
+    @functools.cached_property
+    def _sources(self) -> str:
+        return _sources_digest(self._py_func)
+
+    def _index_key(self, sig: Any, codegen: Any) -> tuple:
+        return (*super()._index_key(sig, codegen), self._sources)
+
+
+def _cached(dispatcher: CPUDispatcher) -> CPUDispatcher:
+    dispatcher._cache = _KernelCache(dispatcher.py_func)
+    return dispatcher
+
+
+@_cached
+@njit(nogil=True)
+def run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, max_steps, max_episodes):
+    """Train until ``max_steps`` env steps or exactly ``max_episodes`` episodes: a loop over the TD core.
+
+    Writes (steps, episodes, epsilon, 1.0) into ``out.counts`` when done, so a caller interrupted right after the
     call (Ctrl-C is delivered when compiled code returns) can still account for the chunk.
     """
     # Work on private copies of the per-env state: these few bytes are written every step, and the caller's
     # small arrays of different threads may share a cache line (false sharing halves many-seed throughput).
-    state_obs, state_steps, state_actions, state_returns, state_td = obs, ep_steps, next_actions, ep_returns, ep_td
-    obs, ep_steps, next_actions = obs.copy(), ep_steps.copy(), next_actions.copy()
-    ep_returns, ep_td = ep_returns.copy(), ep_td.copy()
-    n_tables = tables.shape[0]
-    n_actions = tables.shape[2]
-    n_envs = obs.shape[0]
+    local = EnvState(
+        state.obs.copy(), state.steps.copy(), state.next_actions.copy(), state.returns.copy(), state.td_sums.copy()
+    )
+    n_envs = local.obs.shape[0]
     steps, episodes = 0, 0
     while steps < max_steps and episodes < max_episodes:
         for i in range(n_envs):  # a VecEnv step: every env's action first, from the same table and epsilon
-            if next_actions[i] < 0:
-                next_actions[i] = _behaviour(tables, obs[i], epsilon, rng)
+            if local.next_actions[i] < 0:
+                local.next_actions[i] = behaviour(tables, local.obs[i], epsilon, rng)
         for i in range(n_envs):
-            s = obs[i]
-            a = next_actions[i]
-            sa = s * n_actions + a
-            u = rng.random()
-            k, last = offsets[sa], offsets[sa + 1] - 1
-            while k < last and u >= cumulative[k]:
-                k += 1
-            s2, r, term = next_states[k], rewards[k], terminated[k]
-            ep_steps[i] += 1
-            ep_returns[i] += r
-            truncated = (not term) and time_limit > 0 and ep_steps[i] >= time_limit
-            # SARSA's target needs the action the behaviour policy takes next (drawn before the update); the
-            # others draw their next action from the updated table at the next step.
-            a2 = _behaviour(tables, s2, epsilon, rng) if uses_next_action else -1
-            updated = 0
-            if n_tables == 2 and rng.random() >= 0.5:
-                updated = 1
-            other = 1 - updated if n_tables == 2 else 0
-            target = r
-            if not term:
-                target += gamma * bootstrap(target_id, tables[updated, s2], tables[other, s2], a2, epsilon)
-            delta = target - tables[updated, s, a]
-            tables[updated, s, a] += alpha * delta
-            ep_td[i] += abs(delta)
-            if term or truncated:
-                out_return[episodes] = ep_returns[i]
-                out_length[episodes] = ep_steps[i]
-                out_td[episodes] = ep_td[i] / ep_steps[i]
-                out_epsilon[episodes] = epsilon
+            s, a = local.obs[i], local.next_actions[i]
+            s2, r, terminated = sample_transition(dynamics, s, a, rng)
+            a2 = next_action(learner, tables, s2, epsilon, rng)
+            _, td = td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
+            record_step(local, i, r, td)
+            steps += 1
+            if terminated or (dynamics.time_limit > 0 and local.steps[i] >= dynamics.time_limit):
+                out.returns[episodes], out.lengths[episodes], out.td_errors[episodes] = finish_episode(local, i)
+                out.epsilons[episodes] = epsilon
                 episodes += 1
-                if not eps_linear:
-                    epsilon = max(eps_final, epsilon * eps_decay)
-                ep_steps[i], ep_returns[i], ep_td[i] = 0, 0.0, 0.0
-                obs[i] = min(np.searchsorted(start_cdf, rng.random(), side="right"), start_cdf.shape[0] - 1)
-                next_actions[i] = -1
+                epsilon = epsilon_after_episode(exploration, epsilon)
+                local.obs[i] = sample_start(dynamics, rng)
+                if episodes == max_episodes:  # exact budgets: the other envs' steps wait for the next call
+                    break
             else:
-                obs[i] = s2
-                next_actions[i] = a2
-        steps += n_envs
-        if eps_linear:
-            progress = progress_at + steps * progress_per_step + episodes * progress_per_episode
-            epsilon = linear_epsilon(progress, eps_initial, eps_final, eps_fraction)
-    state_obs[:], state_steps[:], state_actions[:] = obs, ep_steps, next_actions
-    state_returns[:], state_td[:] = ep_returns, ep_td
-    out_counts[0], out_counts[1], out_counts[2], out_counts[3] = steps, episodes, epsilon, 1.0
+                local.obs[i], local.next_actions[i] = s2, a2
+        epsilon = epsilon_at(exploration, epsilon, progress(clock, steps, episodes))
+    state.obs[:], state.steps[:], state.next_actions[:] = local.obs, local.steps, local.next_actions
+    state.returns[:], state.td_sums[:] = local.returns, local.td_sums
+    out.counts[0], out.counts[1], out.counts[2], out.counts[3] = steps, episodes, epsilon, 1.0
 
 
 @dataclass
@@ -258,46 +262,36 @@ class ChunkInterrupted(KeyboardInterrupt):
 
 
 def run_chunk(
-    target_id: int,
-    uses_next_action: bool,
+    learner: Learner,
     tables: np.ndarray,
-    dynamics: Dynamics,
-    state: EnvState,
-    schedule: Schedule,
-    epsilon: float,
     alpha: float,
-    gamma: float,
+    epsilon: float,
+    dynamics: Dynamics,
+    exploration: Exploration,
+    clock: Clock,
+    state: EnvState,
     rng: np.random.Generator,
     max_steps: int,
     max_episodes: int,
-    progress: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> ChunkResult:
-    """Run the kernel once; ``progress`` is (now, per step, per episode) for linear exploration.
+    """Run the kernel once, with room for ``max_episodes`` finished episodes.
 
     Raises ``ChunkInterrupted`` (a KeyboardInterrupt) carrying the result when Ctrl-C lands after the kernel ran.
     """
-    size = max_episodes + len(state.obs)
-    out_return, out_length = np.zeros(size), np.zeros(size, dtype=np.int64)
-    out_epsilon, out_td = np.zeros(size), np.zeros(size)
-    counts = np.zeros(4)
+    out = Outputs.allocate(max_episodes)
 
     def result() -> ChunkResult:
-        steps, episodes = int(counts[0]), int(counts[1])
+        steps, episodes = int(out.counts[0]), int(out.counts[1])
         return ChunkResult(
-            steps, episodes, float(counts[2]), out_return[:episodes], out_length[:episodes], out_epsilon[:episodes],
-            out_td[:episodes],
+            steps, episodes, float(out.counts[2]), out.returns[:episodes], out.lengths[:episodes],
+            out.epsilons[:episodes], out.td_errors[:episodes],
         )  # fmt: skip
 
     try:
-        run_kernel(
-            target_id, uses_next_action, tables, dynamics.offsets, dynamics.cumulative, dynamics.next_states,
-            dynamics.rewards, dynamics.terminated, dynamics.start_cdf, dynamics.time_limit,
-            state.obs, state.steps, state.next_actions, state.returns, state.td_sums,
-            epsilon, schedule.initial, schedule.final, schedule.decay, schedule.fraction, schedule.linear, *progress,
-            alpha, gamma, rng, max_steps, max_episodes, out_return, out_length, out_epsilon, out_td, counts,
-        )  # fmt: skip
+        run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, max_steps,
+                   max_episodes)  # fmt: skip
     except KeyboardInterrupt:
-        if counts[3]:
+        if out.counts[3]:
             raise ChunkInterrupted(result()) from None
         raise
     return result()
@@ -306,6 +300,7 @@ def run_chunk(
 def load_kernel() -> None:
     """Load (or, on first use after installing, compile) the kernel now, so later timings measure training only."""
     one, offsets, zero = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64)
-    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, np.zeros(1, dtype=np.bool_), one, 0)
-    run_chunk(0, False, np.zeros((1, 1, 1)), dynamics, EnvState(np.zeros(1)), Schedule.of(1.0, 0.0, 1.0, None),
-              0.0, 0.0, 0.0, np.random.default_rng(0), 0, 0)  # fmt: skip
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, np.zeros(1, dtype=np.bool_), one, 0, 1, 0)
+    learner = Learner(0, 1, False, 0.0)
+    run_chunk(learner, np.zeros((1, 1, 1)), 0.0, 0.0, dynamics, Exploration.of(1.0, 0.0, 1.0, None),
+              Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), np.random.default_rng(0), 0, 0)  # fmt: skip

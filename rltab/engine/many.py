@@ -18,8 +18,8 @@ import numpy as np
 
 from rltab import planning
 from rltab.config import Config
-from rltab.engine import targets
-from rltab.engine.compiled import UNLIMITED, Dynamics, EnvState, Schedule, run_chunk, why_not_simulable
+from rltab.engine import core
+from rltab.engine.compiled import Dynamics, run_chunk, why_not_simulable
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
 from rltab.model import TabularModel
@@ -64,7 +64,7 @@ def train_many(
         raise ConfigError(source, "train", "missing: train_many needs train.episodes or train.timesteps")
     if workers is not None and workers < 1:
         raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
-    target = targets.BY_NAME[config.algo.name]
+    target = core.BY_NAME[config.algo.name]
     env, model = make_model(config.env, source)
     reason = why_not_simulable([env])
     if reason:
@@ -72,29 +72,30 @@ def train_many(
         raise ConfigError(source, "env.id", f"the compiled engine cannot simulate it: {reason}")
     dynamics = Dynamics.from_model(model)
     exploration = config.algo.exploration
-    schedule = Schedule.of(exploration.initial, exploration.final, exploration.decay, exploration.fraction)
+    schedule = core.Exploration.of(exploration.initial, exploration.final, exploration.decay, exploration.fraction)
+    learner = target.learner(config.algo.gamma)
     episodes = config.train.episodes
-    steps = config.train.timesteps or UNLIMITED
+    steps = config.train.timesteps or core.UNLIMITED
     n_envs = config.env.n_envs
-    rates = (0.0, 1.0 / episodes) if episodes else (1.0 / steps, 0.0)
+    by_episodes = steps >= core.UNLIMITED  # as TabularAlgorithm: by timesteps whenever they are budgeted
     starts = [[int(env.reset(seed=seed + i)[0]) for i in range(n_envs)] for seed in seeds]
     env.close()
     # One allocation per seed (not slices of one array): threads then never write to a shared cache line.
     tables = [np.zeros((target.n_tables, model.n_states, model.n_actions)) for _ in seeds]
-    budget = episodes or UNLIMITED
+    budget = episodes or core.UNLIMITED
     checkpoints = np.arange(checkpoint_every, episodes + 1, checkpoint_every) if checkpoint_every and episodes else []
     checkpoints = np.asarray(checkpoints, dtype=np.int64)
     stop = threading.Event()  # set on Ctrl-C: every seed stops at its next chunk boundary
 
     def one(index: int) -> tuple[int, np.ndarray, list[np.ndarray]]:
-        state, rng = EnvState(np.array(starts[index])), np.random.default_rng(seeds[index])
+        state, rng = core.EnvState.start(starts[index]), np.random.default_rng(seeds[index])
         epsilon, done, total, returns, policies = exploration.initial, 0, 0, [], []
         while done < budget and total < steps and not stop.is_set():
             upcoming = checkpoints[len(policies)] if len(policies) < len(checkpoints) else budget
+            clock = core.Clock(total, done, float(episodes if by_episodes else steps), by_episodes)
             chunk = run_chunk(
-                target.index, target.uses_next_action, tables[index], dynamics, state, schedule, epsilon,
-                config.algo.learning_rate, config.algo.gamma, rng, -(-(steps - total) // n_envs) * n_envs,
-                min(upcoming - done, MAX_CHUNK_EPISODES), (done / episodes if episodes else total / steps, *rates),
+                learner, tables[index], config.algo.learning_rate, epsilon, dynamics, schedule, clock, state, rng,
+                -(-(steps - total) // n_envs) * n_envs, min(upcoming - done, MAX_CHUNK_EPISODES),
             )  # fmt: skip
             epsilon, done, total = chunk.epsilon, done + chunk.episodes, total + chunk.steps
             returns.append(chunk.returns)

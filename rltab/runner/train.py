@@ -16,7 +16,8 @@ from stable_baselines3.common.logger import configure
 from rltab import display, planning
 from rltab.algos import ALGORITHMS, TabularAlgorithm
 from rltab.config import Config, load_config
-from rltab.engine.compiled import UNLIMITED, load_kernel
+from rltab.engine.compiled import load_kernel
+from rltab.engine.core import UNLIMITED
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.envs.factory import make_env, make_model
 from rltab.errors import ConfigError, RltabError

@@ -1,0 +1,164 @@
+"""The two ways a ``TabularAlgorithm.learn`` call trains, both over the same TD core (``rltab.engine.core``).
+
+``PythonEngine`` steps the real (vectorised) gymnasium envs through SB3's standard loop and calls the core as
+plain Python; ``CompiledEngine`` simulates the envs from their TabularModel in the numba kernel, a chunk of
+episodes per call, with callbacks between chunks. Each has one method, ``run``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from rltab.algos.progress import is_empty
+from rltab.engine.compiled import ChunkInterrupted, ChunkResult, Dynamics, run_chunk
+from rltab.engine.core import PYTHON as core
+from rltab.engine.core import EnvState
+
+if TYPE_CHECKING:
+    from rltab.algos.base import TabularAlgorithm
+
+EPISODE_STEP_CAP = 10_000  # compiled chunks of envs without a time limit: steps allowed per episode of the chunk
+
+
+class PythonEngine:
+    """SB3's standard loop over a VecEnv: one ``env.step`` of all envs, the core's update per env, one callback call.
+
+    The core runs on nested lists (plain Python indexes them fastest): a copy of the tables taken when ``run``
+    starts, each update written through to the live tables the callbacks see.
+    """
+
+    name = "python"
+
+    def run(self, model: TabularAlgorithm, callback: BaseCallback, total_timesteps: int, log_interval: int) -> None:
+        env = model.env
+        assert env is not None and model._last_obs is not None
+        if model._env_state is None or model._env_state_engine != "python":
+            if model._env_state is not None:  # the compiled engine ran last: the real envs must start afresh
+                model._last_obs = env.reset()
+            model._env_state = EnvState.start(model._last_obs)
+        arrays, model._env_state_engine = model._env_state, "python"
+        state = EnvState(*(field.tolist() for field in arrays))
+        n_envs = env.num_envs
+        tables = model.q_tables
+        lists = tables.tolist()
+        learner, exploration, clock = model.target.learner(model.gamma), model.exploration_schedule, model._clock()
+        rng, history = model._rng, model.episode_history
+        behaviour, next_action, td_update = core.behaviour, core.next_action, core.td_update
+        record_step, finish_episode = core.record_step, core.finish_episode
+        obs, pending = state.obs, state.next_actions
+        epsilon = model.exploration_rate
+        constant_rate = model.constant_learning_rate()
+        alpha = constant_rate
+        silent = is_empty(callback)  # no callback at all: nobody to call after each step
+        steps = episodes = 0
+        try:
+            while model.num_timesteps < total_timesteps and model._episode_num < model._episode_limit:
+                actions = [a if a >= 0 else behaviour(lists, s, epsilon, rng) for s, a in zip(obs, pending)]
+                new_obs, rewards, dones, infos = env.step(actions)
+                model.num_timesteps += n_envs
+                if constant_rate is None:
+                    alpha = model.lr_schedule(model._current_progress_remaining)
+                any_done = False
+                next_states, reward_list, done_list = new_obs.tolist(), rewards.tolist(), dones.tolist()
+                for i in range(n_envs):
+                    s, a, r = obs[i], actions[i], reward_list[i]
+                    if done_list[i]:
+                        any_done = True
+                        s2 = int(infos[i]["terminal_observation"])
+                        terminated = not infos[i].get("TimeLimit.truncated", False)
+                    else:
+                        s2, terminated = next_states[i], False
+                    a2 = next_action(learner, lists, s2, epsilon, rng)
+                    k, td = td_update(learner, lists, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
+                    tables[k, s, a] = lists[k][s][a]
+                    record_step(state, i, r, td)
+                    if done_list[i]:
+                        model._episode_num += 1
+                        episodes += 1
+                        episode_return, length, td_mean = finish_episode(state, i)
+                        history.append(episode_return, length, epsilon, alpha, td_mean)
+                        epsilon = core.epsilon_after_episode(exploration, epsilon)
+                        obs[i] = next_states[i]
+                    else:
+                        obs[i], pending[i] = s2, a2
+                steps += n_envs
+                done = core.progress(clock, steps, episodes)
+                model._current_progress_remaining = 1.0 - done
+                epsilon = core.epsilon_at(exploration, epsilon, done)
+                model.exploration_rate = epsilon
+                model._last_obs = new_obs
+                if not silent:
+                    # The names SB3's own loops expose to callbacks (``self.locals``), without copying every local.
+                    callback.update_locals(
+                        {"self": model, "actions": actions, "new_obs": new_obs, "rewards": rewards, "dones": dones,
+                         "infos": infos, "callback": callback, "total_timesteps": total_timesteps,
+                         "log_interval": log_interval}
+                    )  # fmt: skip
+                    if not callback.on_step():
+                        break
+                if any_done:
+                    model._update_info_buffer(infos, dones)
+                    model._maybe_dump(log_interval)
+        except BaseException:
+            # Interrupted mid-step (Ctrl-C), the envs may be a step ahead of what was learned: start afresh next time.
+            model._env_state, model._last_obs = None, None
+            raise
+        # Keep the running episodes so the next learn call continues them.
+        for field, values in zip(arrays, state):
+            field[:] = values
+
+
+class CompiledEngine:
+    """Chunks of ``chunk_episodes`` episodes in the numba kernel, with callbacks between chunks."""
+
+    name = "compiled"
+
+    def run(self, model: TabularAlgorithm, callback: BaseCallback, total_timesteps: int, log_interval: int) -> None:
+        tabular = model.tabular_model
+        assert tabular is not None and model._last_obs is not None
+        dynamics = Dynamics.from_model(tabular)
+        if model._env_state is None:
+            model._env_state = EnvState.start(model._last_obs)
+        # Running episodes of the python engine continue here (same states); the reverse needs a reset.
+        state, model._env_state_engine = model._env_state, "compiled"
+        learner, exploration = model.target.learner(model.gamma), model.exploration_schedule
+        tables = model.q_tables
+        n_envs = len(state.obs)
+        steps_per_episode = tabular.time_limit or EPISODE_STEP_CAP
+        while model.num_timesteps < total_timesteps and model._episode_num < model._episode_limit:
+            episodes = min(model.chunk_episodes, model._episode_limit - model._episode_num)
+            steps = min(total_timesteps - model.num_timesteps, episodes * steps_per_episode * n_envs)
+            steps = -(-steps // n_envs) * n_envs
+            alpha = model.lr_schedule(model._current_progress_remaining)
+            try:
+                chunk = run_chunk(
+                    learner, tables, alpha, model.exploration_rate, dynamics, exploration, model._clock(), state,
+                    model._rng, steps, episodes,
+                )  # fmt: skip
+            except ChunkInterrupted as interrupted:  # the chunk ran: count it before stopping
+                self._account(model, interrupted.chunk, alpha, state)
+                raise KeyboardInterrupt from None
+            self._account(model, chunk, alpha, state)
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            model._maybe_dump(log_interval)
+
+    @staticmethod
+    def _account(model: TabularAlgorithm, chunk: ChunkResult, alpha: float, state: EnvState) -> None:
+        """Book a compiled chunk: counters, epsilon, episode history and SB3's episode buffer."""
+        model.num_timesteps += chunk.steps
+        model._episode_num += chunk.episodes
+        model.exploration_rate = chunk.epsilon
+        model.episode_history.extend(
+            chunk.returns, chunk.lengths, chunk.epsilons, np.full(chunk.episodes, alpha), chunk.td_errors
+        )
+        window = model._stats_window_size
+        model.ep_info_buffer.extend(
+            {"r": r, "l": n} for r, n in zip(chunk.returns[-window:].tolist(), chunk.lengths[-window:].tolist())
+        )
+        model._last_obs = state.obs.copy()
+        model._current_progress_remaining = 1.0 - core.progress(model._clock(), 0, 0)

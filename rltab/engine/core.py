@@ -1,0 +1,308 @@
+"""The TD core both engines run: behaviour policy, TD update, episode bookkeeping and exploration schedules.
+
+Everything here is written in the subset of Python that numba compiles and that plain Python runs alike: loops,
+indexing, ``len``, ``abs``, ``min``/``max`` and arithmetic, on arrays or on nested lists. The compiled engine's
+kernel (``rltab.engine.compiled``) is a loop over these functions; the python engine calls the same code as
+plain Python through ``PYTHON`` (each function's ``py_func``, calling the others' ``py_func``). Tables are
+indexed ``tables[t][s][a]`` so the python engine can hand in nested lists, which plain Python indexes fastest.
+
+One definition of a greedy tie serves every greedy choice (``is_tie``): the behaviour policy breaks ties
+uniformly at random, ``greedy_action`` (Double Q-learning's argmax, and ``planning.greedy`` behind ``predict``)
+takes the lowest tied index.
+"""
+
+from __future__ import annotations
+
+import types
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+from numba.core.registry import CPUDispatcher
+
+from rltab.planning import TIE_TOLERANCE
+
+UNLIMITED = 2**62  # "no budget" for step and episode counts
+
+
+# ----------------------------------------------------------------------------------------------- typed groups
+class Learner(NamedTuple):
+    """What defines the update: which TD target, how many tables, whether it needs the next action, gamma."""
+
+    target_id: int
+    n_tables: int
+    uses_next_action: bool
+    gamma: float
+
+
+class Exploration(NamedTuple):
+    """Epsilon: multiplied by ``decay`` after each episode down to ``final``, or (``linear``) interpolated from
+    ``initial`` to ``final`` over the first ``fraction`` of training, as SB3's DQN does."""
+
+    initial: float
+    final: float
+    decay: float
+    fraction: float
+    linear: bool
+
+    @classmethod
+    def of(cls, initial: float, final: float, decay: float | None, fraction: float | None) -> Exploration:
+        """From the algorithms' parameters: a ``fraction`` means the linear schedule, else ``decay``."""
+        linear = fraction is not None
+        return cls(float(initial), float(final), 1.0 if linear else float(decay), float(fraction or 1.0), linear)
+
+
+class Clock(NamedTuple):
+    """How far training is, as SB3 counts it: ``steps / total`` timesteps, or episodes when only they are budgeted.
+
+    ``steps`` and ``episodes`` are the counts when the current engine call began.
+    """
+
+    steps: int
+    episodes: int
+    total: float
+    by_episodes: bool
+
+
+class EnvState(NamedTuple):
+    """Where each env is in its running episode, carried from one learn call (or chunk) to the next."""
+
+    obs: object  # int64 arrays (the compiled engine) or lists (the python engine), one entry per env
+    steps: object
+    next_actions: object  # -1: draw at the next step
+    returns: object
+    td_sums: object
+
+    @classmethod
+    def start(cls, obs: object) -> EnvState:
+        """Fresh episodes starting in ``obs``."""
+        obs = np.asarray(obs, dtype=np.int64).copy()
+        n = len(obs)
+        return cls(obs, np.zeros(n, dtype=np.int64), np.full(n, -1, dtype=np.int64), np.zeros(n), np.zeros(n))
+
+
+# ----------------------------------------------------------------------------------------------- ties
+@njit(cache=True)
+def is_tie(value, best):
+    """Whether ``value`` ties the best value: equal up to a relative ``TIE_TOLERANCE`` (exact equality at 0)."""
+    return value >= best - TIE_TOLERANCE * abs(best)
+
+
+@njit(cache=True)
+def action_value(tables, s, a):
+    """Q(s, a) summed over the tables (Double Q-learning acts on the sum of its two)."""
+    value = tables[0][s][a]
+    for t in range(1, len(tables)):
+        value += tables[t][s][a]
+    return value
+
+
+@njit(cache=True)
+def greedy_action(row):
+    """The greedy action of one row of values, ties to the lowest index."""
+    best = row[0]
+    for a in range(1, len(row)):
+        if row[a] > best:
+            best = row[a]
+    for a in range(len(row)):
+        if is_tie(row[a], best):
+            return a
+    return 0
+
+
+@njit(cache=True)
+def behaviour(tables, s, epsilon, rng):
+    """Epsilon-greedy on the sum of the tables: a uniform action with probability epsilon, else a greedy action,
+    ties broken uniformly at random (one draw, only when there is a tie)."""
+    n_actions = len(tables[0][s])
+    if rng.random() < epsilon:
+        return min(int(rng.random() * n_actions), n_actions - 1)
+    best = action_value(tables, s, 0)
+    for a in range(1, n_actions):
+        value = action_value(tables, s, a)
+        if value > best:
+            best = value
+    ties = 0
+    for a in range(n_actions):
+        if is_tie(action_value(tables, s, a), best):
+            ties += 1
+    pick = 0 if ties == 1 else min(int(rng.random() * ties), ties - 1)
+    for a in range(n_actions):
+        if is_tie(action_value(tables, s, a), best):
+            if pick == 0:
+                return a
+            pick -= 1
+    return n_actions - 1
+
+
+# ----------------------------------------------------------------------------------------------- TD targets
+# Each returns the value bootstrapped from the next state: ``q_next`` is the next state's row of the table being
+# updated, ``q_other`` the same row of the other table (Double Q-learning; the same row for the others),
+# ``next_action`` the behaviour policy's action in the next state, ``epsilon`` the exploration rate.
+
+
+@njit(cache=True)
+def q_learning(q_next, q_other, next_action, epsilon):
+    """Off-policy control: the greedy value max_a Q(s', a)."""
+    best = q_next[0]
+    for a in range(1, len(q_next)):
+        if q_next[a] > best:
+            best = q_next[a]
+    return best
+
+
+@njit(cache=True)
+def sarsa(q_next, q_other, next_action, epsilon):
+    """On-policy control: the value of the action the behaviour policy takes next, Q(s', a')."""
+    return q_next[next_action]
+
+
+@njit(cache=True)
+def expected_sarsa(q_next, q_other, next_action, epsilon):
+    """The expectation of Q(s', .) under the epsilon-greedy behaviour policy."""
+    best = q_next[0]
+    total = 0.0
+    for a in range(len(q_next)):
+        total += q_next[a]
+        if q_next[a] > best:
+            best = q_next[a]
+    return (1.0 - epsilon) * best + epsilon * total / len(q_next)
+
+
+@njit(cache=True)
+def double_q(q_next, q_other, next_action, epsilon):
+    """Double Q-learning: the updated table picks argmax_a Q_A(s', a), the other table evaluates it."""
+    return q_other[greedy_action(q_next)]
+
+
+@njit(cache=True)
+def bootstrap(target_id, q_next, q_other, next_action, epsilon):
+    """``TARGETS[target_id].function``, dispatched on a literal so compiled code can call it."""
+    if target_id == 0:
+        return q_learning(q_next, q_other, next_action, epsilon)
+    if target_id == 1:
+        return sarsa(q_next, q_other, next_action, epsilon)
+    if target_id == 2:
+        return expected_sarsa(q_next, q_other, next_action, epsilon)
+    return double_q(q_next, q_other, next_action, epsilon)
+
+
+# ----------------------------------------------------------------------------------------------- the update
+@njit(cache=True)
+def next_action(learner, tables, s2, epsilon, rng):
+    """The action to take in ``s2``, when the target needs it before the update (SARSA); else -1: the next step
+    draws it from the updated table."""
+    if learner.uses_next_action:
+        return behaviour(tables, s2, epsilon, rng)
+    return -1
+
+
+@njit(cache=True)
+def td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng):
+    """One TD update of Q(s, a) after the transition (s, a, r, s2); returns the updated table's index and |delta|.
+
+    No bootstrap when the episode terminated; on truncation the caller passes the true last state as ``s2`` with
+    ``terminated`` false. Double Q-learning updates one table, chosen by a fair coin, from the other's value.
+    """
+    updated, other = 0, 0
+    if learner.n_tables == 2:
+        if rng.random() >= 0.5:
+            updated = 1
+        other = 1 - updated
+    target = r
+    if not terminated:
+        target += learner.gamma * bootstrap(learner.target_id, tables[updated][s2], tables[other][s2], a2, epsilon)
+    row = tables[updated][s]
+    delta = target - row[a]
+    row[a] += alpha * delta
+    return updated, abs(delta)
+
+
+# ----------------------------------------------------------------------------------------------- bookkeeping
+@njit(cache=True)
+def record_step(state, i, r, td):
+    """Add one step of env ``i`` to its running episode's statistics."""
+    state.steps[i] += 1
+    state.returns[i] += r
+    state.td_sums[i] += td
+
+
+@njit(cache=True)
+def finish_episode(state, i):
+    """End env ``i``'s episode: its return, length and mean |TD error|; its statistics start afresh."""
+    episode_return, length, td_mean = state.returns[i], state.steps[i], state.td_sums[i] / state.steps[i]
+    state.returns[i], state.steps[i], state.td_sums[i] = 0.0, 0, 0.0
+    state.next_actions[i] = -1
+    return episode_return, length, td_mean
+
+
+@njit(cache=True)
+def progress(clock, steps, episodes):
+    """The fraction of training done after ``steps`` steps and ``episodes`` episodes of this call: SB3's
+    ``1 - _current_progress_remaining``."""
+    if clock.by_episodes:
+        return (clock.episodes + episodes) / clock.total
+    return (clock.steps + steps) / clock.total
+
+
+@njit(cache=True)
+def epsilon_after_episode(exploration, epsilon):
+    """The multiplicative schedule: after each episode epsilon *= decay, never below ``final``."""
+    if exploration.linear:
+        return epsilon
+    return max(exploration.final, epsilon * exploration.decay)
+
+
+@njit(cache=True)
+def epsilon_at(exploration, epsilon, done):
+    """The linear schedule at progress ``done`` (SB3's ``LinearSchedule``); the multiplicative one is unchanged."""
+    if not exploration.linear:
+        return epsilon
+    if done >= exploration.fraction:
+        return exploration.final
+    return exploration.initial + (exploration.final - exploration.initial) * (done / exploration.fraction)
+
+
+# ----------------------------------------------------------------------------------------------- registry
+@dataclass(frozen=True)
+class TDTarget:
+    """What defines a tabular TD method: its bootstrap function, its number of tables, and whether the
+    behaviour policy's next action must be drawn before the update (SARSA: it is part of the target)."""
+
+    name: str
+    function: Callable
+    n_tables: int = 1
+    uses_next_action: bool = False
+
+    @property
+    def index(self) -> int:
+        """The position in ``TARGETS``, on which ``bootstrap`` dispatches."""
+        return TARGETS.index(self)
+
+    def learner(self, gamma: float) -> Learner:
+        """The typed group the update functions take."""
+        return Learner(self.index, self.n_tables, self.uses_next_action, float(gamma))
+
+
+Q_LEARNING = TDTarget("q_learning", q_learning)
+SARSA = TDTarget("sarsa", sarsa, uses_next_action=True)
+EXPECTED_SARSA = TDTarget("expected_sarsa", expected_sarsa)
+DOUBLE_Q = TDTarget("double_q", double_q, n_tables=2)
+TARGETS = (Q_LEARNING, SARSA, EXPECTED_SARSA, DOUBLE_Q)  # ``bootstrap`` dispatches on the position here
+BY_NAME = {target.name: target for target in TARGETS}
+
+
+def _plain_python(namespace: dict[str, object]) -> types.SimpleNamespace:
+    """The module's compiled functions as plain Python: each one's ``py_func`` code, calling the others' plain
+    versions (a ``py_func`` alone would call the compiled ones)."""
+    compiled = {name: value for name, value in namespace.items() if isinstance(value, CPUDispatcher)}
+    scope = dict(namespace)
+    for name, dispatcher in compiled.items():
+        func = dispatcher.py_func
+        scope[name] = types.FunctionType(func.__code__, scope, name, func.__defaults__, func.__closure__)
+    return types.SimpleNamespace(**{name: scope[name] for name in compiled})
+
+
+PYTHON = _plain_python(globals())
