@@ -122,7 +122,7 @@ class TabularAlgorithm(BaseAlgorithm):
         self._rng: np.random.Generator | None = None  # training: behaviour policy, Double Q's coin, simulation
         self._predict_rng: np.random.Generator | None = None  # predict(deterministic=False): never the training one
         self._tabular_model: TabularModel | None = None
-        self._env_state: EnvState | None = None  # the running episodes, carried across learn calls
+        self._env_state: core.EnvState | None = None  # the running episodes, carried across learn calls
         self._env_state_engine: str | None = None
         self._episode_budget = 0  # episodes to reach in this learn call (0: no episode budget)
         if engine == "compiled" and self.env is not None:
@@ -232,7 +232,9 @@ class TabularAlgorithm(BaseAlgorithm):
             return self.policy.predict(observation, state, episode_start, deterministic=True)
         tables, epsilon, rng = self.q_tables, self.exploration_rate, self._predict_rng
         states = np.asarray(observation, dtype=np.int64)
-        actions = np.array([core.PYTHON.behaviour(tables, int(s), epsilon, rng) for s in states.reshape(-1)])
+        scratch = np.zeros(tables.shape[2])
+        rows = [core.PYTHON.acting_row(tables, int(s), scratch).tolist() for s in states.reshape(-1)]
+        actions = np.array([core.PYTHON.behaviour(row, epsilon, rng) for row in rows])
         return (actions.reshape(states.shape) if states.ndim else actions[0:1].reshape(())), state
 
     # ----------------------------------------------------------------------------------------------- engines

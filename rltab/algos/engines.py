@@ -43,10 +43,15 @@ class PythonEngine:
         state = EnvState(*(field.tolist() for field in arrays))
         n_envs = env.num_envs
         tables = model.q_tables
-        lists = tables.tolist()
+        lists, scratch = tables.tolist(), [0.0] * tables.shape[2]
         learner, exploration, clock = model.target.learner(model.gamma), model.exploration_schedule, model._clock()
         rng, history = model._rng, model.episode_history
-        behaviour, next_action, td_update = core.behaviour, core.next_action, core.td_update
+        behaviour, acting_row, next_action, td_update = (
+            core.behaviour,
+            core.acting_row,
+            core.next_action,
+            core.td_update,
+        )
         record_step, finish_episode = core.record_step, core.finish_episode
         obs, pending = state.obs, state.next_actions
         epsilon = model.exploration_rate
@@ -56,7 +61,10 @@ class PythonEngine:
         steps = episodes = 0
         try:
             while model.num_timesteps < total_timesteps and model._episode_num < model._episode_limit:
-                actions = [a if a >= 0 else behaviour(lists, s, epsilon, rng) for s, a in zip(obs, pending)]
+                actions = [
+                    a if a >= 0 else behaviour(acting_row(lists, s, scratch), epsilon, rng)
+                    for s, a in zip(obs, pending)
+                ]
                 new_obs, rewards, dones, infos = env.step(actions)
                 model.num_timesteps += n_envs
                 if constant_rate is None:
@@ -71,7 +79,7 @@ class PythonEngine:
                         terminated = not infos[i].get("TimeLimit.truncated", False)
                     else:
                         s2, terminated = next_states[i], False
-                    a2 = next_action(learner, lists, s2, epsilon, rng)
+                    a2 = next_action(learner, lists, s2, epsilon, rng, scratch)
                     k, td = td_update(learner, lists, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                     tables[k, s, a] = lists[k][s][a]
                     record_step(state, i, r, td)
@@ -131,7 +139,6 @@ class CompiledEngine:
         while model.num_timesteps < total_timesteps and model._episode_num < model._episode_limit:
             episodes = min(model.chunk_episodes, model._episode_limit - model._episode_num)
             steps = min(total_timesteps - model.num_timesteps, episodes * steps_per_episode * n_envs)
-            steps = -(-steps // n_envs) * n_envs
             alpha = model.lr_schedule(model._current_progress_remaining)
             try:
                 chunk = run_chunk(

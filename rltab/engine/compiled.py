@@ -24,11 +24,11 @@ from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
 
 from rltab.engine.core import (
-    UNLIMITED,
     Clock,
     EnvState,
     Exploration,
     Learner,
+    acting_row,
     behaviour,
     epsilon_after_episode,
     epsilon_at,
@@ -136,7 +136,7 @@ class Outputs(NamedTuple):
                    np.zeros(4))  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sample_transition(dynamics, s, a, rng):
     """Draw (s2, r, terminated) for taking ``a`` in ``s``; a deterministic transition draws nothing."""
     sa = s * dynamics.n_actions + a
@@ -148,7 +148,7 @@ def sample_transition(dynamics, s, a, rng):
     return dynamics.next_states[k], dynamics.rewards[k], dynamics.terminated[k]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sample_start(dynamics, rng):
     """Draw a start state; a single start state draws nothing."""
     if dynamics.single_start >= 0:
@@ -201,7 +201,7 @@ def _cached(dispatcher: CPUDispatcher) -> CPUDispatcher:
 @_cached
 @njit(nogil=True)
 def run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, max_steps, max_episodes):
-    """Train until ``max_steps`` env steps or exactly ``max_episodes`` episodes: a loop over the TD core.
+    """Train for exactly ``max_steps`` env steps or ``max_episodes`` episodes: a loop over the TD core.
 
     Writes (steps, episodes, epsilon, 1.0) into ``out.counts`` when done, so a caller interrupted right after the
     call (Ctrl-C is delivered when compiled code returns) can still account for the chunk.
@@ -212,15 +212,16 @@ def run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, st
         state.obs.copy(), state.steps.copy(), state.next_actions.copy(), state.returns.copy(), state.td_sums.copy()
     )
     n_envs = local.obs.shape[0]
+    scratch = np.zeros(tables.shape[2])
     steps, episodes = 0, 0
     while steps < max_steps and episodes < max_episodes:
         for i in range(n_envs):  # a VecEnv step: every env's action first, from the same table and epsilon
             if local.next_actions[i] < 0:
-                local.next_actions[i] = behaviour(tables, local.obs[i], epsilon, rng)
+                local.next_actions[i] = behaviour(acting_row(tables, local.obs[i], scratch), epsilon, rng)
         for i in range(n_envs):
             s, a = local.obs[i], local.next_actions[i]
             s2, r, terminated = sample_transition(dynamics, s, a, rng)
-            a2 = next_action(learner, tables, s2, epsilon, rng)
+            a2 = next_action(learner, tables, s2, epsilon, rng, scratch)
             _, td = td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
             record_step(local, i, r, td)
             steps += 1
@@ -230,10 +231,10 @@ def run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, st
                 episodes += 1
                 epsilon = epsilon_after_episode(exploration, epsilon)
                 local.obs[i] = sample_start(dynamics, rng)
-                if episodes == max_episodes:  # exact budgets: the other envs' steps wait for the next call
-                    break
             else:
                 local.obs[i], local.next_actions[i] = s2, a2
+            if episodes == max_episodes or steps == max_steps:  # exact budgets: the other envs wait for the next call
+                break
         epsilon = epsilon_at(exploration, epsilon, progress(clock, steps, episodes))
     state.obs[:], state.steps[:], state.next_actions[:] = local.obs, local.steps, local.next_actions
     state.returns[:], state.td_sums[:] = local.returns, local.td_sums

@@ -84,22 +84,25 @@ class EnvState(NamedTuple):
 
 
 # ----------------------------------------------------------------------------------------------- ties
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def is_tie(value, best):
     """Whether ``value`` ties the best value: equal up to a relative ``TIE_TOLERANCE`` (exact equality at 0)."""
     return value >= best - TIE_TOLERANCE * abs(best)
 
 
-@njit(cache=True)
-def action_value(tables, s, a):
-    """Q(s, a) summed over the tables (Double Q-learning acts on the sum of its two)."""
-    value = tables[0][s][a]
-    for t in range(1, len(tables)):
-        value += tables[t][s][a]
-    return value
+@njit(cache=True, inline="always")
+def acting_row(tables, s, scratch):
+    """The row the behaviour policy acts on: Q(s, .) summed over the tables, in ``scratch`` when there are two
+    (Double Q-learning acts on the sum of its tables); the one table's own row otherwise."""
+    if len(tables) == 1:
+        return tables[0][s]
+    first, second = tables[0][s], tables[1][s]
+    for a in range(len(scratch)):
+        scratch[a] = first[a] + second[a]
+    return scratch
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def greedy_action(row):
     """The greedy action of one row of values, ties to the lowest index."""
     best = row[0]
@@ -112,25 +115,24 @@ def greedy_action(row):
     return 0
 
 
-@njit(cache=True)
-def behaviour(tables, s, epsilon, rng):
-    """Epsilon-greedy on the sum of the tables: a uniform action with probability epsilon, else a greedy action,
-    ties broken uniformly at random (one draw, only when there is a tie)."""
-    n_actions = len(tables[0][s])
+@njit(cache=True, inline="always")
+def behaviour(row, epsilon, rng):
+    """Epsilon-greedy on one row of action values (``acting_row``): a uniform action with probability epsilon,
+    else a greedy action, ties broken uniformly at random (one draw, only when there is a tie)."""
+    n_actions = len(row)
     if rng.random() < epsilon:
         return min(int(rng.random() * n_actions), n_actions - 1)
-    best = action_value(tables, s, 0)
+    best = row[0]
     for a in range(1, n_actions):
-        value = action_value(tables, s, a)
-        if value > best:
-            best = value
+        if row[a] > best:
+            best = row[a]
     ties = 0
     for a in range(n_actions):
-        if is_tie(action_value(tables, s, a), best):
+        if is_tie(row[a], best):
             ties += 1
     pick = 0 if ties == 1 else min(int(rng.random() * ties), ties - 1)
     for a in range(n_actions):
-        if is_tie(action_value(tables, s, a), best):
+        if is_tie(row[a], best):
             if pick == 0:
                 return a
             pick -= 1
@@ -143,7 +145,7 @@ def behaviour(tables, s, epsilon, rng):
 # ``next_action`` the behaviour policy's action in the next state, ``epsilon`` the exploration rate.
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def q_learning(q_next, q_other, next_action, epsilon):
     """Off-policy control: the greedy value max_a Q(s', a)."""
     best = q_next[0]
@@ -153,13 +155,13 @@ def q_learning(q_next, q_other, next_action, epsilon):
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sarsa(q_next, q_other, next_action, epsilon):
     """On-policy control: the value of the action the behaviour policy takes next, Q(s', a')."""
     return q_next[next_action]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def expected_sarsa(q_next, q_other, next_action, epsilon):
     """The expectation of Q(s', .) under the epsilon-greedy behaviour policy."""
     best = q_next[0]
@@ -171,13 +173,13 @@ def expected_sarsa(q_next, q_other, next_action, epsilon):
     return (1.0 - epsilon) * best + epsilon * total / len(q_next)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def double_q(q_next, q_other, next_action, epsilon):
     """Double Q-learning: the updated table picks argmax_a Q_A(s', a), the other table evaluates it."""
     return q_other[greedy_action(q_next)]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bootstrap(target_id, q_next, q_other, next_action, epsilon):
     """``TARGETS[target_id].function``, dispatched on a literal so compiled code can call it."""
     if target_id == 0:
@@ -190,16 +192,16 @@ def bootstrap(target_id, q_next, q_other, next_action, epsilon):
 
 
 # ----------------------------------------------------------------------------------------------- the update
-@njit(cache=True)
-def next_action(learner, tables, s2, epsilon, rng):
+@njit(cache=True, inline="always")
+def next_action(learner, tables, s2, epsilon, rng, scratch):
     """The action to take in ``s2``, when the target needs it before the update (SARSA); else -1: the next step
     draws it from the updated table."""
     if learner.uses_next_action:
-        return behaviour(tables, s2, epsilon, rng)
+        return behaviour(acting_row(tables, s2, scratch), epsilon, rng)
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng):
     """One TD update of Q(s, a) after the transition (s, a, r, s2); returns the updated table's index and |delta|.
 
@@ -221,7 +223,7 @@ def td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
 
 
 # ----------------------------------------------------------------------------------------------- bookkeeping
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def record_step(state, i, r, td):
     """Add one step of env ``i`` to its running episode's statistics."""
     state.steps[i] += 1
@@ -229,7 +231,7 @@ def record_step(state, i, r, td):
     state.td_sums[i] += td
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def finish_episode(state, i):
     """End env ``i``'s episode: its return, length and mean |TD error|; its statistics start afresh."""
     episode_return, length, td_mean = state.returns[i], state.steps[i], state.td_sums[i] / state.steps[i]
@@ -238,7 +240,7 @@ def finish_episode(state, i):
     return episode_return, length, td_mean
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def progress(clock, steps, episodes):
     """The fraction of training done after ``steps`` steps and ``episodes`` episodes of this call: SB3's
     ``1 - _current_progress_remaining``."""
@@ -247,7 +249,7 @@ def progress(clock, steps, episodes):
     return (clock.steps + steps) / clock.total
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def epsilon_after_episode(exploration, epsilon):
     """The multiplicative schedule: after each episode epsilon *= decay, never below ``final``."""
     if exploration.linear:
@@ -255,7 +257,7 @@ def epsilon_after_episode(exploration, epsilon):
     return max(exploration.final, epsilon * exploration.decay)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def epsilon_at(exploration, epsilon, done):
     """The linear schedule at progress ``done`` (SB3's ``LinearSchedule``); the multiplicative one is unchanged."""
     if not exploration.linear:

@@ -95,7 +95,7 @@ def train_many(
             clock = core.Clock(total, done, float(episodes if by_episodes else steps), by_episodes)
             chunk = run_chunk(
                 learner, tables[index], config.algo.learning_rate, epsilon, dynamics, schedule, clock, state, rng,
-                -(-(steps - total) // n_envs) * n_envs, min(upcoming - done, MAX_CHUNK_EPISODES),
+                steps - total, min(upcoming - done, MAX_CHUNK_EPISODES),
             )  # fmt: skip
             epsilon, done, total = chunk.epsilon, done + chunk.episodes, total + chunk.steps
             returns.append(chunk.returns)
