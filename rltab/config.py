@@ -64,6 +64,8 @@ class ExplorationConfig(_Section):
             self.decay = None
         if (self.decay is None) == (self.fraction is None):
             raise ValueError("give exactly one of 'decay' (per-episode factor) or 'fraction' (linear)")
+        if self.final > self.initial:
+            raise ValueError(f"'final' ({self.final}) must not exceed 'initial' ({self.initial}): epsilon only falls")
         return self
 
 

@@ -104,13 +104,17 @@ class TabularModel:
 
 
 def time_limit_wrapper(env: gym.Env) -> gym.wrappers.TimeLimit | None:
-    """The ``TimeLimit`` in the env's wrapper chain, if any."""
+    """The ``TimeLimit`` that cuts the env's episodes: of several in the wrapper chain, the one with the smallest
+    limit (they all count the same steps), else None."""
     layer: Any = env
+    found = None
     while isinstance(layer, gym.Wrapper):
-        if isinstance(layer, gym.wrappers.TimeLimit):
-            return layer
+        if isinstance(layer, gym.wrappers.TimeLimit) and (
+            found is None or layer._max_episode_steps < found._max_episode_steps
+        ):
+            found = layer
         layer = layer.env
-    return None
+    return found
 
 
 def _time_limit(env: gym.Env) -> int | None:
@@ -204,7 +208,7 @@ def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
         if probe is not env:
             probe.close()
     cells = _cells(unwrapped, n_states)
-    if cells is not None and (cells == "G").any():
+    if cells is not None:  # a map: its G cells are the goals; without one, holes and traps are no goals
         goal = (cells == "G").ravel()
     else:
         goal = np.zeros(n_states, dtype=bool)

@@ -425,20 +425,23 @@ def test_ctrl_c_as_a_compiled_chunk_returns_still_counts_that_chunk(monkeypatch)
     """Ctrl-C is delivered when compiled code returns: the chunk it ends has trained and must be booked."""
     from rltab.engine import compiled
 
-    real = compiled.run_kernel
+    real = compiled.kernel
     calls = []
 
-    def interrupted_after_third(*args):
-        real(*args)
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
+    def interrupted_after_third(*learner):
+        def run(*args):
+            real(*learner)(*args)
+            calls.append(1)
+            if len(calls) == 3:
+                raise KeyboardInterrupt
 
-    monkeypatch.setattr(compiled, "run_kernel", interrupted_after_third)
+        return run
+
+    monkeypatch.setattr(compiled, "kernel", interrupted_after_third)
     model = QLearning("TabularPolicy", frozenlake(), seed=0, engine="compiled", chunk_episodes=50)
     with pytest.raises(KeyboardInterrupt):
         model.learn(10**8, max_episodes=1000)
-    monkeypatch.setattr(compiled, "run_kernel", real)
+    monkeypatch.setattr(compiled, "kernel", real)
     reference = QLearning("TabularPolicy", frozenlake(), seed=0, engine="compiled", chunk_episodes=50)
     reference.learn(10**8, max_episodes=150)
     assert model._episode_num == 150 == len(model.episode_history)

@@ -112,8 +112,9 @@ def test_schedules(functions):
 
 # ----------------------------------------------------------------------------------------------- reference loop
 def reference(name, world, steps, seed, alpha=0.5, gamma=0.9, eps=(1.0, 0.05, 0.97)):
-    """Tabular TD control in plain NumPy, independent of rltab's code: the tables after every transition."""
-    rng = np.random.default_rng(seed)
+    """Tabular TD control in plain NumPy, independent of rltab's code but for the seeding of its streams: the
+    tables after every transition."""
+    rng = core.generators(seed)[0]
     initial, final, decay = eps
     q = np.zeros((2 if name == "double_q" else 1, world.n_states, world.n_actions))
 
@@ -135,10 +136,10 @@ def reference(name, world, steps, seed, alpha=0.5, gamma=0.9, eps=(1.0, 0.05, 0.
             return (1 - epsilon) * q_next.max() + epsilon * q_next.sum() / len(q_next)
         return q_other[greedy_ties(q_next)[0]]
 
-    epsilon, s, a, snapshots = initial, world.reset(rng), -1, []
+    epsilon, s, a, snapshots = initial, world.reset(), -1, []
     for _ in range(steps):
         a = act(s, epsilon) if a < 0 else a
-        s2, r, terminated, truncated = world.step(s, a, rng)
+        s2, r, terminated, truncated = world.step(s, a)
         a2 = act(s2, epsilon) if name == "sarsa" else -1
         k = int(rng.random() >= 0.5) if name == "double_q" else 0
         target = r if terminated else r + gamma * value(q[k, s2], q[1 - k if len(q) == 2 else 0, s2], a2, epsilon)
@@ -146,28 +147,31 @@ def reference(name, world, steps, seed, alpha=0.5, gamma=0.9, eps=(1.0, 0.05, 0.
         snapshots.append(q.copy())
         if terminated or truncated:
             epsilon = max(final, epsilon * decay)
-            s, a = world.reset(rng), -1
+            s, a = world.reset(), -1
         else:
             s, a = s2, a2
     return snapshots
 
 
 class ModelWorld:
-    """Transitions sampled from the model with the learner's generator, as the compiled engine simulates them."""
+    """Transitions sampled from the model with a stream of their own, as the compiled engine simulates the env."""
 
-    def __init__(self, env):
-        self.model = from_env(env)
-        self.n_states, self.n_actions, self.t = self.model.n_states, self.model.n_actions, 0
+    def __init__(self, env, seed):
+        self.model, self.rng = from_env(env), core.generators(seed)[1]
+        self.n_states, self.n_actions, self.t, self.first = self.model.n_states, self.model.n_actions, 0, True
 
-    def reset(self, rng):
+    def reset(self):
         self.t = 0
-        starts = np.flatnonzero(self.model.start)
-        return int(starts[0]) if len(starts) == 1 else int(np.searchsorted(np.cumsum(self.model.start), rng.random()))
+        if self.first:  # the first episode starts where the real env's own reset put it (FrozenLake: one start)
+            self.first = False
+            return int(np.flatnonzero(self.model.start)[0])
+        cdf = np.cumsum(self.model.start)
+        return min(int(np.searchsorted(cdf, self.rng.random(), side="right")), self.n_states - 1)
 
-    def step(self, s, a, rng):
+    def step(self, s, a):
         m, sa = self.model, s * self.model.n_actions + a
         lo, hi = m.offsets[sa], m.offsets[sa + 1]
-        k = lo if hi - lo == 1 else lo + min(int(np.sum(np.cumsum(m.probs[lo:hi]) <= rng.random())), hi - lo - 1)
+        k = lo + min(int(np.sum(np.cumsum(m.probs[lo:hi]) <= self.rng.random())), hi - lo - 1)
         self.t += 1
         terminated = bool(m.terminated[k])
         return int(m.next_states[k]), float(m.rewards[k]), terminated, not terminated and self.t >= m.time_limit
@@ -180,12 +184,12 @@ class EnvWorld:
         self.env, self.seed = env, seed
         self.n_states, self.n_actions = int(env.observation_space.n), int(env.action_space.n)
 
-    def reset(self, rng):
+    def reset(self):
         state, _ = self.env.reset(seed=self.seed)
         self.seed = None
         return int(state)
 
-    def step(self, s, a, rng):
+    def step(self, s, a):
         s2, r, terminated, truncated, _ = self.env.step(a)
         return int(s2), float(r), terminated, truncated
 
@@ -201,7 +205,8 @@ class Snapshots(BaseCallback):
 
 
 def slippery():
-    return gym.make("FrozenLake-v1", max_episode_steps=12)
+    """Slippery FrozenLake where every step pays (holes -1, ice -0.05): every update changes a table entry."""
+    return gym.make("FrozenLake-v1", max_episode_steps=12, reward_schedule=(1.0, -1.0, -0.05))
 
 
 def make(cls, engine, seed=3):
@@ -214,6 +219,7 @@ def make(cls, engine, seed=3):
 @pytest.mark.parametrize("cls", ALGOS)
 def test_python_engine_follows_the_reference_transition_by_transition(cls):
     expected = reference(cls.target.name, EnvWorld(slippery(), seed=3), 400, seed=3)
+    assert expected[0].any() and len({snapshot.tobytes() for snapshot in expected}) > 300  # every step changes
     model = make(cls, "python")
     snapshots = Snapshots()
     model.learn(400, callback=snapshots)
@@ -223,7 +229,8 @@ def test_python_engine_follows_the_reference_transition_by_transition(cls):
 
 @pytest.mark.parametrize("cls", ALGOS)
 def test_compiled_engine_follows_the_reference_transition_by_transition(cls):
-    expected = reference(cls.target.name, ModelWorld(slippery()), 2000, seed=3)
+    expected = reference(cls.target.name, ModelWorld(slippery(), seed=3), 2000, seed=3)
+    assert expected[0].any() and len({snapshot.tobytes() for snapshot in expected}) > 1500
     model = make(cls, "compiled")
     model.learn(1)
     for step in range(1, 120):  # one transition per learn call: also checks that calls continue seamlessly

@@ -119,7 +119,8 @@ class TabularAlgorithm(BaseAlgorithm):
         self.algorithm = type(self).__name__  # saved with the model, so rltab.algos.load_model finds the class
         self.env_spec = self._spec_of(self.env)
         self.episode_history = EpisodeHistory()
-        self._rng: np.random.Generator | None = None  # training: behaviour policy, Double Q's coin, simulation
+        self._rng: np.random.Generator | None = None  # training: behaviour policy, Double Q's coin
+        self._env_rng: np.random.Generator | None = None  # the compiled engine's simulated env
         self._predict_rng: np.random.Generator | None = None  # predict(deterministic=False): never the training one
         self._tabular_model: TabularModel | None = None
         self._env_state: core.EnvState | None = None  # the running episodes, carried across learn calls
@@ -170,9 +171,9 @@ class TabularAlgorithm(BaseAlgorithm):
             self._seed_generators(seed)
 
     def _seed_generators(self, seed: int | None) -> None:
-        """Training and ``predict`` get independent streams, so evaluating between learn calls changes nothing."""
-        training, predicting = np.random.SeedSequence(seed).spawn(2) if seed is None else (seed, [seed, 1])
-        self._rng, self._predict_rng = np.random.default_rng(training), np.random.default_rng(predicting)
+        """Independent streams for training, the simulated env and ``predict`` (``core.generators``): evaluating
+        between learn calls changes nothing, and the python engine's agent draws what the compiled one does."""
+        self._rng, self._env_rng, self._predict_rng = core.generators(seed)
 
     def _excluded_save_params(self) -> list[str]:
         # The running episodes belong to the env they ran in, which is not saved.
@@ -232,9 +233,11 @@ class TabularAlgorithm(BaseAlgorithm):
             return self.policy.predict(observation, state, episode_start, deterministic=True)
         tables, epsilon, rng = self.q_tables, self.exploration_rate, self._predict_rng
         states = np.asarray(observation, dtype=np.int64)
-        scratch = np.zeros(tables.shape[2])
-        rows = [core.PYTHON.acting_row(tables, int(s), scratch).tolist() for s in states.reshape(-1)]
-        actions = np.array([core.PYTHON.behaviour(row, epsilon, rng) for row in rows])
+        row, actions = [0.0] * tables.shape[2], []
+        for s in states.reshape(-1).tolist():
+            core.PYTHON.acting_row(tables, s, row)
+            actions.append(core.PYTHON.behaviour(row, epsilon, rng))
+        actions = np.array(actions)
         return (actions.reshape(states.shape) if states.ndim else actions[0:1].reshape(())), state
 
     # ----------------------------------------------------------------------------------------------- engines

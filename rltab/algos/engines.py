@@ -61,10 +61,11 @@ class PythonEngine:
         steps = episodes = 0
         try:
             while model.num_timesteps < total_timesteps and model._episode_num < model._episode_limit:
-                actions = [
-                    a if a >= 0 else behaviour(acting_row(lists, s, scratch), epsilon, rng)
-                    for s, a in zip(obs, pending)
-                ]
+                actions = list(pending)
+                for i, a in enumerate(actions):
+                    if a < 0:
+                        acting_row(lists, obs[i], scratch)
+                        actions[i] = behaviour(scratch, epsilon, rng)
                 new_obs, rewards, dones, infos = env.step(actions)
                 model.num_timesteps += n_envs
                 if constant_rate is None:
@@ -143,7 +144,7 @@ class CompiledEngine:
             try:
                 chunk = run_chunk(
                     learner, tables, alpha, model.exploration_rate, dynamics, exploration, model._clock(), state,
-                    model._rng, steps, episodes,
+                    model._rng, model._env_rng, steps, episodes,
                 )  # fmt: skip
             except ChunkInterrupted as interrupted:  # the chunk ran: count it before stopping
                 self._account(model, interrupted.chunk, alpha, state)

@@ -33,6 +33,7 @@ from rltab.engine.core import (
     epsilon_after_episode,
     epsilon_at,
     finish_episode,
+    generators,
     next_action,
     progress,
     record_step,
@@ -97,7 +98,6 @@ class Dynamics(NamedTuple):
     rewards: np.ndarray
     terminated: np.ndarray
     start_cdf: np.ndarray
-    single_start: int  # the start state when there is only one, else -1
     n_actions: int
     time_limit: int  # 0: none
 
@@ -106,7 +106,6 @@ class Dynamics(NamedTuple):
         offsets = model.offsets.astype(np.int64)
         start_cdf = np.cumsum(model.start)
         start_cdf[-1] = 1.0
-        starts = np.flatnonzero(model.start)
         return cls(
             offsets,
             _segment_cumsum(model.probs.astype(np.float64), offsets),
@@ -114,7 +113,6 @@ class Dynamics(NamedTuple):
             model.rewards.astype(np.float64),
             model.terminated.astype(np.bool_),
             start_cdf,
-            int(starts[0]) if len(starts) == 1 else -1,
             model.n_actions,
             int(model.time_limit or 0),
         )
@@ -137,24 +135,22 @@ class Outputs(NamedTuple):
 
 
 @njit(cache=True, inline="always")
-def sample_transition(dynamics, s, a, rng):
-    """Draw (s2, r, terminated) for taking ``a`` in ``s``; a deterministic transition draws nothing."""
+def sample_transition(dynamics, s, a, env_rng):
+    """Draw (s2, r, terminated) for taking ``a`` in ``s`` from the env's own stream (one draw per step: a draw
+    only where the transition is random would be cheaper to read but costs half the kernel's speed)."""
     sa = s * dynamics.n_actions + a
     k, last = dynamics.offsets[sa], dynamics.offsets[sa + 1] - 1
-    if k < last:
-        u = rng.random()
-        while k < last and u >= dynamics.cumulative[k]:
-            k += 1
+    u = env_rng.random()
+    while k < last and u >= dynamics.cumulative[k]:
+        k += 1
     return dynamics.next_states[k], dynamics.rewards[k], dynamics.terminated[k]
 
 
 @njit(cache=True, inline="always")
-def sample_start(dynamics, rng):
-    """Draw a start state; a single start state draws nothing."""
-    if dynamics.single_start >= 0:
-        return dynamics.single_start
+def sample_start(dynamics, env_rng):
+    """Draw a start state from the env's own stream."""
     cdf = dynamics.start_cdf
-    return min(np.searchsorted(cdf, rng.random(), side="right"), cdf.shape[0] - 1)
+    return min(np.searchsorted(cdf, env_rng.random(), side="right"), cdf.shape[0] - 1)
 
 
 def _sources_digest(func: Callable) -> str:
@@ -179,7 +175,8 @@ def _sources_digest(func: Callable) -> str:
 
 
 class _KernelCache(FunctionCache):
-    """numba's on-disk cache, keyed also on every file the kernel compiles in.
+    """numba's on-disk cache, keyed also on every file the kernel compiles in (and, as numba does for any
+    closure, on the kernel's constants).
 
     numba keys a cached function on its own file only, so editing a function it calls from another file (the TD
     core) would leave the old machine code running, and the engines would silently disagree.
@@ -193,52 +190,57 @@ class _KernelCache(FunctionCache):
         return (*super()._index_key(sig, codegen), self._sources)
 
 
-def _cached(dispatcher: CPUDispatcher) -> CPUDispatcher:
+@functools.cache
+def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatcher:
+    """The kernel of one TD method. Its target, table count and next-action rule are compile-time constants, so
+    numba keeps only the code that method runs: twice the speed of dispatching on them at run time."""
+
+    def run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, env_rng, max_steps,
+                   max_episodes):  # fmt: skip
+        """Train for exactly ``max_steps`` env steps or ``max_episodes`` episodes: a loop over the TD core.
+
+        Writes (steps, episodes, epsilon, 1.0) into ``out.counts`` when done, so a caller interrupted right after
+        the call (Ctrl-C is delivered when compiled code returns) can still account for the chunk.
+        """
+        learner = Learner(target_id, n_tables, uses_next_action, learner.gamma)
+        # Work on private copies of the per-env state: these few bytes are written every step, and the caller's
+        # small arrays of different threads may share a cache line (false sharing halves many-seed throughput).
+        local = EnvState(
+            state.obs.copy(), state.steps.copy(), state.next_actions.copy(), state.returns.copy(), state.td_sums.copy()
+        )
+        n_envs = local.obs.shape[0]
+        scratch = np.zeros(tables.shape[2])
+        steps, episodes = 0, 0
+        while steps < max_steps and episodes < max_episodes:
+            for i in range(n_envs):  # a VecEnv step: every env's action first, from the same table and epsilon
+                if local.next_actions[i] < 0:
+                    acting_row(tables, local.obs[i], scratch)
+                    local.next_actions[i] = behaviour(scratch, epsilon, rng)
+            for i in range(n_envs):
+                s, a = local.obs[i], local.next_actions[i]
+                s2, r, terminated = sample_transition(dynamics, s, a, env_rng)
+                a2 = next_action(learner, tables, s2, epsilon, rng, scratch)
+                _, td = td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
+                record_step(local, i, r, td)
+                steps += 1
+                if terminated or (dynamics.time_limit > 0 and local.steps[i] >= dynamics.time_limit):
+                    out.returns[episodes], out.lengths[episodes], out.td_errors[episodes] = finish_episode(local, i)
+                    out.epsilons[episodes] = epsilon
+                    episodes += 1
+                    epsilon = epsilon_after_episode(exploration, epsilon)
+                    local.obs[i] = sample_start(dynamics, env_rng)
+                else:
+                    local.obs[i], local.next_actions[i] = s2, a2
+                if episodes == max_episodes or steps == max_steps:  # exact budgets: the other envs wait their turn
+                    break
+            epsilon = epsilon_at(exploration, epsilon, progress(clock, steps, episodes))
+        state.obs[:], state.steps[:], state.next_actions[:] = local.obs, local.steps, local.next_actions
+        state.returns[:], state.td_sums[:] = local.returns, local.td_sums
+        out.counts[0], out.counts[1], out.counts[2], out.counts[3] = steps, episodes, epsilon, 1.0
+
+    dispatcher = njit(nogil=True)(run_kernel)
     dispatcher._cache = _KernelCache(dispatcher.py_func)
     return dispatcher
-
-
-@_cached
-@njit(nogil=True)
-def run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, max_steps, max_episodes):
-    """Train for exactly ``max_steps`` env steps or ``max_episodes`` episodes: a loop over the TD core.
-
-    Writes (steps, episodes, epsilon, 1.0) into ``out.counts`` when done, so a caller interrupted right after the
-    call (Ctrl-C is delivered when compiled code returns) can still account for the chunk.
-    """
-    # Work on private copies of the per-env state: these few bytes are written every step, and the caller's
-    # small arrays of different threads may share a cache line (false sharing halves many-seed throughput).
-    local = EnvState(
-        state.obs.copy(), state.steps.copy(), state.next_actions.copy(), state.returns.copy(), state.td_sums.copy()
-    )
-    n_envs = local.obs.shape[0]
-    scratch = np.zeros(tables.shape[2])
-    steps, episodes = 0, 0
-    while steps < max_steps and episodes < max_episodes:
-        for i in range(n_envs):  # a VecEnv step: every env's action first, from the same table and epsilon
-            if local.next_actions[i] < 0:
-                local.next_actions[i] = behaviour(acting_row(tables, local.obs[i], scratch), epsilon, rng)
-        for i in range(n_envs):
-            s, a = local.obs[i], local.next_actions[i]
-            s2, r, terminated = sample_transition(dynamics, s, a, rng)
-            a2 = next_action(learner, tables, s2, epsilon, rng, scratch)
-            _, td = td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
-            record_step(local, i, r, td)
-            steps += 1
-            if terminated or (dynamics.time_limit > 0 and local.steps[i] >= dynamics.time_limit):
-                out.returns[episodes], out.lengths[episodes], out.td_errors[episodes] = finish_episode(local, i)
-                out.epsilons[episodes] = epsilon
-                episodes += 1
-                epsilon = epsilon_after_episode(exploration, epsilon)
-                local.obs[i] = sample_start(dynamics, rng)
-            else:
-                local.obs[i], local.next_actions[i] = s2, a2
-            if episodes == max_episodes or steps == max_steps:  # exact budgets: the other envs wait for the next call
-                break
-        epsilon = epsilon_at(exploration, epsilon, progress(clock, steps, episodes))
-    state.obs[:], state.steps[:], state.next_actions[:] = local.obs, local.steps, local.next_actions
-    state.returns[:], state.td_sums[:] = local.returns, local.td_sums
-    out.counts[0], out.counts[1], out.counts[2], out.counts[3] = steps, episodes, epsilon, 1.0
 
 
 @dataclass
@@ -272,6 +274,7 @@ def run_chunk(
     clock: Clock,
     state: EnvState,
     rng: np.random.Generator,
+    env_rng: np.random.Generator,
     max_steps: int,
     max_episodes: int,
 ) -> ChunkResult:
@@ -289,8 +292,10 @@ def run_chunk(
         )  # fmt: skip
 
     try:
-        run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, max_steps,
-                   max_episodes)  # fmt: skip
+        kernel(learner.target_id, learner.n_tables, learner.uses_next_action)(
+            learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, env_rng, max_steps,
+            max_episodes,
+        )  # fmt: skip
     except KeyboardInterrupt:
         if out.counts[3]:
             raise ChunkInterrupted(result()) from None
@@ -301,7 +306,7 @@ def run_chunk(
 def load_kernel() -> None:
     """Load (or, on first use after installing, compile) the kernel now, so later timings measure training only."""
     one, offsets, zero = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64)
-    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, np.zeros(1, dtype=np.bool_), one, 0, 1, 0)
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, np.zeros(1, dtype=np.bool_), one, 1, 0)
     learner = Learner(0, 1, False, 0.0)
     run_chunk(learner, np.zeros((1, 1, 1)), 0.0, 0.0, dynamics, Exploration.of(1.0, 0.0, 1.0, None),
-              Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), np.random.default_rng(0), 0, 0)  # fmt: skip
+              Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), *generators(0)[:2], 0, 0)  # fmt: skip

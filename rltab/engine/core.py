@@ -6,7 +6,7 @@ kernel (``rltab.engine.compiled``) is a loop over these functions; the python en
 plain Python through ``PYTHON`` (each function's ``py_func``, calling the others' ``py_func``). Tables are
 indexed ``tables[t][s][a]`` so the python engine can hand in nested lists, which plain Python indexes fastest.
 
-One definition of a greedy tie serves every greedy choice (``is_tie``): the behaviour policy breaks ties
+One definition of a greedy tie serves every greedy choice (``tie_floor``): the behaviour policy breaks ties
 uniformly at random, ``greedy_action`` (Double Q-learning's argmax, and ``planning.greedy`` behind ``predict``)
 takes the lowest tied index.
 """
@@ -85,21 +85,23 @@ class EnvState(NamedTuple):
 
 # ----------------------------------------------------------------------------------------------- ties
 @njit(cache=True, inline="always")
-def is_tie(value, best):
-    """Whether ``value`` ties the best value: equal up to a relative ``TIE_TOLERANCE`` (exact equality at 0)."""
-    return value >= best - TIE_TOLERANCE * abs(best)
+def tie_floor(best):
+    """The lowest value that ties ``best``: equal up to a relative ``TIE_TOLERANCE`` (exact equality at 0).
+    The one definition of a greedy tie (``planning.greedy`` applies the same to whole tables)."""
+    return best - TIE_TOLERANCE * abs(best)
 
 
 @njit(cache=True, inline="always")
-def acting_row(tables, s, scratch):
-    """The row the behaviour policy acts on: Q(s, .) summed over the tables, in ``scratch`` when there are two
-    (Double Q-learning acts on the sum of its tables); the one table's own row otherwise."""
-    if len(tables) == 1:
-        return tables[0][s]
-    first, second = tables[0][s], tables[1][s]
-    for a in range(len(scratch)):
-        scratch[a] = first[a] + second[a]
-    return scratch
+def acting_row(tables, s, row):
+    """Fill ``row`` with the values the behaviour policy acts on: Q(s, .) summed over the tables (Double
+    Q-learning acts on the sum of its two)."""
+    first = tables[0][s]
+    for a in range(len(row)):
+        row[a] = first[a]
+    for t in range(1, len(tables)):
+        other = tables[t][s]
+        for a in range(len(row)):
+            row[a] += other[a]
 
 
 @njit(cache=True, inline="always")
@@ -109,15 +111,16 @@ def greedy_action(row):
     for a in range(1, len(row)):
         if row[a] > best:
             best = row[a]
+    floor = tie_floor(best)
     for a in range(len(row)):
-        if is_tie(row[a], best):
+        if row[a] >= floor:
             return a
     return 0
 
 
 @njit(cache=True, inline="always")
 def behaviour(row, epsilon, rng):
-    """Epsilon-greedy on one row of action values (``acting_row``): a uniform action with probability epsilon,
+    """Epsilon-greedy on one row of action values (see ``acting_row``): a uniform action with probability epsilon,
     else a greedy action, ties broken uniformly at random (one draw, only when there is a tie)."""
     n_actions = len(row)
     if rng.random() < epsilon:
@@ -126,13 +129,18 @@ def behaviour(row, epsilon, rng):
     for a in range(1, n_actions):
         if row[a] > best:
             best = row[a]
-    ties = 0
+    floor = tie_floor(best)
+    ties, first = 0, 0
     for a in range(n_actions):
-        if is_tie(row[a], best):
+        if row[a] >= floor:
+            if ties == 0:
+                first = a
             ties += 1
-    pick = 0 if ties == 1 else min(int(rng.random() * ties), ties - 1)
+    if ties == 1:
+        return first
+    pick = min(int(rng.random() * ties), ties - 1)
     for a in range(n_actions):
-        if is_tie(row[a], best):
+        if row[a] >= floor:
             if pick == 0:
                 return a
             pick -= 1
@@ -197,7 +205,8 @@ def next_action(learner, tables, s2, epsilon, rng, scratch):
     """The action to take in ``s2``, when the target needs it before the update (SARSA); else -1: the next step
     draws it from the updated table."""
     if learner.uses_next_action:
-        return behaviour(acting_row(tables, s2, scratch), epsilon, rng)
+        acting_row(tables, s2, scratch)
+        return behaviour(scratch, epsilon, rng)
     return -1
 
 
@@ -294,6 +303,12 @@ EXPECTED_SARSA = TDTarget("expected_sarsa", expected_sarsa)
 DOUBLE_Q = TDTarget("double_q", double_q, n_tables=2)
 TARGETS = (Q_LEARNING, SARSA, EXPECTED_SARSA, DOUBLE_Q)  # ``bootstrap`` dispatches on the position here
 BY_NAME = {target.name: target for target in TARGETS}
+
+
+def generators(seed: int | None) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """Independent streams for one seed: training (behaviour policy, Double Q's coin), the simulated env's
+    dynamics (compiled engine; a real env has its own), and ``predict``. Every engine and ``train_many`` use these."""
+    return tuple(np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(3))
 
 
 def _plain_python(namespace: dict[str, object]) -> types.SimpleNamespace:

@@ -88,14 +88,14 @@ def train_many(
     stop = threading.Event()  # set on Ctrl-C: every seed stops at its next chunk boundary
 
     def one(index: int) -> tuple[int, np.ndarray, list[np.ndarray]]:
-        state, rng = core.EnvState.start(starts[index]), np.random.default_rng(seeds[index])
+        state, (rng, env_rng, _) = core.EnvState.start(starts[index]), core.generators(seeds[index])
         epsilon, done, total, returns, policies = exploration.initial, 0, 0, [], []
         while done < budget and total < steps and not stop.is_set():
             upcoming = checkpoints[len(policies)] if len(policies) < len(checkpoints) else budget
             clock = core.Clock(total, done, float(episodes if by_episodes else steps), by_episodes)
             chunk = run_chunk(
                 learner, tables[index], config.algo.learning_rate, epsilon, dynamics, schedule, clock, state, rng,
-                steps - total, min(upcoming - done, MAX_CHUNK_EPISODES),
+                env_rng, steps - total, min(upcoming - done, MAX_CHUNK_EPISODES),
             )  # fmt: skip
             epsilon, done, total = chunk.epsilon, done + chunk.episodes, total + chunk.steps
             returns.append(chunk.returns)

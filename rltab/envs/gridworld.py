@@ -99,7 +99,8 @@ class GridWorld(gym.Env):
         if len(starts):
             self.initial_state_distrib[starts] = 1.0 / len(starts)
         else:
-            self.initial_state_distrib[np.flatnonzero(flat != "#")[0]] = 1.0
+            free = np.flatnonzero(flat == ".")  # never a goal, trap or hole
+            self.initial_state_distrib[free[0] if len(free) else np.flatnonzero(flat != "#")[0]] = 1.0
         self.P = {s: {a: self._transitions(s, a) for a in range(len(MOVES))} for s in range(n_states)}
         self.s = int(np.flatnonzero(self.initial_state_distrib)[0])
         self.lastaction: int | None = None

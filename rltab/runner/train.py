@@ -220,7 +220,8 @@ def _finish(
     best = optimum.success if model.has_goals else optimum.expected_return
     print(f"Exact {what} within {horizon} steps (from the model):")
     print(f"  learned policy     {_rate(learned)}")
-    print(f"  value iteration    {_rate(base)}   (gamma = {config.baseline_gamma})")
+    converged = "" if baseline.converged else f", NOT converged in {baseline.iterations} iterations"
+    print(f"  value iteration    {_rate(base)}   (gamma = {config.baseline_gamma}{converged})")
     print(f"  best possible      {_rate(best)}   (finite-horizon optimum)")
     if model.has_goals and not np.allclose(
         [learned, base, best], [final.exact_return, baseline_eval.expected_return, optimum.expected_return]
@@ -256,6 +257,7 @@ def _finish(
         "horizon": horizon,
         "gamma": config.algo.gamma,
         "baseline_gamma": config.baseline_gamma,
+        "converged": baseline.converged,  # the baseline's value iteration within solve.max_iterations
         "success_rate": final.success_rate,
         "mean_return": final.mean_return,
         "train_return_mean": train_return,

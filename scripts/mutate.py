@@ -1,0 +1,183 @@
+"""A small mutation check: does the test suite tell the TD methods, schedules and bootstrap rule apart?
+
+Each mutant is one textual change to a copy of the package. The relevant tests run against the copy (with a numba
+cache of its own, so the compiled engine is rebuilt from the mutated code); a mutant the tests do not catch
+"survives". Run from the repository root:
+
+    python scripts/mutate.py            # every mutant
+    python scripts/mutate.py -k double  # the mutants whose name contains "double"
+
+Exit status 1 when a mutant survives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CORE_TESTS = ("tests/test_core.py",)
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    path: str  # inside the repository
+    old: str  # must occur exactly once
+    new: str
+    tests: tuple[str, ...] = CORE_TESTS
+
+
+MUTANTS = (
+    Mutant(
+        "Expected SARSA bootstraps like Q-learning",
+        "rltab/engine/core.py",
+        "return (1.0 - epsilon) * best + epsilon * total / len(q_next)",
+        "return best",
+    ),
+    Mutant(
+        "Double Q evaluates with its selecting table (target)",
+        "rltab/engine/core.py",
+        "return q_other[greedy_action(q_next)]",
+        "return q_next[greedy_action(q_next)]",
+    ),
+    Mutant(
+        "Double Q evaluates with its selecting table (update)",
+        "rltab/engine/core.py",
+        "tables[updated][s2], tables[other][s2], a2, epsilon)",
+        "tables[updated][s2], tables[updated][s2], a2, epsilon)",
+    ),
+    Mutant(
+        "Double Q always updates its first table",
+        "rltab/engine/core.py",
+        "        if rng.random() >= 0.5:\n            updated = 1",
+        "        if rng.random() >= 2.0:\n            updated = 1",
+    ),
+    Mutant(
+        "no floor under the multiplicative epsilon decay",
+        "rltab/engine/core.py",
+        "return max(exploration.final, epsilon * exploration.decay)",
+        "return epsilon * exploration.decay",
+    ),
+    Mutant(
+        "the linear schedule ignores its fraction",
+        "rltab/engine/core.py",
+        "(done / exploration.fraction)",
+        "done",
+    ),
+    Mutant(
+        "the linear schedule counts episodes when steps are budgeted",
+        "rltab/algos/base.py",
+        "by_episodes = bool(self._episode_budget) and self._total_timesteps >= core.UNLIMITED",
+        "by_episodes = bool(self._episode_budget)",
+    ),
+    Mutant(
+        "Q-learning bootstraps from the smallest value",
+        "rltab/engine/core.py",
+        "        if q_next[a] > best:\n            best = q_next[a]\n    return best",
+        "        if q_next[a] < best:\n            best = q_next[a]\n    return best",
+    ),
+    Mutant(
+        "Q-learning bootstraps from the first action",
+        "rltab/engine/core.py",
+        "            best = q_next[a]\n    return best",
+        "            best = q_next[0]\n    return best",
+    ),
+    Mutant(
+        "SARSA bootstraps from the greedy action",
+        "rltab/engine/core.py",
+        "return q_next[next_action]",
+        "return q_next[greedy_action(q_next)]",
+    ),
+    Mutant(
+        "SARSA draws its next action after the update",
+        "rltab/engine/core.py",
+        'SARSA = TDTarget("sarsa", sarsa, uses_next_action=True)',
+        'SARSA = TDTarget("sarsa", sarsa)',
+    ),
+    Mutant(
+        "bootstrap on termination",
+        "rltab/engine/core.py",
+        "    if not terminated:\n        target +=",
+        "    if True:\n        target +=",
+    ),
+    Mutant(
+        "no bootstrap on truncation (python engine)",
+        "rltab/algos/engines.py",
+        'terminated = not infos[i].get("TimeLimit.truncated", False)',
+        "terminated = True",
+    ),
+    Mutant(
+        "no bootstrap on truncation (compiled engine)",
+        "rltab/engine/compiled.py",
+        "_, td = td_update(learner, tables, s, a, r, s2, terminated, a2,",
+        "_, td = td_update(learner, tables, s, a, r, s2, terminated or local.steps[i] + 1 >= dynamics.time_limit, a2,",
+    ),
+    Mutant(
+        "greedy ties always go to the lowest index in the behaviour policy",
+        "rltab/engine/core.py",
+        "    if ties == 1:\n        return first",
+        "    if ties >= 1:\n        return first",
+    ),
+    Mutant(
+        "the kernel's cache follows its own file only",
+        "rltab/engine/compiled.py",
+        "    dispatcher._cache = _KernelCache(dispatcher.py_func)\n",
+        "    dispatcher.enable_caching()\n",
+        ("tests/test_kernel_cache.py",),
+    ),
+)
+
+
+def run(mutant: Mutant, workdir: Path) -> tuple[bool, str, float]:
+    """Apply ``mutant`` to a fresh copy and run its tests: (killed, the last line of pytest's report, seconds)."""
+    copy = workdir / "repo"
+    if copy.exists():
+        shutil.rmtree(copy)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for folder in ("rltab", "tests"):
+        shutil.copytree(ROOT / folder, copy / folder, ignore=ignore)
+    shutil.copy(ROOT / "pyproject.toml", copy / "pyproject.toml")
+    target = copy / mutant.path
+    source = target.read_text()
+    if source.count(mutant.old) != 1:
+        raise SystemExit(
+            f"mutant {mutant.name!r}: {mutant.old!r} occurs {source.count(mutant.old)} times in {mutant.path}"
+        )
+    target.write_text(source.replace(mutant.old, mutant.new))
+    env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(copy), "NUMBA_CACHE_DIR": str(copy / ".numba")}
+    started = time.perf_counter()
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-W", "ignore", *mutant.tests],
+        cwd=copy, env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    lines = [line for line in result.stdout.splitlines() if line.strip()]
+    return result.returncode != 0, lines[-1] if lines else result.stderr[-200:], time.perf_counter() - started
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("-k", default="", help="only the mutants whose name contains this")
+    args = parser.parse_args(argv)
+    chosen = [m for m in MUTANTS if args.k.lower() in m.name.lower()]
+    survivors = []
+    print("| mutant | caught | by | seconds |\n| --- | --- | --- | ---: |")
+    with tempfile.TemporaryDirectory(prefix="rltab-mutants-") as workdir:
+        for mutant in chosen:
+            killed, summary, seconds = run(mutant, Path(workdir))
+            failed = summary.split(" - ")[0].removeprefix("FAILED ") if killed else ""
+            print(f"| {mutant.name} | {'yes' if killed else '**no**'} | {failed} | {seconds:.0f} |", flush=True)
+            if not killed:
+                survivors.append(mutant.name)
+    print(f"\n{len(chosen) - len(survivors)} of {len(chosen)} mutants caught; survivors: {survivors or 'none'}")
+    return 1 if survivors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
