@@ -37,7 +37,8 @@ class RerunCallback(BaseCallback):
     """Record an rltab tabular algorithm's training to Rerun.
 
     Every ``every`` finished episodes: a snapshot of the Q-table(s) and greedy policy, the exact success of the
-    greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*|.
+    greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*| over
+    the states the greedy policy acts in.
     Per-episode return, length, epsilon, learning rate and TD error go to curves. Works whether ``on_step``
     comes once per env step or once per chunk of episodes (``chunk_safe``).
 
@@ -131,10 +132,11 @@ class RerunCallback(BaseCallback):
         q_tables = self.model.q_tables  # (n_tables, S, A); the recorder copies what it keeps
         self.recorder.log_snapshot(episode, q_tables)
         mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
-        distance = float("nan")
-        if self.baseline is not None:
-            distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))
-        self._pending.append((episode, self.model.greedy_policy(), distance))
+        distance, policy = float("nan"), self.model.greedy_policy()
+        if self.baseline is not None:  # over the states the greedy policy acts in: the others are never learned
+            acted = planning.reachable(self.model.tabular_model, policy)
+            distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)[acted]))
+        self._pending.append((episode, policy, distance))
         if len(self._pending) >= EXACT_BATCH or time.monotonic() - self._last_exact >= self.recorder.flush_seconds:
             self._evaluate_pending()
         self._last_snapshot = episode

@@ -136,7 +136,7 @@ MUTANTS = (
 
 
 def run(mutant: Mutant, workdir: Path) -> tuple[bool, str, float]:
-    """Apply ``mutant`` to a fresh copy and run its tests: (killed, the last line of pytest's report, seconds)."""
+    """Apply ``mutant`` to a fresh copy and run its tests: (killed, the test that caught it, seconds)."""
     copy = workdir / "repo"
     if copy.exists():
         shutil.rmtree(copy)
@@ -157,8 +157,9 @@ def run(mutant: Mutant, workdir: Path) -> tuple[bool, str, float]:
         [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-W", "ignore", *mutant.tests],
         cwd=copy, env=env, capture_output=True, text=True,
     )  # fmt: skip
-    lines = [line for line in result.stdout.splitlines() if line.strip()]
-    return result.returncode != 0, lines[-1] if lines else result.stderr[-200:], time.perf_counter() - started
+    failed = [line.split(" - ")[0].removeprefix("FAILED ") for line in result.stdout.splitlines()
+              if line.startswith("FAILED ")]  # fmt: skip
+    return result.returncode != 0, failed[0] if failed else result.stdout[-200:], time.perf_counter() - started
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,8 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="rltab-mutants-") as workdir:
         for mutant in chosen:
             killed, summary, seconds = run(mutant, Path(workdir))
-            failed = summary.split(" - ")[0].removeprefix("FAILED ") if killed else ""
-            print(f"| {mutant.name} | {'yes' if killed else '**no**'} | {failed} | {seconds:.0f} |", flush=True)
+            print(f"| {mutant.name} | {'yes' if killed else '**no**'} | {summary if killed else ''} | {seconds:.0f} |",
+                  flush=True)  # fmt: skip
             if not killed:
                 survivors.append(mutant.name)
     print(f"\n{len(chosen) - len(survivors)} of {len(chosen)} mutants caught; survivors: {survivors or 'none'}")

@@ -200,3 +200,14 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
     assert trained["exact_success_rate"] == summary["exact_success_rate"][2]
+
+
+def test_a_baseline_that_did_not_converge_is_reported_as_such(tmp_path):
+    out = tmp_path / "run"
+    result = rltab(
+        "train", "configs/grid3_qlearning.yaml", "--no-rerun", "--quiet", "--out", str(out),
+        "--set", "solve.max_iterations=3", "--set", "train.episodes=20",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "NOT converged in 3 iterations" in result.stdout
+    assert json.loads((out / "summary.json").read_text())["converged"] is False

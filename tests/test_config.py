@@ -288,3 +288,8 @@ def test_yaml_merge_keys_work_and_duplicate_keys_are_refused(tmp_path):
     twice.write_text("env: {id: FrozenLake-v1}\nenv: {id: Taxi-v4}\n")
     with pytest.raises(ConfigError, match="given twice"):
         load_config(twice)
+
+
+def test_exploration_final_above_initial_is_refused():
+    message = error_of(Path("configs/frozenlake.yaml"), ["algo.exploration.initial=0.1", "algo.exploration.final=0.5"])
+    assert "algo.exploration" in message and "must not exceed 'initial'" in message

@@ -245,14 +245,11 @@ def test_compiled_engine_follows_the_reference_transition_by_transition(cls):
 @pytest.mark.parametrize("n_envs", [1, 3])
 def test_both_engines_learn_bitwise_the_same_tables_on_a_deterministic_env(cls, n_envs):
     """Where the env draws nothing (deterministic moves, one start state), the two engines consume the same
-    random stream and so must agree exactly (the python engine steps all envs together: one compiled chunk)."""
+    random stream and so must agree exactly, however the compiled engine chunks the run."""
     tables = []
     for engine in ("python", "compiled"):
         env = make_vec_env("FrozenLake-v1", n_envs=n_envs, env_kwargs={"is_slippery": False}, seed=0)
-        model = cls(
-            "TabularPolicy", env, seed=11, engine=engine, exploration_decay=0.99, exploration_final_eps=0.1,
-            chunk_episodes=10**6,  # a chunk ends at an exact episode count, maybe mid-round: one chunk keeps step
-        )  # fmt: skip
+        model = cls("TabularPolicy", env, seed=11, engine=engine, exploration_decay=0.99, exploration_final_eps=0.1)
         model.learn(6000)
         assert model.num_timesteps == 6000
         tables.append(model.q_tables.copy())

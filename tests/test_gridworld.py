@@ -161,3 +161,9 @@ def test_deterministic_path_to_goal_in_a_maze():
     assert [r[1] for r in results] == [0, 0, 0, 0, 0, 10.0]  # G pays its reward on entry when it is terminal
     assert [r[2] for r in results] == [False] * 5 + [True]
     assert np.isclose(sum(r[1] for r in results), 10.0)
+
+
+def test_without_a_start_cell_the_first_free_cell_is_the_start_never_a_goal():
+    env = GridWorld(layout=["G.", "T."], rewards={"G": 1.0})
+    assert env.initial_state_distrib.tolist() == [0.0, 1.0, 0.0, 0.0]
+    assert int(env.reset(seed=0)[0]) == 1

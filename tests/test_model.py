@@ -242,3 +242,23 @@ def test_make_env_errors_are_one_line_on_the_right_key(id_, kwargs, expected):
     with pytest.raises(ConfigError) as info:
         make_model(EnvConfig(id=id_, kwargs=kwargs), "x.yaml")
     assert str(info.value) == f"x.yaml: {expected}"
+
+
+def test_two_time_limits_the_one_that_cuts_episodes_counts():
+    from rltab import QLearning
+
+    for inner, outer in ((7, 30), (30, 7)):
+        env = gym.wrappers.TimeLimit(gym.make("FrozenLake-v1", is_slippery=False, max_episode_steps=inner), outer)
+        assert from_env(env).time_limit == 7
+        for engine in ("python", "compiled"):
+            model = QLearning(
+                "TabularPolicy", env, seed=0, engine=engine, exploration_decay=1.0, exploration_final_eps=1.0
+            )
+            model.learn(2000)
+            assert model.episode_history.lengths.max() == 7
+
+
+def test_a_map_without_goal_cells_has_no_goals():
+    env = gym.make("rltab/GridWorld-v0", layout=["S.H", "..."], terminal="H", rewards={"H": -1.0})
+    model = from_env(env)
+    assert not model.has_goals and not model.goal.any()

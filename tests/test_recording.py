@@ -507,3 +507,19 @@ def test_train_recording_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert {"/learned/q_table", "/learned/values", "/learned/policy", "/optimal/values", "/config", "/summary"} <= names
     assert {"/curves/eval_success", "/curves/exact_success", "/curves/episode_return"} <= names
     assert len(scalars(path, "/curves/episode_return")[0]) == 2000
+
+
+def test_distance_to_optimal_is_over_the_states_the_policy_acts_in_and_reaches_zero(tmp_path):
+    """Deterministic FrozenLake, alpha = 1: the values along the greedy path become V* exactly, while states off it
+    (rarely or never visited) keep values far from V*."""
+    from rltab import QLearning
+
+    env = gym.make("FrozenLake-v1", is_slippery=False)
+    model = QLearning("TabularPolicy", env, seed=0, gamma=0.9, learning_rate=1.0, exploration_decay=0.9,
+                      exploration_final_eps=0.0)  # fmt: skip
+    baseline = planning.value_iteration(model.tabular_model, 0.9, 1e-12)
+    path = tmp_path / "run.rrd"
+    model.learn(10**8, max_episodes=400, callback=RerunCallback(str(path), every=100, baseline=baseline))
+    _, distance = scalars(path, "/curves/distance_to_optimal")
+    assert distance[-1] < 1e-9
+    assert np.max(np.abs(model.q_table.max(axis=1) - baseline.values)) > 0.1  # over all states it would not be 0

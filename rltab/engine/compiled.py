@@ -206,17 +206,19 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
         # Work on private copies of the per-env state: these few bytes are written every step, and the caller's
         # small arrays of different threads may share a cache line (false sharing halves many-seed throughput).
         local = EnvState(
-            state.obs.copy(), state.steps.copy(), state.next_actions.copy(), state.returns.copy(), state.td_sums.copy()
-        )
+            state.obs.copy(), state.steps.copy(), state.next_actions.copy(), state.returns.copy(),
+            state.td_sums.copy(), state.cursor.copy(),
+        )  # fmt: skip
         n_envs = local.obs.shape[0]
         scratch = np.zeros(tables.shape[2])
         steps, episodes = 0, 0
         while steps < max_steps and episodes < max_episodes:
-            for i in range(n_envs):  # a VecEnv step: every env's action first, from the same table and epsilon
-                if local.next_actions[i] < 0:
-                    acting_row(tables, local.obs[i], scratch)
-                    local.next_actions[i] = behaviour(scratch, epsilon, rng)
-            for i in range(n_envs):
+            if local.cursor[0] == 0:  # a VecEnv step: every env's action first, from the same table and epsilon
+                for i in range(n_envs):
+                    if local.next_actions[i] < 0:
+                        acting_row(tables, local.obs[i], scratch)
+                        local.next_actions[i] = behaviour(scratch, epsilon, rng)
+            for i in range(local.cursor[0], n_envs):
                 s, a = local.obs[i], local.next_actions[i]
                 s2, r, terminated = sample_transition(dynamics, s, a, env_rng)
                 a2 = next_action(learner, tables, s2, epsilon, rng, scratch)
@@ -231,11 +233,13 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
                     local.obs[i] = sample_start(dynamics, env_rng)
                 else:
                     local.obs[i], local.next_actions[i] = s2, a2
-                if episodes == max_episodes or steps == max_steps:  # exact budgets: the other envs wait their turn
+                local.cursor[0] = (i + 1) % n_envs
+                if episodes == max_episodes or steps == max_steps:  # exact budgets: the round goes on next call
                     break
-            epsilon = epsilon_at(exploration, epsilon, progress(clock, steps, episodes))
+            if local.cursor[0] == 0:
+                epsilon = epsilon_at(exploration, epsilon, progress(clock, steps, episodes))
         state.obs[:], state.steps[:], state.next_actions[:] = local.obs, local.steps, local.next_actions
-        state.returns[:], state.td_sums[:] = local.returns, local.td_sums
+        state.returns[:], state.td_sums[:], state.cursor[:] = local.returns, local.td_sums, local.cursor
         out.counts[0], out.counts[1], out.counts[2], out.counts[3] = steps, episodes, epsilon, 1.0
 
     dispatcher = njit(nogil=True)(run_kernel)

@@ -74,13 +74,17 @@ class EnvState(NamedTuple):
     next_actions: object  # -1: draw at the next step
     returns: object
     td_sums: object
+    cursor: object  # one entry: the env that steps next in the current round (0: a new round begins)
 
     @classmethod
     def start(cls, obs: object) -> EnvState:
         """Fresh episodes starting in ``obs``."""
         obs = np.asarray(obs, dtype=np.int64).copy()
         n = len(obs)
-        return cls(obs, np.zeros(n, dtype=np.int64), np.full(n, -1, dtype=np.int64), np.zeros(n), np.zeros(n))
+        return cls(
+            obs, np.zeros(n, dtype=np.int64), np.full(n, -1, dtype=np.int64), np.zeros(n), np.zeros(n),
+            np.zeros(1, dtype=np.int64),
+        )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------- ties
@@ -309,6 +313,12 @@ def generators(seed: int | None) -> tuple[np.random.Generator, np.random.Generat
     """Independent streams for one seed: training (behaviour policy, Double Q's coin), the simulated env's
     dynamics (compiled engine; a real env has its own), and ``predict``. Every engine and ``train_many`` use these."""
     return tuple(np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(3))
+
+
+def env_seeds(seed: int, n_envs: int) -> list[int]:
+    """The reset seeds of the ``n_envs`` envs of a run with ``seed``: disjoint for different seeds (SB3's
+    ``seed + i`` gives seed 0's second env the stream of seed 1's first); one env gets ``seed`` itself."""
+    return [seed * n_envs + i for i in range(n_envs)]
 
 
 def _plain_python(namespace: dict[str, object]) -> types.SimpleNamespace:

@@ -78,7 +78,7 @@ def train_many(
     steps = config.train.timesteps or core.UNLIMITED
     n_envs = config.env.n_envs
     by_episodes = steps >= core.UNLIMITED  # as TabularAlgorithm: by timesteps whenever they are budgeted
-    starts = [[int(env.reset(seed=seed + i)[0]) for i in range(n_envs)] for seed in seeds]
+    starts = [[int(env.reset(seed=s)[0]) for s in core.env_seeds(seed, n_envs)] for seed in seeds]  # as a single run
     env.close()
     # One allocation per seed (not slices of one array): threads then never write to a shared cache line.
     tables = [np.zeros((target.n_tables, model.n_states, model.n_actions)) for _ in seeds]

@@ -2,6 +2,7 @@
 
 SB3's ``DummyVecEnv`` + ``Monitor`` cost more than a tabular env's own ``step``; this steps the same gymnasium
 envs with preallocated buffers and adds the ``info["episode"]`` records that ``Monitor``/``VecMonitor`` give.
+It keeps its own seeds and options for the next reset rather than SB3's private ones.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
+from rltab.engine.core import env_seeds
 from rltab.model import BOOKKEEPING_WRAPPERS
 
 
@@ -30,6 +32,8 @@ class TabularVecEnv(VecEnv):
         self._returns = [0.0] * self.num_envs
         self._lengths = [0] * self.num_envs
         self._t_start = time.time()
+        self._next_seeds: list[int | None] = [None] * self.num_envs  # for the next reset only
+        self._next_options: list[dict] = [{}] * self.num_envs
         # Where the only wrappers are gymnasium's bookkeeping ones, step the base env and apply the time
         # limit here: the same dynamics without three Python layers per step.
         self._steppers = [self._fast_step(env) for env in self.envs]
@@ -49,13 +53,27 @@ class TabularVecEnv(VecEnv):
             layer = layer.env
         return layer.step, limit
 
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """Seeds for the next reset: env ``i`` gets ``seed * n_envs + i``, so two seeds never share an env seed
+        (SB3's ``seed + i`` gives seed 0's second env the stream of seed 1's first). One env: ``seed`` itself."""
+        if seed is None:
+            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
+        self._next_seeds = env_seeds(seed, self.num_envs)
+        return list(self._next_seeds)
+
+    def set_options(self, options: list[dict] | dict | None = None) -> None:
+        """Options for the next reset: one dict for all envs, or one per env."""
+        options = options or {}
+        self._next_options = (
+            [dict(o) for o in options] if isinstance(options, list) else [dict(options)] * self.num_envs
+        )
+
     def reset(self) -> np.ndarray:
         for i, env in enumerate(self.envs):
-            options = {"options": self._options[i]} if self._options[i] else {}
-            self._obs[i], self.reset_infos[i] = env.reset(seed=self._seeds[i], **options)
+            options = {"options": self._next_options[i]} if self._next_options[i] else {}
+            self._obs[i], self.reset_infos[i] = env.reset(seed=self._next_seeds[i], **options)
             self._returns[i], self._lengths[i] = 0.0, 0
-        self._reset_seeds()
-        self._reset_options()
+        self._next_seeds, self._next_options = [None] * self.num_envs, [{}] * self.num_envs
         return self._obs.copy()
 
     def step_async(self, actions: np.ndarray) -> None:
