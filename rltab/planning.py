@@ -45,13 +45,13 @@ def q_from_values(model: TabularModel, values: np.ndarray, gamma: float) -> np.n
 def greedy(q_values: np.ndarray) -> np.ndarray:
     """The greedy action per state; ties go to the lowest action index.
 
-    Actions whose values differ from the best only by rounding count as tied, so that the choice does not
-    depend on the order in which a dense or a sparse product happened to add up the same numbers.
+    Actions whose values differ from the best only by rounding (a relative ``TIE_TOLERANCE``; exact equality at
+    0) count as tied, so that the choice does not depend on the order in which a dense or a sparse product
+    happened to add up the same numbers. The TD core (``rltab.engine.core.tie_floor``) uses the same definition.
     """
     q_values = np.asarray(q_values, dtype=float)
     best = q_values.max(axis=-1, keepdims=True)
-    tolerance = TIE_TOLERANCE * np.maximum(1.0, np.abs(best))
-    return np.argmax(q_values >= best - tolerance, axis=-1)
+    return np.argmax(q_values >= best - TIE_TOLERANCE * np.abs(best), axis=-1)
 
 
 def value_iteration(

@@ -308,3 +308,38 @@ def test_predict_leaves_the_training_stream_alone():
         return model.q_tables.copy()
 
     assert np.array_equal(resumed(False), resumed(True))
+
+
+def test_planning_greedy_uses_the_same_ties():
+    from rltab.planning import greedy
+
+    rows = np.array(
+        [[1e6, 1e6 * (1 + 1e-14), 0.0], [1e-14, 1e-13, 0.0], [0.0, -0.0, 0.0], [-5.0, -5.0 * (1 - 1e-14), -6]]
+    )
+    assert greedy(rows).tolist() == [core.greedy_action(row) for row in rows] == [0, 1, 0, 0]
+
+
+@pytest.mark.parametrize("engine", ["python", "compiled"])
+def test_rollout_hooks_and_the_logger_keys_sb3_writes(engine, tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    class Hooks(BaseCallback):
+        chunk_safe = True
+        calls: list[str] = []
+
+        def _on_rollout_start(self):
+            self.calls.append("start")
+
+        def _on_rollout_end(self):
+            self.calls.append("end")
+
+        def _on_step(self):
+            return True
+
+    model = QLearning("TabularPolicy", slippery(), seed=0, engine=engine)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    hooks = Hooks()
+    model.learn(core.UNLIMITED, max_episodes=200, log_interval=100, callback=hooks)
+    assert model.engine_used == engine and hooks.calls == ["start", "end"]
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"time/time_elapsed", "time/fps", "time/total_timesteps", "rollout/ep_rew_mean"} <= set(header)
