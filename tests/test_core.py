@@ -343,3 +343,16 @@ def test_rollout_hooks_and_the_logger_keys_sb3_writes(engine, tmp_path):
     assert model.engine_used == engine and hooks.calls == ["start", "end"]
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
     assert {"time/time_elapsed", "time/fps", "time/total_timesteps", "rollout/ep_rew_mean"} <= set(header)
+
+
+@pytest.mark.parametrize("engine", ["python", "compiled"])
+def test_success_rate_is_logged_where_goals_exist(engine, tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    model = QLearning("TabularPolicy", gym.make("FrozenLake-v1"), seed=0, engine=engine)  # only the goal pays
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(core.UNLIMITED, max_episodes=3000, log_interval=3000)
+    successes = model.episode_history.returns[-100:] == 1.0
+    assert list(model.ep_success_buffer) == successes.tolist() and successes.any()
+    header, row = (tmp_path / "progress.csv").read_text().splitlines()
+    assert float(row.split(",")[header.split(",").index("rollout/success_rate")]) == successes.mean()

@@ -276,6 +276,11 @@ class TabularAlgorithm(BaseAlgorithm):
         total = self._episode_budget if by_episodes else max(1, self._total_timesteps)
         return core.Clock(self.num_timesteps, self._episode_num, float(total), by_episodes)
 
+    def goal_states(self) -> list[bool] | None:
+        """Per state, whether entering it is a success; None where the env has no goals (or no model)."""
+        model = self.tabular_model
+        return model.goal.tolist() if model is not None and model.has_goals else None
+
     @property
     def _episode_limit(self) -> int:
         return self._episode_budget or core.UNLIMITED
@@ -341,6 +346,8 @@ class TabularAlgorithm(BaseAlgorithm):
             self.logger.record("train/td_error", float(np.mean(recent["td_errors"])))
             self.logger.record("train/learning_rate", float(recent["learning_rates"][-1]))
         self.logger.record("rollout/exploration_rate", float(self.exploration_rate))
+        if self.ep_success_buffer:  # as SB3 does; rltab counts an episode a success once it enters a goal state
+            self.logger.record("rollout/success_rate", sum(self.ep_success_buffer) / len(self.ep_success_buffer))
         elapsed = max((time.time_ns() - self.start_time) / 1e9, 1e-9)
         self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
         self.logger.record("time/fps", int((self.num_timesteps - self._num_timesteps_at_start) / elapsed))

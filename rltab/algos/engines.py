@@ -53,6 +53,7 @@ class PythonEngine:
             core.td_update,
         )
         record_step, finish_episode = core.record_step, core.finish_episode
+        goal = model.goal_states()
         obs, pending = state.obs, state.next_actions
         epsilon = model.exploration_rate
         constant_rate = model.constant_learning_rate()
@@ -83,12 +84,14 @@ class PythonEngine:
                     a2 = next_action(learner, lists, s2, epsilon, rng, scratch)
                     k, td = td_update(learner, lists, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                     tables[k, s, a] = lists[k][s][a]
-                    record_step(state, i, r, td)
+                    record_step(state, i, r, td, goal is not None and goal[s2])
                     if done_list[i]:
                         model._episode_num += 1
                         episodes += 1
-                        episode_return, length, td_mean = finish_episode(state, i)
+                        episode_return, length, td_mean, success = finish_episode(state, i)
                         history.append(episode_return, length, epsilon, alpha, td_mean)
+                        if goal is not None:
+                            model.ep_success_buffer.append(success)
                         epsilon = core.epsilon_after_episode(exploration, epsilon)
                         obs[i] = next_states[i]
                     else:
@@ -168,5 +171,7 @@ class CompiledEngine:
         model.ep_info_buffer.extend(
             {"r": r, "l": n} for r, n in zip(chunk.returns[-window:].tolist(), chunk.lengths[-window:].tolist())
         )
+        if model.tabular_model.has_goals:
+            model.ep_success_buffer.extend(chunk.successes[-window:].tolist())
         model._last_obs = state.obs.copy()
         model._current_progress_remaining = 1.0 - core.progress(model._clock(), 0, 0)

@@ -24,10 +24,12 @@ from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
 
 from rltab.engine.core import (
+    Q_LEARNING,
     Clock,
     EnvState,
     Exploration,
     Learner,
+    TDTarget,
     acting_row,
     behaviour,
     epsilon_after_episode,
@@ -98,6 +100,7 @@ class Dynamics(NamedTuple):
     rewards: np.ndarray
     terminated: np.ndarray
     start_cdf: np.ndarray
+    goal: np.ndarray  # (S,) bool
     n_actions: int
     time_limit: int  # 0: none
 
@@ -113,6 +116,7 @@ class Dynamics(NamedTuple):
             model.rewards.astype(np.float64),
             model.terminated.astype(np.bool_),
             start_cdf,
+            model.goal.astype(np.bool_),
             model.n_actions,
             int(model.time_limit or 0),
         )
@@ -126,12 +130,13 @@ class Outputs(NamedTuple):
     lengths: np.ndarray
     epsilons: np.ndarray
     td_errors: np.ndarray
+    successes: np.ndarray
     counts: np.ndarray
 
     @classmethod
     def allocate(cls, episodes: int) -> Outputs:
         return cls(np.zeros(episodes), np.zeros(episodes, dtype=np.int64), np.zeros(episodes), np.zeros(episodes),
-                   np.zeros(4))  # fmt: skip
+                   np.zeros(episodes, dtype=np.bool_), np.zeros(4))  # fmt: skip
 
 
 @njit(cache=True, inline="always")
@@ -207,7 +212,7 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
         # small arrays of different threads may share a cache line (false sharing halves many-seed throughput).
         local = EnvState(
             state.obs.copy(), state.steps.copy(), state.next_actions.copy(), state.returns.copy(),
-            state.td_sums.copy(), state.cursor.copy(),
+            state.td_sums.copy(), state.reached.copy(), state.cursor.copy(),
         )  # fmt: skip
         n_envs = local.obs.shape[0]
         scratch = np.zeros(tables.shape[2])
@@ -223,10 +228,12 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
                 s2, r, terminated = sample_transition(dynamics, s, a, env_rng)
                 a2 = next_action(learner, tables, s2, epsilon, rng, scratch)
                 _, td = td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
-                record_step(local, i, r, td)
+                record_step(local, i, r, td, dynamics.goal[s2])
                 steps += 1
                 if terminated or (dynamics.time_limit > 0 and local.steps[i] >= dynamics.time_limit):
-                    out.returns[episodes], out.lengths[episodes], out.td_errors[episodes] = finish_episode(local, i)
+                    episode = finish_episode(local, i)
+                    out.returns[episodes], out.lengths[episodes], out.td_errors[episodes] = episode[:3]
+                    out.successes[episodes] = episode[3]
                     out.epsilons[episodes] = epsilon
                     episodes += 1
                     epsilon = epsilon_after_episode(exploration, epsilon)
@@ -240,6 +247,7 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
                 epsilon = epsilon_at(exploration, epsilon, progress(clock, steps, episodes))
         state.obs[:], state.steps[:], state.next_actions[:] = local.obs, local.steps, local.next_actions
         state.returns[:], state.td_sums[:], state.cursor[:] = local.returns, local.td_sums, local.cursor
+        state.reached[:] = local.reached
         out.counts[0], out.counts[1], out.counts[2], out.counts[3] = steps, episodes, epsilon, 1.0
 
     dispatcher = njit(nogil=True)(run_kernel)
@@ -249,7 +257,8 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
 
 @dataclass
 class ChunkResult:
-    """What one kernel call did: counts, and per finished episode its return, length, epsilon and mean |TD|."""
+    """What one kernel call did: counts, and per finished episode its return, length, epsilon, mean |TD| and
+    whether it reached a goal."""
 
     steps: int
     episodes: int
@@ -258,6 +267,7 @@ class ChunkResult:
     lengths: np.ndarray
     epsilons: np.ndarray
     td_errors: np.ndarray
+    successes: np.ndarray
 
 
 class ChunkInterrupted(KeyboardInterrupt):
@@ -292,7 +302,7 @@ def run_chunk(
         steps, episodes = int(out.counts[0]), int(out.counts[1])
         return ChunkResult(
             steps, episodes, float(out.counts[2]), out.returns[:episodes], out.lengths[:episodes],
-            out.epsilons[:episodes], out.td_errors[:episodes],
+            out.epsilons[:episodes], out.td_errors[:episodes], out.successes[:episodes],
         )  # fmt: skip
 
     try:
@@ -307,10 +317,11 @@ def run_chunk(
     return result()
 
 
-def load_kernel() -> None:
-    """Load (or, on first use after installing, compile) the kernel now, so later timings measure training only."""
-    one, offsets, zero = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64)
-    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, np.zeros(1, dtype=np.bool_), one, 1, 0)
-    learner = Learner(0, 1, False, 0.0)
-    run_chunk(learner, np.zeros((1, 1, 1)), 0.0, 0.0, dynamics, Exploration.of(1.0, 0.0, 1.0, None),
+def load_kernel(target: TDTarget = Q_LEARNING) -> None:
+    """Load (or, on first use after installing, compile) ``target``'s kernel now, so later timings measure
+    training only."""
+    one, offsets, zero, no = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_)
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, 1, 0)
+    run_chunk(target.learner(0.0), np.zeros((target.n_tables, 1, 1)), 0.0, 0.0, dynamics,
+              Exploration.of(1.0, 0.0, 1.0, None),
               Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), *generators(0)[:2], 0, 0)  # fmt: skip

@@ -74,6 +74,7 @@ class EnvState(NamedTuple):
     next_actions: object  # -1: draw at the next step
     returns: object
     td_sums: object
+    reached: object  # whether the running episode has entered a goal state
     cursor: object  # one entry: the env that steps next in the current round (0: a new round begins)
 
     @classmethod
@@ -83,7 +84,7 @@ class EnvState(NamedTuple):
         n = len(obs)
         return cls(
             obs, np.zeros(n, dtype=np.int64), np.full(n, -1, dtype=np.int64), np.zeros(n), np.zeros(n),
-            np.zeros(1, dtype=np.int64),
+            np.zeros(n, dtype=np.bool_), np.zeros(1, dtype=np.int64),
         )  # fmt: skip
 
 
@@ -237,20 +238,24 @@ def td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
 
 # ----------------------------------------------------------------------------------------------- bookkeeping
 @njit(cache=True, inline="always")
-def record_step(state, i, r, td):
-    """Add one step of env ``i`` to its running episode's statistics."""
+def record_step(state, i, r, td, goal):
+    """Add one step of env ``i`` to its running episode's statistics; ``goal``: it entered a goal state."""
     state.steps[i] += 1
     state.returns[i] += r
     state.td_sums[i] += td
+    if goal:
+        state.reached[i] = True
 
 
 @njit(cache=True, inline="always")
 def finish_episode(state, i):
-    """End env ``i``'s episode: its return, length and mean |TD error|; its statistics start afresh."""
+    """End env ``i``'s episode: its return, length, mean |TD error| and success (it reached a goal); its statistics
+    start afresh."""
     episode_return, length, td_mean = state.returns[i], state.steps[i], state.td_sums[i] / state.steps[i]
-    state.returns[i], state.steps[i], state.td_sums[i] = 0.0, 0, 0.0
+    success = state.reached[i]
+    state.returns[i], state.steps[i], state.td_sums[i], state.reached[i] = 0.0, 0, 0.0, False
     state.next_actions[i] = -1
-    return episode_return, length, td_mean
+    return episode_return, length, td_mean, success
 
 
 @njit(cache=True, inline="always")

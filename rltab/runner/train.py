@@ -118,7 +118,7 @@ def run_train(
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
     if config.algo.engine != "python" and algorithm.simulable() is None:
-        load_kernel()  # numba's load (or first compile after install) is not training time
+        load_kernel(algorithm.target)  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
     write_config(run_dir, config.to_dict())
 
