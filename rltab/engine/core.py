@@ -243,8 +243,7 @@ def record_step(state, i, r, td, goal):
     state.steps[i] += 1
     state.returns[i] += r
     state.td_sums[i] += td
-    if goal:
-        state.reached[i] = True
+    state.reached[i] |= goal
 
 
 @njit(cache=True, inline="always")
