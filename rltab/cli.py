@@ -1,4 +1,4 @@
-"""The ``rltab`` command: train, solve, eval. Heavy imports (torch, SB3, Rerun) happen inside the commands."""
+"""The ``rltab`` command: train, solve, sweep, plot, eval. Heavy imports (torch, SB3, Rerun) happen in the commands."""
 
 from __future__ import annotations
 
@@ -55,11 +55,38 @@ def build_parser() -> argparse.ArgumentParser:
     solve = commands.add_parser("solve", help="solve the environment exactly (value or policy iteration)")
     common(solve)
 
-    sweep = commands.add_parser("sweep", help="train one config over many seeds at once and judge them exactly")
+    sweep = commands.add_parser(
+        "sweep", help="train a grid of configs, each over many seeds, judge them exactly, tabulate and plot"
+    )
     common(sweep, records=False)
-    sweep.add_argument("--seeds", type=int, default=100, metavar="N", help="number of seeds (default 100)")
+    sweep.add_argument(
+        "--grid",
+        dest="grid",
+        action="append",
+        default=[],
+        metavar="KEY=VALUES",
+        help="a grid key (repeatable; the cross product is run): V1,V2,... as YAML scalars, START:STOP:COUNT "
+        "(evenly spaced) or log:START:STOP:COUNT, e.g. --grid algo.learning_rate=0.1:1.0:10",
+    )
+    sweep.add_argument("--seeds", type=int, metavar="N", help="seeds per grid point (default sweep.seeds, 100)")
     sweep.add_argument("--seed", type=int, metavar="N", help="the first seed (overrides train.seed)")
     sweep.add_argument("--workers", type=int, metavar="N", help="parallel workers (default: all cores)")
+    sweep.add_argument(
+        "--metric",
+        choices=["exact_success", "exact_return", "train_return", "train_return_last100"],
+        help="the metric that sorts the table and makes study.png (default sweep.metric, else exact success)",
+    )
+    sweep.add_argument("--no-plots", action="store_true", help="write no PNGs and no recording.rrd")
+
+    plot = commands.add_parser("plot", help="compare the learning curves of saved runs and sweeps on one figure")
+    plot.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories of rltab train or rltab sweep")
+    plot.add_argument(
+        "--metric",
+        choices=["success", "return", "train_return"],
+        help="success or return of the greedy policy (exact for sweeps, sampled for train runs), or the return "
+        "while training (default: success where the env has goals)",
+    )
+    plot.add_argument("--out", metavar="FILE.png", help="where to write the figure (default plot-<time>.png)")
 
     evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
@@ -94,7 +121,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             from rltab.runner.sweep import run_sweep
 
             overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
-            run_sweep(args.config, overrides, args.seeds, args.out, args.workers)
+            run_sweep(
+                args.config,
+                overrides,
+                args.seeds,
+                args.out,
+                args.workers,
+                args.grid,
+                args.metric,
+                plots=not args.no_plots,
+            )
+        elif args.command == "plot":
+            from rltab.runner.plot import run_plot
+
+            run_plot(args.runs, args.metric, args.out)
         else:
             from rltab.runner.evaluate import run_eval
 

@@ -127,6 +127,31 @@ class LoggingConfig(_Section):
     progress_bar: bool = True
 
 
+class SweepConfig(_Section):
+    """``rltab sweep``: a grid of config values (dotted key -> values) and the seeds trained at each point."""
+
+    grid: dict[str, Any] | None = None
+    seeds: int = Field(default=100, ge=1)
+    metric: Literal["exact_success", "exact_return", "train_return", "train_return_last100"] | None = None
+
+    @field_validator("grid")
+    @classmethod
+    def _grid_is_well_formed(cls, grid: dict[str, Any] | None) -> dict[str, Any] | None:
+        from rltab.grid import GridError, parse_values
+
+        if grid is None:
+            return None
+        if not grid:
+            raise ValueError("an empty grid; give at least one key (or leave 'grid' out for a single point)")
+        for key, values in grid.items():
+            try:
+                dotted_key(str(key))
+                parse_values(values)
+            except GridError as exc:
+                raise ValueError(f"{key}: {exc}") from None
+        return grid
+
+
 class Config(_Section):
     """One experiment."""
 
@@ -137,6 +162,7 @@ class Config(_Section):
     eval: EvalConfig = Field(default_factory=EvalConfig)
     solve: SolveConfig = Field(default_factory=SolveConfig)
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
+    sweep: SweepConfig = Field(default_factory=SweepConfig)
     out_dir: str = "runs"
 
     @property
@@ -218,38 +244,53 @@ def _section_at(parts: list[str]) -> type[BaseModel] | None:
     return model
 
 
+def dotted_key(key: str) -> list[str]:
+    """The parts of a dotted config key (section aliases resolved); ``KeyError`` with a one-line message
+    naming the key unless the schema knows it (keys under ``env.kwargs`` are free-form)."""
+    parts = [part.strip() for part in key.split(".")]
+    if not all(parts):
+        raise KeyError(key, f"expected a dotted key, e.g. algo.learning_rate; got {key!r}")
+    parts[0] = SECTION_ALIASES.get(parts[0], parts[0])
+    try:
+        section = _section_at(parts[:-1])
+    except _KeyProblem as problem:
+        raise KeyError(problem.key, problem.message) from None
+    if section is not None and parts[-1] not in section.model_fields:
+        raise KeyError(".".join(parts), f"unknown key {parts[-1]!r}; allowed: {', '.join(section.model_fields)}")
+    return parts
+
+
+def set_dotted(data: dict[str, Any], parts: list[str], value: Any) -> None:
+    """Set ``data[parts[0]][parts[1]]... = value`` in place, creating sections on the way."""
+    node = data
+    for part in parts[:-1]:
+        child = node.get(part)
+        if not isinstance(child, dict):
+            child = node[part] = {}
+        node = child
+    node[parts[-1]] = value
+
+
 def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
     """Apply ``dotted.key=value`` overrides; values are YAML scalars; keys must be known to the schema."""
     data = copy.deepcopy(data)
     for item in overrides:
         key, sep, raw = item.partition("=")
-        key = key.strip()
-        parts = key.split(".")
-        if not sep or not key or not all(p.strip() for p in parts):
+        if not sep or not key.strip() or not all(p.strip() for p in key.split(".")):
             raise ConfigError(
                 source, "", f"--set {item!r}: expected KEY=VALUE with a dotted key, e.g. algo.learning_rate=0.05"
             )
-        parts = [p.strip() for p in parts]
-        parts[0] = SECTION_ALIASES.get(parts[0], parts[0])
-        key = ".".join(parts)
         try:
-            section = _section_at(parts[:-1])
-        except _KeyProblem as problem:
-            raise ConfigError(source, problem.key, f"{problem.message} (--set {item})") from None
-        if section is not None and parts[-1] not in section.model_fields:
-            allowed = ", ".join(section.model_fields)
-            raise ConfigError(source, key, f"unknown key {parts[-1]!r}; allowed: {allowed} (--set {item})")
+            parts = dotted_key(key)
+        except KeyError as problem:
+            path, message = problem.args
+            raise ConfigError(source, path, f"{message} (--set {item})") from None
+        key = ".".join(parts)
         try:
             value = parse_yaml(raw) if raw.strip() else None
         except yaml.YAMLError:
             raise ConfigError(source, key, f"cannot parse the value {raw!r} of --set {key} as YAML") from None
-        node = data
-        for part in parts[:-1]:
-            child = node.get(part)
-            if not isinstance(child, dict):
-                child = node[part] = {}
-            node = child
-        node[parts[-1]] = value
+        set_dotted(data, parts, value)
     return data
 
 
@@ -361,8 +402,8 @@ def validate(data: Any, source: str) -> Config:
     return config
 
 
-def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
-    """Read a YAML config file, apply ``--set`` overrides and validate every key."""
+def read_config_data(path: str | Path, overrides: list[str] | None = None) -> dict[str, Any]:
+    """A config file as raw data, with section aliases resolved and ``--set`` overrides applied (not validated)."""
     path = Path(path)
     source = str(path)
     try:
@@ -390,4 +431,9 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
             data[section] = data.pop(alias)
     data = apply_overrides(data, overrides or [], source)
     data.setdefault("name", path.stem)
-    return validate(data, source)
+    return data
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
+    """Read a YAML config file, apply ``--set`` overrides and validate every key."""
+    return validate(read_config_data(path, overrides), str(path))

@@ -156,12 +156,30 @@ def evaluate_policy_exact(model: TabularModel, policy: np.ndarray, horizon: int 
     goal_entry = model.goal_entry[states, policy]
     reward = model.expected_reward[states, policy]
     not_goal = ~model.goal
-    success = np.zeros(model.n_states)
-    returns = np.zeros(model.n_states)
-    for _ in range(steps):
-        success = goal_entry + p_pi @ (success * not_goal)
-        returns = reward + p_pi @ returns
+    success, returns = _iterate_affine(
+        lambda success, returns: (goal_entry + p_pi @ (success * not_goal), reward + p_pi @ returns),
+        (np.zeros(model.n_states), np.zeros(model.n_states)),
+        steps,
+    )
     return Evaluation(float(model.start @ success), float(model.start @ returns))
+
+
+def _iterate_affine(
+    step: Callable[..., tuple[np.ndarray, ...]], start: tuple[np.ndarray, ...], times: int
+) -> tuple[np.ndarray, ...]:
+    """``step`` applied ``times`` times from ``start``. ``step`` is affine (x -> b + M x), so once one application
+    changes every array by exactly the increment of the one before, every later one does too: the rest is
+    extrapolated instead of iterated (a deterministic policy that loops, or one that has settled, costs its path
+    length, not the horizon)."""
+    current, increment = start, None
+    for done in range(1, times + 1):
+        following = step(*current)
+        change = tuple(b - a for a, b in zip(current, following, strict=True))
+        current = following
+        if increment is not None and all(np.array_equal(a, b) for a, b in zip(change, increment, strict=True)):
+            return tuple(x + (times - done) * d for x, d in zip(current, change, strict=True))
+        increment = change
+    return current
 
 
 def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> Evaluation:
@@ -209,11 +227,11 @@ def evaluate_many_exact(
         goal_entry = model.goal_entry[states, fresh].ravel()
         reward = model.expected_reward[states, fresh].ravel()
         not_goal = np.tile(~model.goal, count)
-        success = np.zeros(count * n_states)
-        returns = np.zeros(count * n_states)
-        for _ in range(int(horizon)):
-            success = goal_entry + p_pi @ (success * not_goal)
-            returns = reward + p_pi @ returns
+        success, returns = _iterate_affine(
+            lambda success, returns: (goal_entry + p_pi @ (success * not_goal), reward + p_pi @ returns),
+            (np.zeros(count * n_states), np.zeros(count * n_states)),
+            int(horizon),
+        )
         values = np.stack(
             [success.reshape(count, n_states) @ model.start, returns.reshape(count, n_states) @ model.start]
         )

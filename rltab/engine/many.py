@@ -41,6 +41,7 @@ class ManyResult:
     seconds: float  # training alone, wall clock
     checkpoints: np.ndarray  # (C,) episode counts at which greedy policies were taken
     checkpoint_success: np.ndarray  # (seeds, C) exact success of the greedy policy at each checkpoint
+    checkpoint_return: np.ndarray  # (seeds, C) its exact expected return
     model: TabularModel  # the env's exact model, which all of the above was judged against
 
     @property
@@ -120,9 +121,8 @@ def train_many(
     horizon = model.time_limit or config.eval.horizon
     cache: dict[bytes, tuple[float, float]] = {}  # learned policies repeat a lot: each is evaluated once
     exact = planning.evaluate_many_exact(model, policies, horizon, cache)
-    taken = [np.array(r[2]).reshape(-1, model.n_states) for r in results]
-    curve = np.array([planning.evaluate_many_exact(model, p, horizon, cache)[:, 0] for p in taken])
-    curve = curve.reshape(len(seeds), len(checkpoints))
+    taken = np.array([r[2] for r in results]).reshape(-1, model.n_states)  # every seed's checkpoints: one batch
+    curve = planning.evaluate_many_exact(model, taken, horizon, cache).reshape(len(seeds), len(checkpoints), 2)
     return ManyResult(
         model=model,
         seeds=list(seeds),
@@ -134,5 +134,6 @@ def train_many(
         exact_return=exact[:, 1],
         seconds=seconds,
         checkpoints=checkpoints,
-        checkpoint_success=curve,
+        checkpoint_success=curve[..., 0],
+        checkpoint_return=curve[..., 1],
     )

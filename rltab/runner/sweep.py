@@ -1,124 +1,270 @@
-"""``rltab sweep``: one config trained over many seeds at once (compiled engine), judged exactly."""
+"""``rltab sweep``: a grid of configs, each trained over many seeds, judged exactly, tabulated and plotted.
+
+The run directory gets ``config.yaml``, ``results.csv`` (one row per point and seed), ``summary.json``
+(statistics per point), ``curves.csv`` (learning curves per point: mean and 95% interval over seeds),
+``study.png``, ``curves.png`` and ``recording.rrd``. Everything the user can get wrong is refused before the
+run directory exists.
+"""
 
 from __future__ import annotations
 
+import csv
+import json
+import os
 import shutil
+import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rltab import planning
-from rltab.config import load_config
-from rltab.engine.many import train_many
+from rltab.config import read_config_data, validate
 from rltab.errors import ConfigError
+from rltab.grid import merge_grids, point_configs, point_label
 from rltab.rundir import create_run_dir, write_config, write_summary
-from rltab.runner.solve import solve_model
+from rltab.study import (
+    CI_METHOD,
+    CURVES,
+    METRIC_LABELS,
+    METRICS,
+    Job,
+    MapFn,
+    PointResult,
+    describe,
+    probe_point,
+    run_jobs,
+    threaded_map,
+)
 
-CURVE_POINTS = 10
+CURVE_POINTS = 20  # checkpoints per learning curve
+CURVE_OF = {"exact_success": "exact_success", "exact_return": "exact_return"}  # else: return while training
 
 
-def stable_from(policies_success: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
-    """Per seed, the first checkpoint after which the exact success of the greedy policy no longer changes."""
-    final = policies_success[:, -1:]
-    changed = np.abs(policies_success - final) > 1e-12
-    last_change = np.where(changed.any(axis=1), changed.shape[1] - 1 - np.argmax(changed[:, ::-1], axis=1), -1)
-    index = np.minimum(last_change + 1, len(checkpoints) - 1)
-    return checkpoints[index]
+def curve_metric(metric: str) -> str:
+    """The learning curve that goes with a final metric."""
+    return CURVE_OF.get(metric, "train_return")
 
 
-def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | None, workers: int | None) -> Path:
-    """The whole ``sweep`` command; returns the run directory."""
-    if seeds < 1:
+def plan(
+    config_path: str, overrides: list[str], grid_options: list[str], seeds: int | None, metric: str | None
+) -> tuple[dict[str, Any], dict[str, list[Any]], list[Job], str]:
+    """Read, expand and check a sweep without training: (resolved config, grid, jobs, primary metric)."""
+    if seeds is not None and seeds < 1:
         raise ConfigError("--seeds", "", f"must be at least 1, got {seeds}")
-    config = load_config(config_path, overrides)
-    if config.algo.engine == "python":
-        print("Note: rltab sweep always trains with the compiled engine (algo.engine is ignored).")
-    if config.train is None or config.train.episodes is None:
-        raise ConfigError(config_path, "train.episodes", "missing: rltab sweep needs an episode budget")
-    if config.train.timesteps is not None:
-        raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
-    base_seed = config.train.seed
-    every = max(1, config.train.episodes // CURVE_POINTS)
-    run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
+    data = read_config_data(config_path, overrides)
+    base = validate(data, config_path)
+    grid = merge_grids(base.sweep.grid, grid_options, config_path)
+    n_seeds = seeds or base.sweep.seeds
+    probes: dict[str, tuple[str, bool]] = {}
+    jobs = []
+    for index, (values, config) in enumerate(point_configs(data, grid, config_path)):
+        where = f" (grid point {point_label(values)})" if values else ""
+        if config.train is None or config.train.episodes is None:
+            raise ConfigError(config_path, "train.episodes", f"missing: rltab sweep needs an episode budget{where}")
+        if config.train.timesteps is not None:
+            raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
+        key = json.dumps([config.env.model_dump(mode="json"), config.algo.engine], sort_keys=True)
+        if key not in probes:
+            probes[key] = probe_point(config, config_path)
+        engine, has_goals = probes[key]
+        first = config.train.seed
+        every = max(1, config.train.episodes // CURVE_POINTS)
+        jobs.append(
+            Job(index, values, config.to_dict(), tuple(range(first, first + n_seeds)), engine, every, config_path)
+        )
+    primary = metric or base.sweep.metric or ("exact_success" if has_goals else "exact_return")
+    if primary == "exact_success" and not all(has_goals for _, has_goals in probes.values()):
+        raise ConfigError(config_path, "sweep.metric", "exact_success needs an env with goal states; use exact_return")
+    resolved = base.to_dict()
+    resolved["sweep"].update(grid=grid or None, seeds=n_seeds, metric=primary)
+    return resolved, grid, jobs, primary
+
+
+def run_sweep(
+    config_path: str,
+    overrides: list[str],
+    seeds: int | None = None,
+    out: str | None = None,
+    workers: int | None = None,
+    grid_options: list[str] | None = None,
+    metric: str | None = None,
+    map_fn: MapFn | None = None,
+    plots: bool = True,
+) -> Path:
+    """The whole ``sweep`` command; returns the run directory. ``map_fn`` runs the points (see ``run_jobs``)."""
+    if workers is not None and workers < 1:
+        raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
+    resolved, grid, jobs, primary = plan(config_path, overrides, grid_options or [], seeds, metric)
+    cores = workers or os.cpu_count() or 1
+    if len(jobs) == 1:  # one point: its seeds share the cores; several points: one point per core
+        jobs = [replace(jobs[0], workers=cores)]
+    from rltab.engine.compiled import load_kernel
+
+    load_kernel()  # numba's load (or first compile after install) is not training time
+    run_dir = create_run_dir(out, resolved["out_dir"], f"{Path(config_path).stem}-sweep")
     try:
-        write_config(run_dir, config.to_dict())
-        result = train_many(config, list(range(base_seed, base_seed + seeds)), workers, config_path, every)
+        write_config(run_dir, resolved)
+        started = time.perf_counter()
+        results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores))
+        train_seconds = time.perf_counter() - started
     except BaseException:  # refused or interrupted before any result: leave no half-written run behind
         shutil.rmtree(run_dir, ignore_errors=True)
         raise
-    model = result.model
-    horizon = model.time_limit or config.eval.horizon
-    baseline, _ = solve_model(model, config, config.baseline_gamma)
-    optimum = planning.finite_horizon_optimum(model, horizon)
-    success = result.exact_success if model.has_goals else result.exact_return
-    what = "success" if model.has_goals else "return"
-    best = optimum.success if model.has_goals else optimum.expected_return
-    print(f"=== {config.name}: {seeds} seeds ===")
-    print(f"Exact {what} within {horizon} steps of each learned greedy policy (best possible {best:.4f}):")
+    summary = summarize(resolved, grid, results, primary, train_seconds)
+    write_results(run_dir / "results.csv", grid, results)
+    write_curves(run_dir / "curves.csv", grid, results)
+    print_table(summary, grid)
+    steps = sum(int(r.steps.sum()) for r in results)
+    runs = sum(len(r.seeds) for r in results)
     print(
-        f"  mean {success.mean():.4f} ± {success.std():.4f} (std), median {np.median(success):.4f}, "
-        f"10% quantile {np.quantile(success, 0.1):.4f}, min {success.min():.4f}, max {success.max():.4f}"
+        f"Trained {len(results)} point(s) × {len(results[0].seeds)} seeds = {runs} runs ({steps:,} steps) in "
+        f"{train_seconds:.2f} s ({steps / max(train_seconds, 1e-9) / 1e6:.1f}M steps/s)"
     )
-    baseline_eval = planning.evaluate_policy_exact(model, baseline.policy, horizon)
-    online = np.array([returns[-100:].mean() for returns in result.episode_returns])
-    summary: dict[str, Any] = {
-        "command": "sweep",
-        "name": config.name,
-        "algo": config.algo.name,
-        "env_id": config.env.id,
-        "seeds": result.seeds,
-        "episodes": config.train.episodes,
-        "timesteps": result.timesteps.tolist(),
-        "train_seconds": result.seconds,
-        "steps_per_second": result.steps_per_second,
-        "mean": float(success.mean()),
-        "std": float(success.std()),
-        "median": float(np.median(success)),
-        "exact_return": result.exact_return.tolist(),
-        "baseline_return": baseline_eval.expected_return,
-        "optimal_return": optimum.expected_return,
-        "train_return_last100": online.tolist(),
-    }
-    if model.has_goals:
-        summary.update(
-            exact_success_rate=success.tolist(),
-            baseline_success_rate=baseline_eval.success,
-            optimal_success_rate=optimum.success,
-        )
-    exact_return = result.exact_return
-    best_return = optimum.expected_return
-    print(f"  exact return of the greedy policy: mean {exact_return.mean():.3f}, best possible {best_return:.3f}")
-    print(f"  return while training (last 100 episodes): mean {online.mean():.3f} ± {online.std():.3f}")
-    states = np.arange(model.n_states)
-    gaps = baseline.values[None, :] - baseline.q_values[states[None, :], result.policies]
-    suboptimal = gaps > 1e-6 * np.maximum(1.0, np.abs(baseline.values))
-    reached = np.stack([planning.reachable(model, policy) for policy in result.policies])
-    optimal = ~(suboptimal & reached).any(axis=1)
-    gamma = config.baseline_gamma
-    print(
-        f"  seeds whose greedy policy is optimal (gamma {gamma}) in every state it reaches: {optimal.sum()} of {seeds}"
-    )
-    summary["optimal_policy_seeds"] = int(optimal.sum())
-    if model.has_goals:
-        reached = int((success >= 0.95 * best).sum())
-        print(f"  seeds within 5% of the optimum: {reached} of {seeds}")
-        summary["within_5_percent"] = reached
-        curve = result.checkpoint_success.mean(axis=0)
-        print("Learning curve (mean exact success over seeds):")
-        for episode, value in zip(result.checkpoints, curve):
-            print(f"  episode {episode:7d}  {value:.4f}")
-        stable = stable_from(result.checkpoint_success, result.checkpoints)
-        print(f"Greedy policy settled (its exact success stops changing) by episode {int(np.median(stable))} (median)")
-        summary.update(
-            curve_episodes=result.checkpoints.tolist(),
-            curve_mean=curve.tolist(),
-            settled_episode_median=float(np.median(stable)),
-        )
-    print(
-        f"Trained {seeds} × {config.train.episodes:,} episodes ({result.timesteps.sum():,} steps) in "
-        f"{result.seconds:.2f} s ({result.steps_per_second / 1e6:.1f}M steps/s)"
-    )
+    if plots:
+        started = time.perf_counter()
+        write_pictures(run_dir, resolved, summary)
+        summary["plot_seconds"] = time.perf_counter() - started
+        print(f"Plots and recording written in {summary['plot_seconds']:.2f} s")
     write_summary(run_dir, summary)
     print(f"Run saved to {run_dir}")
     return run_dir
+
+
+def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any]) -> None:
+    """study.png, curves.png and recording.rrd, from the sweep's summary."""
+    from rltab import plots
+    from rltab.study_recording import record_study
+
+    title, n_seeds, grid, primary = config["name"], summary["seeds_per_point"], summary["grid"], summary["metric"]
+    plots.study_figure(summary["points"], grid, primary, run_dir / "study.png", title, n_seeds)
+    curve = curve_metric(primary)
+    series = plots.sweep_series(summary["points"], grid, curve)
+    plots.curves_figure(
+        series, curve, run_dir / "curves.png", f"{title}: mean over {n_seeds} seeds, 95% interval", ", ".join(grid)
+    )
+    record_study(run_dir / "recording.rrd", config, summary, [line.color for line in series])
+
+
+def _stats(samples: np.ndarray) -> dict[str, Any]:
+    stats = describe(samples)
+    return {
+        "mean": _float(stats["mean"]),
+        "std": _float(stats["std"]),
+        "median": _float(stats["median"]),
+        "ci95": [_float(stats["low"]), _float(stats["high"])],
+    }
+
+
+def _float(value: Any) -> float | None:
+    value = float(value)
+    return None if np.isnan(value) else value
+
+
+def summarize(
+    config: dict[str, Any], grid: dict[str, list[Any]], results: list[PointResult], primary: str, seconds: float
+) -> dict[str, Any]:
+    """summary.json: the sweep, and per point the statistics of each metric and its learning curves."""
+    steps = sum(int(r.steps.sum()) for r in results)
+    points = []
+    for result in results:
+        curves = {}
+        for name, values in result.curves.items():
+            stats = describe(values)
+            curves[name] = {k: [_float(v) for v in stats[k]] for k in ("mean", "low", "high")}
+        points.append(
+            {
+                "point": result.index,
+                "label": point_label(result.values),
+                "values": result.values,
+                "engine": result.engine,
+                "seeds": result.seeds,
+                "metrics": {name: _stats(values) for name, values in result.metrics.items()},
+                "optimal_success_rate": result.optimal_success,
+                "optimal_return": result.optimal_return,
+                "horizon": result.horizon,
+                "train_seconds": result.seconds,
+                "steps": int(result.steps.sum()),
+                "curve_episodes": result.checkpoints.tolist(),
+                "curves": curves,
+            }
+        )
+    return {
+        "command": "sweep",
+        "name": config["name"],
+        "env_id": config["env"]["id"],
+        "algo": config["algo"]["name"],
+        "grid": grid,
+        "seeds_per_point": len(results[0].seeds),
+        "metric": primary,
+        "ci": CI_METHOD,
+        "metrics": {name: METRIC_LABELS[name] for name in METRICS if name in results[0].metrics},
+        "points": points,
+        "train_seconds": seconds,
+        "steps": steps,
+        "steps_per_second": steps / max(seconds, 1e-9),
+    }
+
+
+def _cell(value: Any) -> Any:
+    return value if isinstance(value, (int, float, str)) else json.dumps(value)
+
+
+def write_results(path: Path, grid: dict[str, list[Any]], results: list[PointResult]) -> None:
+    """results.csv: one row per (point, seed). ``seconds`` is the point's training time shared out by steps
+    (a point's seeds train side by side)."""
+    metrics = [m for m in METRICS if m in results[0].metrics]
+    with path.open("w", newline="", encoding="utf-8") as file:
+        writer = csv.writer(file)
+        writer.writerow(["point", *grid, "seed", "engine", *metrics, "steps", "seconds"])
+        for r in results:
+            shares = r.steps / max(int(r.steps.sum()), 1) * r.seconds
+            for i, seed in enumerate(r.seeds):
+                row = [r.metrics[m][i] for m in metrics]
+                values = [_cell(r.values[k]) for k in grid]
+                writer.writerow([r.index, *values, seed, r.engine, *row, int(r.steps[i]), f"{shares[i]:.6f}"])
+
+
+def write_curves(path: Path, grid: dict[str, list[Any]], results: list[PointResult]) -> None:
+    """curves.csv: per point, curve and checkpoint, the mean over seeds and its 95% interval."""
+    with path.open("w", newline="", encoding="utf-8") as file:
+        writer = csv.writer(file)
+        writer.writerow(["point", *grid, "curve", "episode", "mean", "ci_low", "ci_high", "std"])
+        for r in results:
+            values = [_cell(r.values[k]) for k in grid]
+            for name in (c for c in CURVES if c in r.curves):
+                stats = describe(r.curves[name])
+                for j, episode in enumerate(r.checkpoints):
+                    row = [stats[k][j] for k in ("mean", "low", "high", "std")]
+                    writer.writerow([r.index, *values, name, int(episode), *row])
+
+
+def _short(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.4g}"
+
+
+def print_table(summary: dict[str, Any], grid: dict[str, list[Any]]) -> None:
+    """The points as a table sorted by the primary metric (best first): mean [95% interval] per metric."""
+    primary, metrics = summary["metric"], list(summary["metrics"])
+    points = sorted(summary["points"], key=lambda p: -(p["metrics"][primary]["mean"] or -np.inf))
+    header = [*grid, *metrics]
+    rows = []
+    for p in points:
+        cells = [str(p["values"][k]) for k in grid]
+        for m in metrics:
+            s = p["metrics"][m]
+            low, high = s["ci95"]
+            cells.append(f"{_short(s['mean'])} [{_short(low)}, {_short(high)}]")
+        rows.append(cells)
+    if not grid:
+        header, rows = ["point", *header], [["(no grid)", *row] for row in rows]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    first = summary["points"][0]
+    best = first["optimal_success_rate"] if primary == "exact_success" else first["optimal_return"]
+    print(f"=== {summary['name']}: {len(points)} point(s) × {summary['seeds_per_point']} seeds ===")
+    print(f"Sorted by {primary} ({summary['metrics'][primary]}); mean [{summary['ci']}]")
+    if primary.startswith("exact"):
+        print(f"Best possible within {first['horizon']} steps: {_short(best)}")
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    for row in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths)))

@@ -1,0 +1,109 @@
+"""``rltab plot``: the learning curves of saved runs and sweeps on one figure (bands for sweeps).
+
+Train runs give the greedy evaluations of their ``summary.json`` (sampled) and the return while training of
+their ``progress.csv``; sweeps give every point's curves from their ``summary.json`` (exact, with the 95% band
+over seeds).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rltab.errors import RltabError
+
+SWEEP_CURVES = {"success": "exact_success", "return": "exact_return", "train_return": "train_return"}
+TRAIN_KEYS = {"success": "success_rate", "return": "mean_return"}
+LABELS = {
+    "success": "success of the greedy policy",
+    "return": "return of the greedy policy",
+    "train_return": "return while training",
+}
+
+
+def read_run(path: Path) -> dict[str, Any]:
+    """A run directory's summary.json; one-line refusal for anything that is not a train or sweep run."""
+    summary_path = path / "summary.json"
+    if not path.is_dir():
+        raise RltabError(f"{path}: not a directory; give run directories of rltab train or rltab sweep")
+    try:
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        raise RltabError(f"{path}: not an rltab run directory (no readable summary.json)") from None
+    command = summary.get("command") if isinstance(summary, dict) else None
+    if command == "sweep" and "points" not in summary:
+        raise RltabError(f"{path}: a sweep from an older rltab without learning curves; run it again")
+    if command not in ("train", "sweep"):
+        raise RltabError(f"{path}: not a run of rltab train or rltab sweep (summary.json says {command!r})")
+    return summary
+
+
+def _has_goals(summary: dict[str, Any]) -> bool:
+    if summary["command"] == "sweep":
+        return "exact_success" in summary["metrics"]
+    return summary.get("exact_success_rate") is not None
+
+
+def _train_series(path: Path, summary: dict[str, Any], metric: str) -> Any:
+    from rltab.plots import Series
+
+    if metric == "train_return":
+        try:
+            with (path / "progress.csv").open(newline="", encoding="utf-8") as file:
+                rows = [r for r in csv.DictReader(file) if r.get("rollout/ep_rew_mean")]
+        except OSError:
+            raise RltabError(f"{path}: no progress.csv to read the return while training from") from None
+        x = np.array([float(r["time/episodes"]) for r in rows])
+        y = np.array([float(r["rollout/ep_rew_mean"]) for r in rows])
+        return Series(f"{path.name} (last 100 episodes)", x, y)
+    curve = summary.get("eval_curve") or []
+    x = np.array([row["episode"] for row in curve], dtype=float)
+    y = np.array([np.nan if row[TRAIN_KEYS[metric]] is None else row[TRAIN_KEYS[metric]] for row in curve])
+    return Series(f"{path.name} (sampled)", x, y)
+
+
+def run_plot(runs: list[str], metric: str | None, out: str | None) -> Path:
+    """The whole ``plot`` command; returns the PNG written."""
+    if out is not None and Path(out).suffix.lower() != ".png":
+        raise RltabError(f"--out {out}: the figure is a PNG; give a FILE.png")
+    if out is not None and Path(out).exists():
+        raise RltabError(f"--out {out}: already exists; rltab never overwrites a file")
+    summaries = [(Path(run), read_run(Path(run))) for run in runs]
+    metric = metric or ("success" if all(_has_goals(s) for _, s in summaries) else "return")
+    if metric == "success" and not all(_has_goals(s) for _, s in summaries):
+        raise RltabError("--metric success: some of these envs have no goal states; use --metric return")
+    from rltab.plots import Series, curves_figure
+
+    series = []
+    for path, summary in summaries:
+        if summary["command"] == "train":
+            series.append(_train_series(path, summary, metric))
+            continue
+        for point in summary["points"]:
+            values = ", ".join(f"{k}={v}" for k, v in point["values"].items())
+            series.append(
+                Series.of_point(point, SWEEP_CURVES[metric], f"{path.name}: {values}" if values else path.name)
+            )
+    target = Path(out) if out is not None else _fresh(Path(f"plot-{time.strftime('%Y%m%d-%H%M%S')}.png"))
+    names = ", ".join(p.name for p, _ in summaries)
+    kinds = {s["command"] for _, s in summaries}
+    ylabel = LABELS[metric] + (
+        " (exact for sweeps, sampled for train runs)" if len(kinds) > 1 and metric != "train_return" else ""
+    )
+    curves_figure(series, SWEEP_CURVES[metric], target, names, ylabel=ylabel)
+    print(f"Plot saved to {target}")
+    return target
+
+
+def _fresh(path: Path) -> Path:
+    attempt = 2
+    candidate = path
+    while candidate.exists():
+        candidate = path.with_name(f"{path.stem}-{attempt}{path.suffix}")
+        attempt += 1
+    return candidate

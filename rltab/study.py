@@ -1,0 +1,256 @@
+"""Studies: the grid points of ``rltab sweep`` trained over seeds, and the statistics of their results.
+
+``run_jobs(jobs, map_fn)`` is the one seam between a study and where it runs: each ``Job`` (a point's
+resolved config and its seeds; plain data, picklable) goes through ``map_fn(run_job, jobs)`` and comes back
+as a ``PointResult`` (per-seed metrics and learning curves; no tables, small). The default runs the points in
+a thread pool with one thread per core, each point's seeds in one compiled-engine ``train_many`` call: the
+kernel releases the GIL, so the cores stay busy the way ``train_many`` keeps them busy over seeds. Any
+``map``-like function works instead (``map`` itself, an executor's ``map``, or Ray tasks).
+
+Points whose env the compiled engine cannot simulate (or with ``algo.engine: python``) train through the
+SB3 algorithm classes on the real env, one seed after another, and are judged the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rltab import planning
+from rltab.config import Config, validate
+from rltab.engine.many import ManyResult, train_many
+from rltab.envs.factory import make_model
+from rltab.errors import ConfigError
+
+# Per-seed metrics of a point, in the order of results.csv and the terminal table.
+METRICS = ("exact_success", "exact_return", "train_return", "train_return_last100", "settled_episode")
+METRIC_LABELS = {
+    "exact_success": "exact success of the greedy policy",
+    "exact_return": "exact return of the greedy policy",
+    "train_return": "return while training (mean over all episodes)",
+    "train_return_last100": "return while training (last 100 episodes)",
+    "settled_episode": "episode the greedy policy settled by",
+}
+# Learning curves: at each checkpoint, the greedy policy judged exactly, and the training episodes since the last.
+CURVES = ("exact_success", "exact_return", "train_return")
+CONFIDENCE = 0.95
+CI_METHOD = "Student t interval of the mean over seeds (95%)"
+
+
+@dataclass(frozen=True)
+class Job:
+    """One grid point to train: its grid values, its resolved config (as data) and its seeds."""
+
+    index: int
+    values: dict[str, Any]
+    config: dict[str, Any]
+    seeds: tuple[int, ...]
+    engine: str  # "compiled" or "python"
+    checkpoint_every: int
+    source: str = "config"
+    workers: int = 1  # threads for the point's seeds (compiled engine)
+
+
+@dataclass
+class PointResult:
+    """What one point learned, per seed, and its learning curves (seeds × checkpoints)."""
+
+    index: int
+    values: dict[str, Any]
+    engine: str
+    seeds: list[int]
+    metrics: dict[str, np.ndarray]  # name -> (seeds,)
+    steps: np.ndarray  # (seeds,)
+    seconds: float  # training wall time of the point
+    checkpoints: np.ndarray  # (C,) episodes
+    curves: dict[str, np.ndarray]  # name -> (seeds, C)
+    has_goals: bool
+    optimal_success: float | None
+    optimal_return: float
+    horizon: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def stable_from(curve: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
+    """Per seed, the first checkpoint after which the exact metric of the greedy policy no longer changes."""
+    final = curve[:, -1:]
+    changed = np.abs(curve - final) > 1e-12
+    last_change = np.where(changed.any(axis=1), changed.shape[1] - 1 - np.argmax(changed[:, ::-1], axis=1), -1)
+    index = np.minimum(last_change + 1, len(checkpoints) - 1)
+    return checkpoints[index]
+
+
+def probe_point(config: Config, source: str) -> tuple[str, bool]:
+    """The engine a point trains with (compiled where the env allows and ``algo.engine`` does not say python),
+    and whether its env has goal states; refuses what cannot run, before anything is trained."""
+    from rltab.engine.compiled import why_not_simulable
+
+    env, model = make_model(config.env, source)
+    reason = why_not_simulable([env])
+    env.close()
+    if reason and config.algo.engine == "compiled":
+        raise ConfigError(source, "algo.engine", f"the compiled engine cannot simulate it: {reason}")
+    return "python" if reason or config.algo.engine == "python" else "compiled", model.has_goals
+
+
+def _train_python(config: Config, seeds: Sequence[int], source: str, checkpoint_every: int) -> ManyResult:
+    """``train_many``'s result for the python engine: each seed as ``rltab train --seed N`` would train it."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import Logger
+
+    from rltab.engine.compiled import UNLIMITED
+    from rltab.runner.train import build_algorithm, training_env
+
+    class Checkpoints(BaseCallback):
+        """The greedy policy every ``checkpoint_every`` episodes."""
+
+        chunk_safe = True
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.policies: list[np.ndarray] = []
+
+        def _on_step(self) -> bool:
+            while self.model._episode_num >= (len(self.policies) + 1) * checkpoint_every:
+                self.policies.append(self.model.greedy_policy())
+            return True
+
+    env, model = make_model(config.env, source)
+    env.close()
+    episodes = config.train.episodes
+    checkpoints = np.arange(checkpoint_every, episodes + 1, checkpoint_every, dtype=np.int64)
+    tables, steps, returns, taken = [], [], [], []
+    begin = time.perf_counter()
+    for seed in seeds:
+        env = training_env(config, source)
+        algorithm = build_algorithm(config, env, seed)
+        algorithm.set_logger(Logger(folder=None, output_formats=[]))
+        callback = Checkpoints()
+        algorithm.learn(UNLIMITED, callback=callback, max_episodes=episodes, log_interval=episodes)
+        env.close()
+        tables.append(algorithm.q_tables.copy())
+        steps.append(algorithm.num_timesteps)
+        returns.append(np.asarray(algorithm.episode_history.returns, dtype=float))
+        taken.append(np.array(callback.policies[: len(checkpoints)]).reshape(len(checkpoints), model.n_states))
+    seconds = time.perf_counter() - begin
+    stacked = np.stack(tables)
+    policies = planning.greedy(stacked.sum(axis=1))
+    horizon = model.time_limit or config.eval.horizon
+    cache: dict[bytes, tuple[float, float]] = {}
+    exact = planning.evaluate_many_exact(model, policies, horizon, cache)
+    curve = planning.evaluate_many_exact(model, np.concatenate(taken), horizon, cache)
+    curve = curve.reshape(len(seeds), len(checkpoints), 2)
+    return ManyResult(
+        model=model,
+        seeds=list(seeds),
+        q_tables=stacked,
+        policies=policies,
+        timesteps=np.array(steps),
+        episode_returns=returns,
+        exact_success=exact[:, 0] if model.has_goals else np.full(len(seeds), np.nan),
+        exact_return=exact[:, 1],
+        seconds=seconds,
+        checkpoints=checkpoints,
+        checkpoint_success=curve[..., 0],
+        checkpoint_return=curve[..., 1],
+    )
+
+
+def _window_means(returns: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
+    """Mean return of the training episodes after the previous checkpoint, up to each checkpoint."""
+    sums = np.concatenate([[0.0], np.cumsum(returns)])
+    ends = np.minimum(checkpoints, len(returns))
+    starts = np.concatenate([[0], ends[:-1]])
+    counts = np.maximum(ends - starts, 1)
+    return (sums[ends] - sums[starts]) / counts
+
+
+_OPTIMA: dict[tuple[str, int], planning.Evaluation] = {}
+
+
+def _optimum(model: Any, env_key: str, horizon: int) -> planning.Evaluation:
+    """The finite-horizon optimum, once per env and horizon in a process (points of a grid share envs)."""
+    if (env_key, horizon) not in _OPTIMA:
+        _OPTIMA[env_key, horizon] = planning.finite_horizon_optimum(model, horizon)
+    return _OPTIMA[env_key, horizon]
+
+
+def run_job(job: Job) -> PointResult:
+    """Train one point over its seeds (compiled engine in one ``train_many`` call, or python) and judge it."""
+    config = validate(job.config, job.source)
+    seeds = list(job.seeds)
+    if job.engine == "compiled":
+        result = train_many(config, seeds, job.workers, job.source, job.checkpoint_every)
+    else:
+        result = _train_python(config, seeds, job.source, job.checkpoint_every)
+    model = result.model
+    horizon = model.time_limit or config.eval.horizon
+    optimum = _optimum(model, json.dumps(job.config["env"], sort_keys=True), horizon)
+    exact_curve = result.checkpoint_success if model.has_goals else result.checkpoint_return
+    metrics = {
+        "exact_success": result.exact_success,
+        "exact_return": result.exact_return,
+        "train_return": np.array([r.mean() if len(r) else np.nan for r in result.episode_returns]),
+        "train_return_last100": np.array([r[-100:].mean() if len(r) else np.nan for r in result.episode_returns]),
+        "settled_episode": stable_from(exact_curve, result.checkpoints).astype(float),
+    }
+    curves = {
+        "exact_success": result.checkpoint_success,
+        "exact_return": result.checkpoint_return,
+        "train_return": np.array([_window_means(r, result.checkpoints) for r in result.episode_returns]),
+    }
+    if not model.has_goals:
+        del metrics["exact_success"], curves["exact_success"]
+    return PointResult(
+        index=job.index,
+        values=dict(job.values),
+        engine=job.engine,
+        seeds=seeds,
+        metrics=metrics,
+        steps=result.timesteps,
+        seconds=result.seconds,
+        checkpoints=result.checkpoints,
+        curves=curves,
+        has_goals=model.has_goals,
+        optimal_success=optimum.success if model.has_goals else None,
+        optimal_return=optimum.expected_return,
+        horizon=horizon,
+    )
+
+
+MapFn = Callable[[Callable[[Job], PointResult], Sequence[Job]], Iterable[PointResult]]
+
+
+def threaded_map(workers: int | None = None) -> MapFn:
+    """The default ``map_fn``: one thread per core (or ``workers``) over the points."""
+
+    def map_fn(fn: Callable[[Job], PointResult], jobs: Sequence[Job]) -> list[PointResult]:
+        with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+            return list(pool.map(fn, jobs))
+
+    return map_fn
+
+
+def run_jobs(jobs: Sequence[Job], map_fn: MapFn | None = None) -> list[PointResult]:
+    """Run every job through ``map_fn(run_job, jobs)`` (default: ``threaded_map()``); results in job order."""
+    results = list((map_fn or threaded_map())(run_job, jobs))
+    return sorted(results, key=lambda r: r.index)
+
+
+def describe(samples: np.ndarray, axis: int = 0) -> dict[str, np.ndarray]:
+    """Mean, sample std, median and the 95% Student t interval of the mean along ``axis`` (NaN for one seed)."""
+    from scipy import stats
+
+    samples = np.asarray(samples, dtype=float)
+    n = samples.shape[axis]
+    mean = samples.mean(axis=axis)
+    std = samples.std(axis=axis, ddof=1) if n > 1 else np.full_like(mean, np.nan)
+    half = stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * std / np.sqrt(n) if n > 1 else np.full_like(mean, np.nan)
+    return {"mean": mean, "std": std, "median": np.median(samples, axis=axis), "low": mean - half, "high": mean + half}
