@@ -147,6 +147,8 @@ class SweepConfig(_Section):
             try:
                 dotted_key(str(key))
                 parse_values(values)
+            except KeyError as problem:
+                raise ValueError(": ".join(problem.args)) from None
             except GridError as exc:
                 raise ValueError(f"{key}: {exc}") from None
         return grid

@@ -216,7 +216,8 @@ def curves_figure(
             label = line.shade_label if panels and line.shade_label is not None else line.label
             axis.plot(line.x, line.mean, color=color, label=label, linewidth=1.6)
             if line.low is not None and line.high is not None:
-                axis.fill_between(line.x, line.low, line.high, color=color, alpha=BAND_ALPHA, linewidth=0)
+                low, high = (np.clip(b, 0.0, 1.0) if curve == "exact_success" else b for b in (line.low, line.high))
+                axis.fill_between(line.x, low, high, color=color, alpha=BAND_ALPHA, linewidth=0)
         _log_scale(axis, xs)
         axis.grid(True, alpha=0.3)
         if panels:

@@ -92,10 +92,9 @@ def run_plot(runs: list[str], metric: str | None, out: str | None) -> Path:
     target = Path(out) if out is not None else _fresh(Path(f"plot-{time.strftime('%Y%m%d-%H%M%S')}.png"))
     names = ", ".join(p.name for p, _ in summaries)
     kinds = {s["command"] for _, s in summaries}
-    ylabel = LABELS[metric] + (
-        " (exact for sweeps, sampled for train runs)" if len(kinds) > 1 and metric != "train_return" else ""
-    )
-    curves_figure(series, SWEEP_CURVES[metric], target, names, ylabel=ylabel)
+    mixed = len(kinds) > 1 and metric != "train_return"
+    title = names + ("\n(exact for sweeps, sampled for train runs)" if mixed else "")
+    curves_figure(series, SWEEP_CURVES[metric], target, title, ylabel=LABELS[metric])
     print(f"Plot saved to {target}")
     return target
 

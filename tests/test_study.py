@@ -1,0 +1,324 @@
+"""Studies: grid parsing and refusals, the cross product and its seeds, results/summary/curves against
+train_many computed by hand, the figures (decoded), the recording read back, and rltab plot."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+from rerun.chunk import RrdReader
+from scipy import stats
+
+from rltab.cli import main
+from rltab.config import load_config
+from rltab.engine.many import train_many
+from rltab.errors import ConfigError
+from rltab.grid import merge_grids, parse_values
+from rltab.plots import DPI, SIZE
+from rltab.runner.sweep import run_sweep
+from rltab.study import stable_from
+
+ROOT = Path(__file__).resolve().parent.parent
+FROZEN = str(ROOT / "configs" / "frozenlake.yaml")
+GRID3 = str(ROOT / "configs" / "grid3_qlearning.yaml")
+SMALL = ["train.episodes=200"]
+
+
+# ----------------------------------------------------------------------------------------------- parsing
+@pytest.mark.parametrize(
+    ("spec", "values"),
+    [
+        ("sarsa,q_learning", ["sarsa", "q_learning"]),
+        ("0.5", [0.5]),
+        ("1e-3,true,null_not", [0.001, True, "null_not"]),
+        ("[1,-1,0],[1,0,0]", [[1, -1, 0], [1, 0, 0]]),
+        ("0.1:1.0:10", [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]),
+        ("100:1000:4", [100, 400, 700, 1000]),
+        ("0:1:3", [0.0, 0.5, 1.0]),
+        ("log:0.001:1:4", [0.001, 0.01, 0.1, 1.0]),
+        ("log:1:1000:4", [1, 10, 100, 1000]),
+        ([0.9, 0.99], [0.9, 0.99]),
+    ],
+)
+def test_grid_values_every_form(spec, values):
+    assert parse_values(spec) == values
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("", "no values"),
+        ("1,,2", "cannot read"),
+        ("1,1", "given twice"),
+        ("0.1:1:1", "COUNT must be an integer >= 2"),
+        ("0.1:1:2.5", "COUNT must be an integer >= 2"),
+        ("log:1:10", "log:START:STOP:COUNT"),
+        ("log:a:10:3", "log:START:STOP:COUNT"),
+        ("log:0:1:3", "START and STOP > 0"),
+        (5, "allowed: a list of values"),
+        ([], "an empty value"),
+    ],
+)
+def test_grid_values_refusals(spec, message):
+    from rltab.grid import GridError
+
+    with pytest.raises(GridError, match=message):
+        parse_values(spec)
+
+
+@pytest.mark.parametrize(
+    ("options", "key", "message"),
+    [
+        (["algo.learning_rate"], "", "expected KEY=VALUES"),
+        (["=1,2"], "", "expected KEY=VALUES"),
+        (["algo.lr=0.1,0.2"], "algo.lr", "unknown key 'lr'"),
+        (["algo.name="], "algo.name", "no values"),
+        (["sweep.seeds=1,2"], "sweep.seeds", "the sweep section itself"),
+        (["algo.gamma=0.9", "algo.gamma=0.5"], "algo.gamma", "given twice"),
+        (["baseline.gamma=0.9", "solve.gamma=0.5"], "solve.gamma", "given twice"),
+    ],
+)
+def test_grid_option_refusals(options, key, message):
+    with pytest.raises(ConfigError, match=message) as caught:
+        merge_grids(None, options, "c.yaml")
+    assert caught.value.key == key and "\n" not in str(caught.value)
+
+
+def test_cli_grid_merges_with_the_config_grid():
+    grid = merge_grids(
+        {"algo.name": ["sarsa", "q_learning"], "algo.gamma": "0.5:1:2"},
+        ["algo.name=double_q", "baseline.gamma=0.9"],
+        "",
+    )
+    assert grid == {"algo.name": ["double_q"], "algo.gamma": [0.5, 1.0], "solve.gamma": [0.9]}
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "message"),
+    [
+        ("sweep: {grid: {}}", "sweep.grid", "an empty grid"),
+        ("sweep: {grid: {algo.lr: [1, 2]}}", "sweep.grid", "unknown key 'lr'"),
+        ("sweep: {grid: {algo.learning_rate: 7}}", "sweep.grid", "allowed: a list of values"),
+        ("sweep: {grid: {algo.learning_rate: 'log:0:1:3'}}", "sweep.grid", "START and STOP > 0"),
+        ("sweep: {seeds: 0}", "sweep.seeds", "allowed: an integer >= 1"),
+        ("sweep: {grids: {}}", "sweep.grids", "unknown key; allowed: grid, seeds, metric"),
+    ],
+)
+def test_sweep_section_is_validated(tmp_path, section, key, message):
+    path = tmp_path / "c.yaml"
+    path.write_text(f"env: {{id: FrozenLake-v1}}\ntrain: {{episodes: 10}}\n{section}\n")
+    with pytest.raises(ConfigError, match=message) as caught:
+        load_config(path)
+    assert caught.value.key == key
+
+
+@pytest.mark.parametrize(
+    ("args", "key"),
+    [
+        (["--grid", "algo.learning_rate=0.5,2"], "algo.learning_rate"),  # refused at its grid point
+        (["--grid", "algo.name=sarsa,tabu"], "algo.name"),
+        (["--grid", "algo.learning_rate=log:0:1:3"], "algo.learning_rate"),
+        (["--grid", "train.timesteps=100,200"], "train.timesteps"),
+        (["--grid", "env.kwargs.fickle_passenger=true", "--set", "algo.engine=compiled"], "algo.engine"),
+        (["--grid", "algo.gamma=0.9", "--seeds", "0"], "--seeds"),
+        (["--grid", "algo.gamma=0.9", "--workers", "0"], "--workers"),
+    ],
+)
+def test_refusals_are_one_line_and_leave_no_run_directory(tmp_path, capsys, args, key):
+    out = tmp_path / "never"
+    config = str(ROOT / "configs" / ("taxi.yaml" if "fickle" in args[1] else "frozenlake.yaml"))
+    assert main(["sweep", config, *args, "--out", str(out)]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and key in error and "Traceback" not in error
+    assert not out.exists()
+
+
+def test_a_refused_grid_point_is_named(tmp_path):
+    with pytest.raises(ConfigError, match=r"grid point algo.name=sarsa, algo.learning_rate=2") as caught:
+        run_sweep(FROZEN, SMALL, 2, str(tmp_path / "x"), grid_options=["algo.name=sarsa", "algo.learning_rate=2"])
+    assert caught.value.key == "algo.learning_rate" and not (tmp_path / "x").exists()
+
+
+# ----------------------------------------------------------------------------------------------- results
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as file:
+        return list(csv.DictReader(file))
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """A 2 × 2 grid, 3 seeds each, on slippery FrozenLake (200 episodes), with plots and recording."""
+    out = tmp_path_factory.mktemp("study") / "run"
+    grid = ["algo.learning_rate=0.1,0.5", "algo.name=q_learning,sarsa"]
+    run_sweep(FROZEN, [*SMALL, "train.seed=7"], 3, str(out), grid_options=grid, plots=True)
+    return out
+
+
+def test_results_rows_are_the_cross_product_with_its_seeds(study):
+    rows = read_csv(study / "results.csv")
+    assert list(rows[0])[:4] == ["point", "algo.learning_rate", "algo.name", "seed"]
+    combos = [(r["algo.learning_rate"], r["algo.name"], r["seed"]) for r in rows]
+    assert combos == [(a, n, s) for a in ("0.1", "0.5") for n in ("q_learning", "sarsa") for s in ("7", "8", "9")]
+    assert {r["engine"] for r in rows} == {"compiled"}
+
+
+def test_results_and_summary_match_train_many_by_hand(study):
+    rows = read_csv(study / "results.csv")
+    summary = json.loads((study / "summary.json").read_text())
+    curves = read_csv(study / "curves.csv")
+    config = load_config(FROZEN, [*SMALL, "algo.learning_rate=0.5", "algo.name=sarsa"])
+    result = train_many(config, [7, 8, 9], 1, "x", 10)  # 200 episodes / 20 curve points
+    mine = [r for r in rows if r["algo.learning_rate"] == "0.5" and r["algo.name"] == "sarsa"]
+    np.testing.assert_array_equal([float(r["exact_success"]) for r in mine], result.exact_success)
+    np.testing.assert_array_equal([float(r["exact_return"]) for r in mine], result.exact_return)
+    train_return = [r.mean() for r in result.episode_returns]
+    np.testing.assert_allclose([float(r["train_return"]) for r in mine], train_return, rtol=1e-12)
+    np.testing.assert_allclose(
+        [float(r["train_return_last100"]) for r in mine], [r[-100:].mean() for r in result.episode_returns], rtol=1e-12
+    )
+    settled = stable_from(result.checkpoint_success, result.checkpoints)
+    assert [float(r["settled_episode"]) for r in mine] == settled.tolist()
+    assert [int(r["steps"]) for r in mine] == result.timesteps.tolist()
+
+    point = next(p for p in summary["points"] if p["values"] == {"algo.learning_rate": 0.5, "algo.name": "sarsa"})
+    assert summary["ci"].startswith("Student t") and summary["seeds_per_point"] == 3
+    assert point["seeds"] == [7, 8, 9]
+    success = point["metrics"]["exact_success"]
+    half = stats.t.ppf(0.975, 2) * result.exact_success.std(ddof=1) / np.sqrt(3)
+    assert success["mean"] == pytest.approx(result.exact_success.mean(), abs=1e-15)
+    assert success["std"] == pytest.approx(result.exact_success.std(ddof=1), abs=1e-15)
+    assert success["median"] == pytest.approx(np.median(result.exact_success), abs=1e-15)
+    assert success["ci95"] == pytest.approx([result.exact_success.mean() - half, result.exact_success.mean() + half])
+    assert point["optimal_success_rate"] == pytest.approx(0.7442, abs=5e-5)
+
+    exact = [r for r in curves if r["point"] == str(point["point"]) and r["curve"] == "exact_success"]
+    assert [int(r["episode"]) for r in exact] == result.checkpoints.tolist() == point["curve_episodes"]
+    np.testing.assert_allclose([float(r["mean"]) for r in exact], result.checkpoint_success.mean(axis=0))
+    np.testing.assert_allclose(point["curves"]["exact_success"]["mean"], result.checkpoint_success.mean(axis=0))
+    windows = [r for r in curves if r["point"] == str(point["point"]) and r["curve"] == "train_return"]
+    first = np.mean([r[:10].mean() for r in result.episode_returns])  # episodes 1..10 of each seed
+    assert float(windows[0]["mean"]) == pytest.approx(first)
+
+
+def test_same_seeds_give_the_same_rows_as_a_grid_or_point_by_point(study, tmp_path):
+    single = tmp_path / "single"
+    run_sweep(FROZEN, [*SMALL, "train.seed=7", "algo.learning_rate=0.1", "algo.name=sarsa"], 3, str(single),
+              plots=False)  # fmt: skip
+    grid_rows = [
+        r for r in read_csv(study / "results.csv") if r["algo.learning_rate"] == "0.1" and r["algo.name"] == "sarsa"
+    ]
+    single_rows = read_csv(single / "results.csv")
+    metrics = ["seed", "exact_success", "exact_return", "train_return", "settled_episode", "steps"]
+    assert [[r[m] for m in metrics] for r in single_rows] == [[r[m] for m in metrics] for r in grid_rows]
+    assert not (single / "study.png").exists()
+
+
+def test_the_table_is_sorted_by_the_primary_metric(tmp_path, capsys):
+    run_sweep(FROZEN, SMALL, 2, str(tmp_path / "t"), grid_options=["algo.learning_rate=0.01,0.5"], plots=False)
+    lines = capsys.readouterr().out.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("algo.learning_rate"))
+    summary = json.loads((tmp_path / "t" / "summary.json").read_text())
+    means = {p["values"]["algo.learning_rate"]: p["metrics"]["exact_success"]["mean"] for p in summary["points"]}
+    best = max(means, key=means.get)
+    assert lines[header + 1].split()[0] == str(best) and summary["metric"] == "exact_success"
+
+
+def test_points_that_need_the_python_engine_still_run(tmp_path):
+    out = tmp_path / "py"
+    run_sweep(GRID3, ["train.episodes=20"], 2, str(out), grid_options=["algo.engine=python,compiled"], plots=False)
+    rows = read_csv(out / "results.csv")
+    assert [r["engine"] for r in rows] == ["python", "python", "compiled", "compiled"]
+    from rltab.runner.train import run_train
+
+    run_train(GRID3, ["train.episodes=20", "algo.engine=python", "train.seed=1"], str(tmp_path / "t"), rerun=False)
+    trained = json.loads((tmp_path / "t" / "summary.json").read_text())
+    assert float(rows[1]["exact_return"]) == trained["exact_return"]
+    assert int(rows[1]["steps"]) == trained["timesteps"]
+
+
+# ----------------------------------------------------------------------------------------------- pictures
+def assert_picture(path: Path, width: int, height: int) -> None:
+    image = imread(path)
+    assert image.shape[:2] == (height, width)
+    ink = (image[..., :3] < 0.9).any(axis=2).mean()  # share of pixels that are not (near) white
+    assert 0.02 < ink < 0.6, ink
+    assert len(np.unique(image[..., :3].reshape(-1, 3), axis=0)) > 50  # lines, bands, text: not a flat image
+
+
+def test_study_and_curves_pictures(study):
+    assert_picture(study / "study.png", round(SIZE[0] * DPI), round(SIZE[1] * DPI))
+    image = imread(study / "curves.png")
+    assert image.shape[0] >= SIZE[1] * DPI * 0.79 and image.shape[1] >= SIZE[0] * DPI
+    assert_picture(study / "curves.png", image.shape[1], image.shape[0])
+
+
+# ----------------------------------------------------------------------------------------------- recording
+def test_recording_holds_every_curve_and_a_paused_whole_run_blueprint(study):
+    path = study / "recording.rrd"
+    summary = json.loads((path.parent / "summary.json").read_text())
+    reader = RrdReader(path)
+    found: dict[str, list] = {}
+    for chunk in reader.store().stream():
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" in batch.schema.names:
+            found[chunk.entity_path] = list(zip(batch.column("episode").to_pylist(),
+                                                batch.column("Scalars:scalars").to_pylist()))  # fmt: skip
+    curves = ("exact_success", "exact_return", "train_return")
+    assert set(found) == {f"/study/{c}/p{p:03d}" for c in curves for p in range(4)}
+    point = summary["points"][3]
+    rows = found["/study/exact_success/p003"]
+    assert [episode for episode, _ in rows] == point["curve_episodes"]
+    stats_ = point["curves"]["exact_success"]
+    np.testing.assert_allclose([v for _, v in rows], np.stack([stats_["mean"], stats_["low"], stats_["high"]], 1))
+    entities = {chunk.entity_path for chunk in reader.store().stream()}
+    assert {"/summary", "/config"} <= entities
+
+    blueprint = reader.store(store=reader.blueprints()[0])
+    views, ranges, panel = {}, [], {}
+    for chunk in blueprint.stream():
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if "ViewBlueprint:class_identifier" in names:
+            views[batch.column("ViewBlueprint:display_name").to_pylist()[-1][0]] = (
+                batch.column("ViewBlueprint:class_identifier").to_pylist()[-1][0],
+                batch.column("ViewBlueprint:space_origin").to_pylist()[-1][0],
+            )
+        if "VisibleTimeRanges:ranges" in names:
+            ranges.extend(batch.column("VisibleTimeRanges:ranges").to_pylist()[-1])
+        for name in ("TimePanelBlueprint:play_state", "TimePanelBlueprint:timeline"):
+            if name in names:
+                panel[name] = batch.column(name).to_pylist()[-1][0]
+    assert views == {
+        "Exact success of the greedy policy": ("TimeSeries", "/study/exact_success"),
+        "Exact return of the greedy policy": ("TimeSeries", "/study/exact_return"),
+        "Return while training": ("TimeSeries", "/study/train_return"),
+        "Summary": ("TextDocument", "/summary"),
+        "Config": ("TextDocument", "/config"),
+    }
+    assert len(ranges) == 3 and all(r["timeline"] == "episode" for r in ranges)
+    assert all(r["range"]["start"] is None and r["range"]["end"] is None for r in ranges)  # unbounded: whole run
+    assert panel == {"TimePanelBlueprint:play_state": 1, "TimePanelBlueprint:timeline": "episode"}  # 1: paused
+
+
+# ----------------------------------------------------------------------------------------------- rltab plot
+def test_plot_compares_two_runs_and_a_sweep(study, tmp_path, capsys):
+    from rltab.runner.train import run_train
+
+    for name in ("q", "s"):
+        overrides = ["train.episodes=200", "eval.every=50", f"algo.name={'sarsa' if name == 's' else 'q_learning'}"]
+        run_train(FROZEN, overrides, str(tmp_path / name), rerun=False, quiet=True)
+    out = tmp_path / "cmp.png"
+    assert main(["plot", str(tmp_path / "q"), str(tmp_path / "s"), str(study), "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip().endswith(f"Plot saved to {out}")
+    image = imread(out)
+    assert_picture(out, image.shape[1], image.shape[0])
+    assert main(["plot", str(tmp_path / "q"), "--metric", "train_return", "--out", str(tmp_path / "r.png")]) == 0
+    assert main(["plot", str(tmp_path / "q"), "--out", str(out)]) == 2  # never overwrites
+    capsys.readouterr()
+    assert main(["plot", str(tmp_path / "q"), str(ROOT / "configs")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "configs: not an rltab run directory" in error
