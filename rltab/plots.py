@@ -26,6 +26,7 @@ SIZE = (7.5, 4.6)  # inches; at DPI 100 a 750 × 460 PNG
 DPI = 100
 BAND_ALPHA = 0.18
 LOG_SPAN = 100  # a numeric axis spanning more than this factor is drawn in log scale
+STYLES = ("-", "--", ":", "-.")
 FAMILIES = ("Blues", "Oranges", "Greens", "Purples", "Reds", "Greys", "YlOrBr", "PuRd")
 
 
@@ -88,13 +89,13 @@ def point_colors(points: Sequence[dict[str, Any]], grid: dict[str, list[Any]]) -
     if x_key is None:
         palette = colormaps["tab10"]
         return [palette(i % 10) for i in range(len(points))]
-    groups = list(dict.fromkeys(_group(p, x_key) for p in points))
+    hues = list(dict.fromkeys(_group(p, x_key)[:1] for p in points))  # the first other key picks the family
+    groups = hues if len(hues) > 1 else list(dict.fromkeys(_group(p, x_key) for p in points))
     order = sorted(grid[x_key])
     colors = []
     for point in points:
-        family = (
-            colormaps["viridis"] if len(groups) == 1 else colormaps[FAMILIES[groups.index(_group(point, x_key)) % 8]]
-        )
+        hue = _group(point, x_key)[: 1 if len(hues) > 1 else None]
+        family = colormaps["viridis"] if len(groups) == 1 else colormaps[FAMILIES[groups.index(hue) % 8]]
         shade = order.index(point["values"][x_key]) / max(len(order) - 1, 1)
         colors.append(family(0.15 + 0.8 * shade) if len(groups) == 1 else family(0.35 + 0.6 * shade))
     return colors
@@ -149,16 +150,26 @@ def study_figure(
         others = [key for key in grid if key != x_key]
         groups = list(dict.fromkeys(_group(p, x_key) for p in points))
         palette = point_colors(points, grid)
+        # Two other keys: the first picks the colour, the second the line style (S&B's interim and asymptotic).
+        styled = len(others) == 2 and len(grid[others[1]]) <= len(STYLES)
+        hues = list(dict.fromkeys(g[0] for g in groups))
         for group in groups:
             members = sorted((p["values"][x_key], i) for i, p in enumerate(points) if _group(p, x_key) == group)
             index = [i for _, i in members]
             x = np.array([v for v, _ in members], dtype=float)
-            color = palette[index[-1]] if len(groups) > 1 else "tab:blue"
+            if styled:
+                color = _tab10()(hues.index(group[0]) % 10)
+                style = STYLES[[str(v) for v in grid[others[1]]].index(group[1])]
+            else:
+                color, style = (palette[index[-1]] if len(groups) > 1 else "tab:blue"), "-"
             label = ", ".join(group) if others else None
-            axis.plot(x, mean[index], "o-", color=color, label=label, markersize=4, linewidth=1.8)
+            axis.plot(
+                x, mean[index], marker="o", linestyle=style, color=color, label=label, markersize=4, linewidth=1.8
+            )
             if not np.isnan(low[index]).all():
                 axis.fill_between(x, low[index], high[index], color=color, alpha=BAND_ALPHA, linewidth=0)
         _log_scale(axis, grid[x_key])
+        _clip_outliers(axis, np.array([p["values"][x_key] for p in points], dtype=float), mean)
         axis.set_xlabel(x_key)
         if others:
             axis.legend(title=", ".join(others), fontsize="small", title_fontsize="small")
@@ -175,6 +186,28 @@ def study_figure(
     axis.set_title(f"{title}\nmean over {n_seeds} seeds per point, 95% interval", fontsize="medium")
     axis.grid(True, alpha=0.3)
     figure.savefig(path)
+
+
+def _clip_outliers(axis: Any, x: np.ndarray, mean: np.ndarray) -> None:
+    """Keep the y axis on the bulk of the points (as Sutton & Barto do): a few far-off means are drawn as
+    arrows at the edge, labelled with their value, instead of squashing every other line."""
+    finite = np.isfinite(mean)
+    if finite.sum() < 5:
+        return
+    q10, q90 = np.percentile(mean[finite], [10, 90])
+    span = max(q90 - q10, 1e-12 + 1e-6 * abs(q90))
+    low, high = q10 - span, q90 + span
+    if mean[finite].min() >= low and mean[finite].max() <= high:
+        return
+    bottom, top = max(low, mean[finite].min()), min(high, mean[finite].max())
+    pad = 0.06 * (top - bottom)
+    axis.set_ylim(bottom - pad, top + pad)
+    for xi, yi in zip(x[finite], mean[finite], strict=True):
+        if yi < bottom or yi > top:
+            edge = bottom - pad * 0.5 if yi < bottom else top + pad * 0.5
+            axis.plot([xi], [edge], marker="v" if yi < bottom else "^", color="0.2", markersize=7, clip_on=False)
+            axis.annotate(f"{yi:.4g}", (xi, edge), textcoords="offset points", xytext=(-6, 6 if yi < bottom else -12),
+                          ha="right", fontsize="small", color="0.2")  # fmt: skip
 
 
 def curves_figure(
@@ -199,9 +232,8 @@ def curves_figure(
     from matplotlib.figure import Figure
 
     figure = Figure(figsize=size, dpi=DPI, layout="constrained")
-    axes = np.atleast_1d(figure.subplots(rows, columns, sharex=True, sharey=True, squeeze=False)).ravel()
+    axes = np.atleast_1d(figure.subplots(rows, columns, sharey=True, squeeze=False)).ravel()
     palette = _tab10()
-    xs = np.concatenate([line.x for line in series])
     for index, axis in enumerate(axes):
         members = (
             [line for line in series if not panels or line.group == groups[index]]
@@ -218,7 +250,7 @@ def curves_figure(
             if line.low is not None and line.high is not None:
                 low, high = (np.clip(b, 0.0, 1.0) if curve == "exact_success" else b for b in (line.low, line.high))
                 axis.fill_between(line.x, low, high, color=color, alpha=BAND_ALPHA, linewidth=0)
-        _log_scale(axis, xs)
+        _log_scale(axis, np.concatenate([line.x for line in members]))
         axis.grid(True, alpha=0.3)
         if panels:
             axis.set_title(str(groups[index]), fontsize="medium")
