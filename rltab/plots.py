@@ -180,8 +180,10 @@ def study_figure(
         )
         if same:
             axis.axhline(optimum, color="0.4", linestyle="--", linewidth=1)
-            axis.annotate("best possible", (1.0, optimum), xycoords=("axes fraction", "data"), ha="right",
-                          va="bottom", fontsize="small", color="0.3")  # fmt: skip
+            axis.annotate(
+                "best possible", (0.99, optimum), xycoords=("axes fraction", "data"), xytext=(0, -3),
+                textcoords="offset points", ha="right", va="top", fontsize="small", color="0.3",
+            )  # fmt: skip
     axis.set_ylabel(METRIC_LABELS[metric])
     axis.set_title(f"{title}\nmean over {n_seeds} seeds per point, 95% interval", fontsize="medium")
     axis.grid(True, alpha=0.3)

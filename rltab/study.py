@@ -30,13 +30,16 @@ from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
 
 # Per-seed metrics of a point, in the order of results.csv and the terminal table.
-METRICS = ("exact_success", "exact_return", "train_return", "train_return_last100", "settled_episode")
+METRICS = (
+    "exact_success", "exact_return", "train_return", "train_return_last100", "settled_episode", "optimal_policy"
+)  # fmt: skip
 METRIC_LABELS = {
     "exact_success": "exact success of the greedy policy",
     "exact_return": "exact return of the greedy policy",
     "train_return": "return while training (mean over all episodes)",
     "train_return_last100": "return while training (last 100 episodes)",
     "settled_episode": "episode the greedy policy settled by",
+    "optimal_policy": "greedy policy optimal (value iteration, same gamma) in every state it reaches",
 }
 # Learning curves: at each checkpoint, the greedy policy judged exactly, and the training episodes since the last.
 CURVES = ("exact_success", "exact_return", "train_return")
@@ -172,14 +175,22 @@ def _window_means(returns: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
     return (sums[ends] - sums[starts]) / counts
 
 
-_OPTIMA: dict[tuple[str, int], planning.Evaluation] = {}
+_SOLVED: dict[str, Any] = {}  # points of a grid share envs: each exact solution once per process
 
 
-def _optimum(model: Any, env_key: str, horizon: int) -> planning.Evaluation:
-    """The finite-horizon optimum, once per env and horizon in a process (points of a grid share envs)."""
-    if (env_key, horizon) not in _OPTIMA:
-        _OPTIMA[env_key, horizon] = planning.finite_horizon_optimum(model, horizon)
-    return _OPTIMA[env_key, horizon]
+def _once(key: str, compute: Callable[[], Any]) -> Any:
+    if key not in _SOLVED:
+        _SOLVED[key] = compute()
+    return _SOLVED[key]
+
+
+def optimal_everywhere(model: Any, solution: planning.Solution, policies: np.ndarray) -> np.ndarray:
+    """Per policy: whether it takes an optimal action (for ``solution``) in every state it reaches."""
+    states = np.arange(model.n_states)
+    gaps = solution.values[None, :] - solution.q_values[states[None, :], policies]
+    suboptimal = gaps > 1e-6 * np.maximum(1.0, np.abs(solution.values))
+    reached = np.stack([planning.reachable(model, policy) for policy in policies])
+    return ~(suboptimal & reached).any(axis=1)
 
 
 def run_job(job: Job) -> PointResult:
@@ -192,7 +203,12 @@ def run_job(job: Job) -> PointResult:
         result = _train_python(config, seeds, job.source, job.checkpoint_every)
     model = result.model
     horizon = model.time_limit or config.eval.horizon
-    optimum = _optimum(model, json.dumps(job.config["env"], sort_keys=True), horizon)
+    from rltab.runner.solve import solve_model
+
+    env_key = json.dumps(job.config["env"], sort_keys=True)
+    optimum = _once(f"optimum {env_key} {horizon}", lambda: planning.finite_horizon_optimum(model, horizon))
+    solve_key = json.dumps([job.config["env"], job.config["solve"], config.baseline_gamma], sort_keys=True)
+    baseline = _once(solve_key, lambda: solve_model(model, config, config.baseline_gamma)[0])
     exact_curve = result.checkpoint_success if model.has_goals else result.checkpoint_return
     metrics = {
         "exact_success": result.exact_success,
@@ -200,6 +216,7 @@ def run_job(job: Job) -> PointResult:
         "train_return": np.array([r.mean() if len(r) else np.nan for r in result.episode_returns]),
         "train_return_last100": np.array([r[-100:].mean() if len(r) else np.nan for r in result.episode_returns]),
         "settled_episode": stable_from(exact_curve, result.checkpoints).astype(float),
+        "optimal_policy": optimal_everywhere(model, baseline, result.policies).astype(float),
     }
     curves = {
         "exact_success": result.checkpoint_success,

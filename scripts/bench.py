@@ -5,6 +5,7 @@ Run from the repository root:
     python scripts/bench.py               # the full run (about 3 minutes on 2 cores)
     python scripts/bench.py --quick       # a short smoke run
     python scripts/bench.py --repeats 9   # more repeats per figure
+    python scripts/bench.py --only study  # one section (repeatable): engines, many, rerun, planning, startup, study
 
 Every figure is the median over ``--repeats`` runs; baselines and the rltab measurements they are compared
 with are interleaved repeat by repeat, so drift of a shared machine hits both alike. Ratios are computed from
@@ -567,6 +568,66 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
     report.goal("rltab solve grid3 --no-rerun < 0.5 s", seconds(t_plain), t_plain < 0.5)
 
 
+# ----------------------------------------------------------------------------------------------- 9. studies
+def bench_study(report: Report, repeats: int, quick: bool) -> None:
+    """The S&B Figure 6.3 study (3 algorithms × 10 alphas × 50 seeds × 100 episodes on CliffWalking) as one grid
+    sweep, against the same points as one sweep call each; and the share of the grid sweep spent plotting."""
+    import json
+
+    from rltab.runner.sweep import run_sweep
+
+    config = str(ROOT / "configs" / "cliffwalking_study.yaml")
+    seeds, alphas = (10, 3) if quick else (50, 10)
+    algos = ["sarsa", "expected_sarsa", "q_learning"]
+    grid = [f"algo.learning_rate=0.1:1.0:{alphas}", f"algo.name={','.join(algos)}", "train.episodes=100"]
+    runs = len(algos) * alphas * seeds
+    log(f"row 9: CliffWalking study, {runs} runs × 100 episodes, grid vs point by point, {repeats} repeats")
+    with tempfile.TemporaryDirectory(prefix="rltab-bench-") as tmp:
+        counter = iter(range(10**9))
+
+        def sweep(*args: object, **kwargs: object) -> Path:
+            with contextlib.redirect_stdout(io.StringIO()):
+                return run_sweep(config, *args, out=str(Path(tmp) / f"s{next(counter)}"), **kwargs)  # type: ignore[misc]
+
+        def grid_sweep(plots: bool) -> tuple[float, float]:
+            elapsed, run_dir = timed(lambda: sweep([], seeds, grid_options=grid, plots=plots))
+            summary = json.loads((Path(run_dir) / "summary.json").read_text())  # type: ignore[arg-type]
+            return elapsed, summary.get("plot_seconds", 0.0)
+
+        def point_by_point() -> float:
+            values = [round(0.1 + i * 0.9 / (alphas - 1), 12) for i in range(alphas)]
+            points = [(a, name) for a in values for name in algos]
+
+            def each() -> None:
+                for alpha, name in points:
+                    point = [f"algo.learning_rate={alpha}", f"algo.name={name}"]
+                    sweep(point, seeds, grid_options=["train.episodes=100"], plots=False)
+
+            return timed(each)[0]
+
+        grid_sweep(False)  # warm-up: numba load, imports
+        results = interleaved(
+            repeats,
+            {"grid": lambda: grid_sweep(False), "plots": lambda: grid_sweep(True), "points": point_by_point},
+        )
+    t_grid = median([r[0] for r in results["grid"]])
+    t_points = median(results["points"])
+    t_plots = median([r[0] for r in results["plots"]])
+    share = median([r[1] / r[0] for r in results["plots"]])
+    what = f"{len(algos)} algorithms × {alphas} α × {seeds} seeds × 100 episodes ({runs} runs)"
+    report.row("9a", f"rltab sweep CliffWalking study, one grid: {what}, no plots", seconds(t_grid))
+    report.row(
+        "9b", f"the same points, one run_sweep call each ({len(algos) * alphas} calls), no plots", seconds(t_points),
+        t_points / t_grid, "row 9a (speed-up of the grid)",
+    )  # fmt: skip
+    report.row(
+        "9c", "row 9a with study.png, curves.png and recording.rrd", f"{seconds(t_plots)}; plotting {share:.0%} of it",
+        t_plots / t_grid, "row 9a",
+    )  # fmt: skip
+    report.goal("CliffWalking study (1,500 runs × 100 episodes) in seconds: < 10 s with plots", seconds(t_plots),
+                None if quick else t_plots < 10)  # fmt: skip
+
+
 # ----------------------------------------------------------------------------------------------- main
 def render(report: Report, started: float, repeats: int, quick: bool) -> str:
     lines = [
@@ -598,10 +659,21 @@ def render(report: Report, started: float, repeats: int, quick: bool) -> str:
     return "\n".join(lines)
 
 
+SECTIONS = {
+    "engines": bench_engines,
+    "many": bench_many,
+    "rerun": bench_rerun,
+    "planning": bench_planning,
+    "startup": bench_startup,
+    "study": bench_study,
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a short smoke run (small workloads, 1 repeat)")
     parser.add_argument("--repeats", type=int, default=None, metavar="N", help="repeats per figure (default 5)")
+    parser.add_argument("--only", action="append", choices=list(SECTIONS), help="run only these sections (repeatable)")
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 5)
     if repeats < 1:
@@ -610,8 +682,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     report = Report()
     load_before = load_average()
-    for section in (bench_engines, bench_many, bench_rerun, bench_planning, bench_startup):
-        section(report, repeats, args.quick)
+    for name in args.only or SECTIONS:
+        SECTIONS[name](report, repeats, args.quick)
     report.notes.append(f"load average (1 min) before the run: {load_before}, after: {load_average()}")
     print(render(report, started, repeats, args.quick))
     return 0

@@ -13,6 +13,7 @@ from matplotlib.image import imread
 from rerun.chunk import RrdReader
 from scipy import stats
 
+from rltab import planning
 from rltab.cli import main
 from rltab.config import load_config
 from rltab.engine.many import train_many
@@ -183,6 +184,16 @@ def test_results_and_summary_match_train_many_by_hand(study):
     settled = stable_from(result.checkpoint_success, result.checkpoints)
     assert [float(r["settled_episode"]) for r in mine] == settled.tolist()
     assert [int(r["steps"]) for r in mine] == result.timesteps.tolist()
+    model = result.model
+    solution = planning.value_iteration(model, 0.99, 1e-6, 100_000)
+    optimal = [
+        all(
+            solution.q_values[s, policy[s]] >= solution.values[s] - 1e-6
+            for s in np.flatnonzero(planning.reachable(model, policy))
+        )
+        for policy in result.policies
+    ]
+    assert [r["optimal_policy"] for r in mine] == [str(float(o)) for o in optimal]
 
     point = next(p for p in summary["points"] if p["values"] == {"algo.learning_rate": 0.5, "algo.name": "sarsa"})
     assert summary["ci"].startswith("Student t") and summary["seeds_per_point"] == 3
