@@ -249,8 +249,14 @@ def threaded_map(workers: int | None = None) -> MapFn:
     """The default ``map_fn``: one thread per core (or ``workers``) over the points."""
 
     def map_fn(fn: Callable[[Job], PointResult], jobs: Sequence[Job]) -> list[PointResult]:
-        with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+        pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
+        try:
             return list(pool.map(fn, jobs))
+        except BaseException:  # Ctrl-C or a failed point: queued points never start
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        finally:
+            pool.shutdown()
 
     return map_fn
 

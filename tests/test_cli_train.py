@@ -192,11 +192,15 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
                    "--out", str(tmp_path / "s"))  # fmt: skip
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
-    assert summary["seeds"] == [0, 1, 2, 3] and len(summary["exact_success_rate"]) == 4
-    assert summary["optimal_success_rate"] == pytest.approx(0.7442, abs=5e-5)
-    assert len(summary["curve_episodes"]) == 10
+    (point,) = summary["points"]
+    assert point["seeds"] == [0, 1, 2, 3]
+    assert point["optimal_success_rate"] == pytest.approx(0.7442, abs=5e-5)
+    assert len(point["curve_episodes"]) == 20
+    rows = (tmp_path / "s" / "results.csv").read_text().splitlines()
+    header, third = rows[0].split(","), rows[3].split(",")
+    assert len(rows) == 5 and third[header.index("seed")] == "2"
     single = rltab("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set", "train.episodes=1000",
                    "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
-    assert trained["exact_success_rate"] == summary["exact_success_rate"][2]
+    assert trained["exact_success_rate"] == float(third[header.index("exact_success")])
