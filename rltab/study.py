@@ -13,6 +13,7 @@ SB3 algorithm classes on the real env, one seed after another, and are judged th
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -267,13 +268,18 @@ def run_jobs(jobs: Sequence[Job], map_fn: MapFn | None = None) -> list[PointResu
     return sorted(results, key=lambda r: r.index)
 
 
-def describe(samples: np.ndarray, axis: int = 0) -> dict[str, np.ndarray]:
-    """Mean, sample std, median and the 95% Student t interval of the mean along ``axis`` (NaN for one seed)."""
+@functools.cache
+def _t_quantile(degrees: int) -> float:
     from scipy import stats
 
+    return float(stats.t.ppf(0.5 + CONFIDENCE / 2, degrees))
+
+
+def describe(samples: np.ndarray, axis: int = 0) -> dict[str, np.ndarray]:
+    """Mean, sample std, median and the 95% Student t interval of the mean along ``axis`` (NaN for one seed)."""
     samples = np.asarray(samples, dtype=float)
     n = samples.shape[axis]
     mean = samples.mean(axis=axis)
     std = samples.std(axis=axis, ddof=1) if n > 1 else np.full_like(mean, np.nan)
-    half = stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * std / np.sqrt(n) if n > 1 else np.full_like(mean, np.nan)
+    half = _t_quantile(n - 1) * std / np.sqrt(n) if n > 1 else np.full_like(mean, np.nan)
     return {"mean": mean, "std": std, "median": np.median(samples, axis=axis), "low": mean - half, "high": mean + half}

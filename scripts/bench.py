@@ -599,9 +599,9 @@ def bench_study(report: Report, repeats: int, quick: bool) -> None:
             points = [(a, name) for a in values for name in algos]
 
             def each() -> None:
-                for alpha, name in points:
-                    point = [f"algo.learning_rate={alpha}", f"algo.name={name}"]
-                    sweep(point, seeds, grid_options=["train.episodes=100"], plots=False)
+                for alpha, name in points:  # a grid of one point each (the config's grid holds these keys)
+                    point = [f"algo.learning_rate={alpha}", f"algo.name={name}", "train.episodes=100"]
+                    sweep([], seeds, grid_options=point, plots=False)
 
             return timed(each)[0]
 

@@ -125,6 +125,7 @@ def test_sweep_section_is_validated(tmp_path, section, key, message):
         (["--grid", "algo.learning_rate=log:0:1:3"], "algo.learning_rate"),
         (["--grid", "train.timesteps=100,200"], "train.timesteps"),
         (["--grid", "env.kwargs.fickle_passenger=true", "--set", "algo.engine=compiled"], "algo.engine"),
+        (["--grid", "algo.gamma=0.9,0.5", "--set", "algo.gamma=0.9"], "algo.gamma"),
         (["--grid", "algo.gamma=0.9", "--seeds", "0"], "--seeds"),
         (["--grid", "algo.gamma=0.9", "--workers", "0"], "--workers"),
     ],

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from rltab.config import read_config_data, validate
+from rltab.config import dotted_key, read_config_data, validate
 from rltab.errors import ConfigError
 from rltab.grid import merge_grids, point_configs, point_label
 from rltab.rundir import create_run_dir, write_config, write_summary
@@ -55,6 +55,10 @@ def plan(
     data = read_config_data(config_path, overrides)
     base = validate(data, config_path)
     grid = merge_grids(base.sweep.grid, grid_options, config_path)
+    for item in overrides:
+        key = ".".join(dotted_key(item.partition("=")[0]))  # apply_overrides has checked it
+        if key in grid:
+            raise ConfigError("--set", key, f"is a grid key too; give its one value as --grid {key}=VALUE")
     n_seeds = seeds or base.sweep.seeds
     probes: dict[str, tuple[str, bool]] = {}
     jobs = []
