@@ -59,15 +59,29 @@ class Series:
         )
 
 
-def _figure(size: tuple[float, float] = SIZE) -> tuple[Any, Any]:
+def _figure(size: tuple[float, float] = SIZE, rows: int = 1, columns: int = 1, **margins: float) -> tuple[Any, Any]:
+    """A figure and its axes (an array when there are several), margins fixed in inches from the edges: a layout
+    engine would measure every text twice and cost about as much as drawing."""
     from matplotlib.figure import Figure  # no pyplot: no global state, safe beside threads
 
-    figure = Figure(figsize=size, dpi=DPI, layout="constrained")
-    return figure, figure.subplots()
+    figure = Figure(figsize=size, dpi=DPI)
+    axes = figure.subplots(rows, columns, sharey=True, squeeze=rows * columns == 1)
+    inches = {"left": 0.75, "right": 0.2, "bottom": 0.55, "top": 0.65} | margins
+    width, height = size
+    figure.subplots_adjust(
+        left=inches["left"] / width, right=1 - inches["right"] / width, bottom=inches["bottom"] / height,
+        top=1 - inches["top"] / height, wspace=0.06, hspace=0.3,
+    )  # fmt: skip
+    return figure, axes
 
 
 def _numeric(values: Sequence[Any]) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+
+
+def _x_key(grid: dict[str, list[Any]]) -> str | None:
+    """The first grid key whose values are all numbers: the x axis of a parameter study."""
+    return next((key for key, values in grid.items() if _numeric(values)), None)
 
 
 def _values_text(values: dict[str, Any]) -> str:
@@ -85,7 +99,7 @@ def point_colors(points: Sequence[dict[str, Any]], grid: dict[str, list[Any]]) -
     numeric key; a qualitative palette where there is no numeric key."""
     from matplotlib import colormaps
 
-    x_key = next((key for key, values in grid.items() if _numeric(values)), None)
+    x_key = _x_key(grid)
     if x_key is None:
         palette = colormaps["tab10"]
         return [palette(i % 10) for i in range(len(points))]
@@ -106,7 +120,7 @@ def sweep_series(
 ) -> list[Series]:
     """The learning curves of a sweep's points, coloured by ``point_colors``, grouped by the keys other than
     the first numeric one (whose value shades the line)."""
-    x_key = next((key for key, values in grid.items() if _numeric(values)), None)
+    x_key = _x_key(grid)
     lines = []
     for point, color in zip(points, point_colors(points, grid), strict=True):
         line = Series.of_point(point, curve, prefix + (_values_text(point["values"]) or point["label"]))
@@ -132,8 +146,9 @@ def study_figure(
 ) -> None:
     """The final ``metric`` of each point (mean and 95% band over seeds) against the first numeric grid key,
     one line per value of the other keys; a dot per point with its interval where no key is numeric."""
-    figure, axis = _figure()
-    x_key = next((key for key, values in grid.items() if _numeric(values)), None)
+    x_key = _x_key(grid)
+    labels = max((len(_values_text(p["values"])) for p in points), default=0) if x_key is None else 0
+    figure, axis = _figure(bottom=0.55 + 0.055 * min(labels, 40))  # room for slanted category labels
     stats = [p["metrics"][metric] for p in points]
     mean = np.array([s["mean"] for s in stats], dtype=float)
     low = np.array([s["ci95"][0] for s in stats], dtype=float)
@@ -231,10 +246,13 @@ def curves_figure(
         SIZE[0] * (1.45 if panels and columns > 1 else 1) + (2.6 if beside else 0),
         SIZE[1] * (0.8 * rows if panels else 1) + (0.6 if rows > 1 else 0),
     )
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=size, dpi=DPI, layout="constrained")
-    axes = np.atleast_1d(figure.subplots(rows, columns, sharey=True, squeeze=False)).ravel()
+    margins = {
+        "left": 0.95 if panels else 0.8,
+        "bottom": 0.7 if panels else 0.55,
+        "top": 0.5 + 0.2 * title.count("\n"),
+    } | ({"right": 2.8} if beside else {})
+    figure, axes = _figure(size, rows, columns, **margins)
+    axes = np.atleast_1d(axes).ravel()
     palette = _tab10()
     for index, axis in enumerate(axes):
         members = (
@@ -262,8 +280,13 @@ def curves_figure(
                         title_fontsize="x-small", ncols=1 + len(series) // 31, frameon=False)  # fmt: skip
         else:
             axis.legend(title=legend_title, fontsize="small", title_fontsize="small")
-    figure.supxlabel("episode", fontsize="medium")
-    figure.supylabel(ylabel or CURVE_LABELS.get(curve, curve), fontsize="medium")
+    label = ylabel or CURVE_LABELS.get(curve, curve)
+    if panels:
+        figure.supxlabel("episode", fontsize="medium", y=0.02)
+        figure.supylabel(label, fontsize="medium", x=0.015)
+    else:
+        axes[0].set_xlabel("episode")
+        axes[0].set_ylabel(label)
     figure.suptitle(title, fontsize="medium")
     figure.savefig(path)
 

@@ -94,7 +94,9 @@ def run_plot(runs: list[str], metric: str | None, out: str | None) -> Path:
     kinds = {s["command"] for _, s in summaries}
     mixed = len(kinds) > 1 and metric != "train_return"
     title = names + ("\n(exact for sweeps, sampled for train runs)" if mixed else "")
-    curves_figure(series, SWEEP_CURVES[metric], target, title, ylabel=LABELS[metric])
+    judged = {"sweep": "exact ", "train": "sampled "}.get(kinds.pop(), "") if len(kinds) == 1 else ""
+    ylabel = LABELS[metric] if metric == "train_return" else judged + LABELS[metric]
+    curves_figure(series, SWEEP_CURVES[metric], target, title, ylabel=ylabel)
     print(f"Plot saved to {target}")
     return target
 
