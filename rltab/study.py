@@ -190,7 +190,8 @@ def optimal_everywhere(model: Any, solution: planning.Solution, policies: np.nda
     states = np.arange(model.n_states)
     gaps = solution.values[None, :] - solution.q_values[states[None, :], policies]
     suboptimal = gaps > 1e-6 * np.maximum(1.0, np.abs(solution.values))
-    reached = np.stack([planning.reachable(model, policy) for policy in policies])
+    distinct, index = np.unique(policies, axis=0, return_inverse=True)  # learned policies repeat a lot
+    reached = np.stack([planning.reachable(model, policy) for policy in distinct])[index.reshape(-1)]
     return ~(suboptimal & reached).any(axis=1)
 
 

@@ -589,12 +589,12 @@ def bench_study(report: Report, repeats: int, quick: bool) -> None:
             with contextlib.redirect_stdout(io.StringIO()):
                 return run_sweep(config, *args, out=str(Path(tmp) / f"s{next(counter)}"), **kwargs)  # type: ignore[misc]
 
-        def grid_sweep(plots: bool) -> tuple[float, float]:
-            elapsed, run_dir = timed(lambda: sweep([], seeds, grid_options=grid, plots=plots))
+        def grid_sweep(plots: bool) -> tuple[float, float, float]:
+            elapsed, cpu, run_dir = timed_cpu(lambda: sweep([], seeds, grid_options=grid, plots=plots))
             summary = json.loads((Path(run_dir) / "summary.json").read_text())  # type: ignore[arg-type]
-            return elapsed, summary.get("plot_seconds", 0.0)
+            return elapsed, summary.get("plot_seconds", 0.0), cpu
 
-        def point_by_point() -> float:
+        def point_by_point() -> tuple[float, float]:
             values = [round(0.1 + i * 0.9 / (alphas - 1), 12) for i in range(alphas)]
             points = [(a, name) for a in values for name in algos]
 
@@ -603,26 +603,30 @@ def bench_study(report: Report, repeats: int, quick: bool) -> None:
                     point = [f"algo.learning_rate={alpha}", f"algo.name={name}", "train.episodes=100"]
                     sweep([], seeds, grid_options=point, plots=False)
 
-            return timed(each)[0]
+            return timed_cpu(each)[:2]
 
         grid_sweep(False)  # warm-up: numba load, imports
         results = interleaved(
             repeats,
             {"grid": lambda: grid_sweep(False), "plots": lambda: grid_sweep(True), "points": point_by_point},
         )
-    t_grid = median([r[0] for r in results["grid"]])
-    t_points = median(results["points"])
-    t_plots = median([r[0] for r in results["plots"]])
+    t_grid, c_grid = (median([r[i] for r in results["grid"]]) for i in (0, 2))
+    t_points, c_points = (median([r[i] for r in results["points"]]) for i in (0, 1))
+    t_plots, c_plots = (median([r[i] for r in results["plots"]]) for i in (0, 2))
     share = median([r[1] / r[0] for r in results["plots"]])
     what = f"{len(algos)} algorithms × {alphas} α × {seeds} seeds × 100 episodes ({runs} runs)"
-    report.row("9a", f"rltab sweep CliffWalking study, one grid: {what}, no plots", seconds(t_grid))
     report.row(
-        "9b", f"the same points, one run_sweep call each ({len(algos) * alphas} calls), no plots", seconds(t_points),
-        t_points / t_grid, "row 9a (speed-up of the grid)",
+        "9a", f"rltab sweep CliffWalking study, one grid: {what}, no plots",
+        f"{seconds(t_grid)} (CPU time {seconds(c_grid)})",
     )  # fmt: skip
     report.row(
-        "9c", "row 9a with study.png, curves.png and recording.rrd", f"{seconds(t_plots)}; plotting {share:.0%} of it",
-        t_plots / t_grid, "row 9a",
+        "9b", f"the same points, one run_sweep call each ({len(algos) * alphas} calls), no plots",
+        f"{seconds(t_points)} (CPU time {seconds(c_points)})", t_points / t_grid, "row 9a (speed-up of the grid)",
+        c_points / c_grid,
+    )  # fmt: skip
+    report.row(
+        "9c", "row 9a with study.png, curves.png and recording.rrd",
+        f"{seconds(t_plots)}; plotting {share:.0%} of it", t_plots / t_grid, "row 9a", c_plots / c_grid,
     )  # fmt: skip
     report.goal("CliffWalking study (1,500 runs × 100 episodes) in seconds: < 10 s with plots", seconds(t_plots),
                 None if quick else t_plots < 10)  # fmt: skip
