@@ -19,7 +19,7 @@ import os
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -79,7 +79,6 @@ class PointResult:
     optimal_success: float | None
     optimal_return: float
     horizon: int
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def stable_from(curve: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:

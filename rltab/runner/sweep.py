@@ -70,15 +70,19 @@ def plan(
             raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
         key = json.dumps([config.env.model_dump(mode="json"), config.algo.engine], sort_keys=True)
         if key not in probes:
-            probes[key] = probe_point(config, config_path)
-        engine, has_goals = probes[key]
+            try:
+                probes[key] = probe_point(config, config_path)
+            except ConfigError as exc:
+                raise ConfigError(exc.source, exc.key, exc.message + where) from None
+        engine = probes[key][0]
         first = config.train.seed
         every = max(1, config.train.episodes // CURVE_POINTS)
         jobs.append(
             Job(index, values, config.to_dict(), tuple(range(first, first + n_seeds)), engine, every, config_path)
         )
-    primary = metric or base.sweep.metric or ("exact_success" if has_goals else "exact_return")
-    if primary == "exact_success" and not all(has_goals for _, has_goals in probes.values()):
+    goals = all(has_goals for _, has_goals in probes.values())
+    primary = metric or base.sweep.metric or ("exact_success" if goals else "exact_return")
+    if primary == "exact_success" and not goals:
         raise ConfigError(config_path, "sweep.metric", "exact_success needs an env with goal states; use exact_return")
     resolved = base.to_dict()
     resolved["sweep"].update(grid=grid or None, seeds=n_seeds, metric=primary)
