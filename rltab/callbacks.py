@@ -41,10 +41,11 @@ class RerunCallback(BaseCallback):
     """Record an rltab tabular algorithm's training to Rerun.
 
     Every ``every`` finished episodes: a snapshot of the Q-table(s) and greedy policy, the exact success of the
-    greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*|.
-    Episode return, length, epsilon, learning rate and TD error go to curves as means over blocks of
-    ``curve_every`` consecutive episodes, each point at the block's last episode (the last block of a run may be
-    shorter). Works whether ``on_step`` comes once per env step or once per chunk of episodes (``chunk_safe``).
+    greedy policy (when the model has goals and a time limit) and, with a ``baseline``, max |max_a Q − V*| over
+    the states the greedy policy acts in. Episode return, length, epsilon, learning rate and TD error go to
+    curves as means over blocks of ``curve_every`` consecutive episodes, each point at the block's last episode
+    (the last block of a run may be shorter). Works whether ``on_step`` comes once per env step or once per chunk
+    of episodes (``chunk_safe``).
 
     :param path_or_recorder: an ``.rrd`` path (the callback then owns the recording and closes it at the end of
         training; a later ``learn`` writes ``<name>-2.rrd``, ...) or an open ``RunRecorder`` (left open).
@@ -158,11 +159,12 @@ class RerunCallback(BaseCallback):
         if q_tables is not None:
             self.recorder.log_snapshot(episode, q_tables)
             mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
-            distance = float("nan")
-            if self.baseline is not None:
-                distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)))
             # The algorithm's greedy_policy() at this snapshot: greedy in the sum of the tables.
-            self._pending.append((episode, planning.greedy(q_tables.sum(axis=0)), distance))
+            distance, policy = float("nan"), planning.greedy(q_tables.sum(axis=0))
+            if self.baseline is not None:  # over the states the greedy policy acts in: the others are never learned
+                acted = planning.reachable(self.model.tabular_model, policy)
+                distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)[acted]))
+            self._pending.append((episode, policy, distance))
         waited = time.monotonic() - self._last_exact
         if final or len(self._pending) >= EXACT_BATCH or waited >= self.recorder.flush_seconds:
             self._evaluate_pending()

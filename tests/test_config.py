@@ -136,7 +136,7 @@ def test_set_does_not_touch_its_input():
         ),
         (
             "bogus=1",
-            "bogus: unknown key 'bogus'; allowed: name, env, algo, train, eval, solve, logging, out_dir "
+            "bogus: unknown key 'bogus'; allowed: name, env, algo, train, eval, solve, logging, sweep, out_dir "
             "(--set bogus=1)",
         ),
         (
@@ -165,7 +165,7 @@ def test_set_errors(tmp_path, override, expected):
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
-        ("bogus: 1\n", "bogus: unknown key; allowed: name, env, algo, train, eval, solve, logging, out_dir"),
+        ("bogus: 1\n", "bogus: unknown key; allowed: name, env, algo, train, eval, solve, logging, sweep, out_dir"),
         ("algo: {lr: 0.1}\n", "algo.lr: unknown key; allowed: name, learning_rate, gamma, exploration, engine"),
         (
             "algo: {exploration: {start: 1}}\n",
@@ -288,3 +288,8 @@ def test_yaml_merge_keys_work_and_duplicate_keys_are_refused(tmp_path):
     twice.write_text("env: {id: FrozenLake-v1}\nenv: {id: Taxi-v4}\n")
     with pytest.raises(ConfigError, match="given twice"):
         load_config(twice)
+
+
+def test_exploration_final_above_initial_is_refused():
+    message = error_of(Path("configs/frozenlake.yaml"), ["algo.exploration.initial=0.1", "algo.exploration.final=0.5"])
+    assert "algo.exploration" in message and "must not exceed 'initial'" in message
