@@ -202,7 +202,7 @@ def test_refusals_leave_no_run_directory(tmp_path, args, key):
     assert not out.exists()
 
 
-def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path, rltab_here):
+def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
     result = rltab("sweep", "configs/frozenlake.yaml", "--seeds", "4", "--set", "train.episodes=1000",
                    "--out", str(tmp_path / "s"))  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -214,11 +214,12 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path, rltab_here):
     rows = (tmp_path / "s" / "results.csv").read_text().splitlines()
     header, third = rows[0].split(","), rows[3].split(",")
     assert len(rows) == 5 and third[header.index("seed")] == "2"
-    single = rltab_here("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set", "train.episodes=1000",
+    single = rltab("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set", "train.episodes=1000",
                    "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
-    assert trained["exact_success_rate"] == float(third[header.index("exact_success")])
+    # The same policy's exact success; the two processes' BLAS may sum in another order (1 ulp seen).
+    assert trained["exact_success_rate"] == pytest.approx(float(third[header.index("exact_success")]), abs=1e-12)
 
 
 def test_a_baseline_that_did_not_converge_is_reported_as_such(tmp_path, rltab_here):
