@@ -218,7 +218,7 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
                    "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
-    # The same policy's exact success; the two processes' BLAS may sum in another order (1 ulp seen).
+    # The same policy, evaluated alone here and in a batch there: equal up to summation order.
     assert trained["exact_success_rate"] == pytest.approx(float(third[header.index("exact_success")]), abs=1e-12)
 
 
