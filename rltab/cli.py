@@ -1,4 +1,5 @@
-"""The ``rltab`` command: train, solve, eval. Heavy imports (torch, SB3, Rerun) happen inside the commands."""
+"""The ``rltab`` command: train, solve, sweep, eval, view. Heavy imports (torch, SB3, Rerun) happen inside
+the commands."""
 
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="rltab",
         description="Tabular reinforcement learning: train agents, solve MDPs exactly, record runs for Rerun.",
-        epilog="Open a run's recording with: rerun runs/<run>/recording.rrd",
+        epilog="Open a run's recording with: rltab view runs/<run>",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
@@ -65,6 +66,23 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
     evaluate.add_argument("--episodes", type=int, default=1000, metavar="N", help="sampled episodes (default 1000)")
     evaluate.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the sampled episodes")
+
+    view = commands.add_parser(
+        "view",
+        help="open runs' recordings in the Rerun viewer (in a browser where there is no display)",
+        description="Open recordings in the native Rerun viewer when a display exists; otherwise serve the web "
+        "viewer on 127.0.0.1 and print the URL to open (Ctrl-C stops it). Several runs open as several "
+        "recordings of one application, in one layout.",
+    )
+    view.add_argument("runs", nargs="+", metavar="RUN_DIR|FILE.rrd", help="run directories or .rrd files")
+    mode = view.add_mutually_exclusive_group()
+    mode.add_argument("--web", action="store_true", default=None, help="serve the web viewer even with a display")
+    mode.add_argument("--native", dest="web", action="store_false", help="open the native viewer")
+    view.add_argument(
+        "--bind", default="127.0.0.1", metavar="ADDR", help="address the web viewer listens on (default 127.0.0.1)"
+    )
+    view.add_argument("--port", type=int, default=9090, metavar="N", help="web viewer page port (0: any free port)")
+    view.add_argument("--grpc-port", type=int, default=9876, metavar="N", help="data port (0: any free port)")
     return parser
 
 
@@ -95,6 +113,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
             run_sweep(args.config, overrides, args.seeds, args.out, args.workers)
+        elif args.command == "view":
+            from rltab.runner.view import run_view
+
+            return run_view(args.runs, args.web, args.bind, args.port, args.grpc_port)
         else:
             from rltab.runner.evaluate import run_eval
 

@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import atexit
 import math
-import os
-import sys
 import time
 import uuid
 import warnings
@@ -33,22 +31,25 @@ import rerun.blueprint as rrb
 import yaml
 
 from rltab import planning
+from rltab.blueprint import (
+    COLORMAP,
+    TEXT_STYLE,
+    cell_annotations,
+    cell_class_ids,
+    colour_scale,
+    heat_map_bounds,
+    legend,
+    time_panel,
+    time_series,
+)
 from rltab.model import TabularModel
+from rltab.runner.view import has_display
 
 if TYPE_CHECKING:
     from rltab.config import Config
 
 APPLICATION_ID = "rltab"
 
-# Cell types of maps: class id, letters, label, colour.
-CELL_CLASSES: tuple[tuple[int, str, str, tuple[int, int, int]], ...] = (
-    (0, "F.", "free", (205, 222, 235)),
-    (1, "S", "start", (70, 140, 240)),
-    (2, "H", "hole", (45, 45, 70)),
-    (3, "T", "trap", (235, 125, 40)),
-    (4, "G", "goal", (60, 190, 90)),
-    (5, "#", "wall", (115, 115, 115)),
-)
 MARKED_CELLS = "SHTG#"  # cells outlined on top of heat maps
 
 # Screen direction (x right, y down) of each arrow character.
@@ -57,7 +58,8 @@ ARROW_LENGTH = 0.7  # in cells
 ARROW_RADIUS = 0.04
 OPTIMAL_COLOR = (250, 250, 250, 255)
 SUBOPTIMAL_COLOR = (235, 50, 50, 255)
-COLORMAP = "viridis"
+VALUE_LABEL_CELLS = 36  # maps up to this many cells show their values as labels
+LABEL_OFFSET = 0.3  # value labels sit this far below the cell centre (in cells), clear of the arrow
 
 DENSE_SWEEPS = 200  # solve: the value heat map of every sweep up to this one, then thinner
 SWEEP_VALUE_BUDGET = 4_000_000  # solve: at most this many logged values (frames x states) in the heat maps
@@ -127,20 +129,19 @@ def summary_markdown(summary: Mapping[str, Any], title: str = "Summary") -> str:
     return "\n".join(lines + tables) + "\n"
 
 
-def config_markdown(config: Config | Mapping[str, Any] | None, title: str) -> str:
-    """The resolved config as a YAML code block under a title."""
+def config_markdown(config: Config | Mapping[str, Any] | None, title: str, kind: str = "train") -> str:
+    """The resolved config as a YAML code block under a title: what the command used, with the discount of the
+    exact solution filled in (a solve shows only its name, env and solve sections)."""
     if config is None:
         return f"# {title}\n\n(no config)\n"
     data = config.to_dict() if hasattr(config, "to_dict") else dict(config)
+    gamma = getattr(config, "baseline_gamma", None)
+    if gamma is not None and isinstance(data.get("solve"), dict):
+        data["solve"] = {**data["solve"], "gamma": gamma}
+    if kind == "solve":
+        data = {key: data[key] for key in ("name", "env", "solve") if key in data}
     text = yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
     return f"# {title}\n\n```yaml\n{text}```\n"
-
-
-def _has_display() -> bool:
-    """Whether a native viewer window can open (on Linux it needs X11 or Wayland)."""
-    if not sys.platform.startswith("linux"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or os.environ.get("WAYLAND_SOCKET"))
 
 
 class _ArrowBatch:
@@ -260,6 +261,10 @@ class RunRecorder:
             self._centres = np.stack([c + 0.5, r + 0.5], axis=1).astype(np.float32)
             self._directions = self._action_directions(model)
             self._keep = np.flatnonzero(~self._inert)
+            self._label_positions = self._centres[self._keep] + np.array([0.0, LABEL_OFFSET], dtype=np.float32)
+        self._labels_values = self.grid and model.n_states <= VALUE_LABEL_CELLS
+        actions = model.action_arrows or model.action_names or tuple(str(a) for a in range(model.n_actions))
+        self._q_dims = ("state", "action " + " ".join(actions))
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -298,7 +303,7 @@ class RunRecorder:
     # ----------------------------------------------------------------------------------------------- setup
 
     def _open_sinks(self, blueprint: rrb.Blueprint, spawn: bool) -> None:
-        if spawn and not _has_display():
+        if spawn and not has_display():
             warnings.warn(f"no display for a Rerun viewer; recording to {self.path} only", stacklevel=4)
         elif spawn:
             try:
@@ -350,27 +355,10 @@ class RunRecorder:
     def _log_static(self, config: Config | Mapping[str, Any] | None) -> None:
         rec = self.rec
         title = f"{'Solve' if self.kind == 'solve' else 'Train'}: {self.name}"
-        rec.log("config", rr.TextDocument(config_markdown(config, title), media_type="text/markdown"), static=True)
+        text = config_markdown(config, title, self.kind)
+        rec.log("config", rr.TextDocument(text, media_type="text/markdown"), static=True)
         if self.grid:
-            cells = np.asarray(self.model.cells)
-            class_ids = np.zeros(cells.shape, dtype=np.uint8)
-            for class_id, letters, _, _ in CELL_CLASSES:
-                class_ids[np.isin(cells, list(letters))] = class_id
-            context = rr.AnnotationContext([(cid, label, color) for cid, _, label, color in CELL_CLASSES])
-            rec.log("map", context, static=True)
-            rec.log("map/cells", rr.SegmentationImage(class_ids), static=True)
-            marked = np.flatnonzero(np.isin(cells.ravel(), list(MARKED_CELLS)))
-            if marked.size:
-                boxes = rr.Boxes2D(
-                    mins=self._centres[marked] - 0.5,
-                    sizes=np.ones((marked.size, 2), dtype=np.float32),
-                    class_ids=class_ids.ravel()[marked],
-                    labels=list(cells.ravel()[marked]),
-                    show_labels=False,
-                    radii=0.03,
-                    draw_order=20.0,
-                )
-                rec.log("map/markers", boxes, static=True)
+            self._log_map()
         if self.kind == "solve":
             if self.grid:
                 fields = rr.DepthImage.from_fields(format=self._image_format(), colormap=COLORMAP)
@@ -380,12 +368,16 @@ class RunRecorder:
         if self.baseline is not None:
             base = self.baseline
             rec.log("optimal/values", self._heat_map(base.values, self._value_range), static=True)
+            self._log_scale("optimal", self._value_range)
+            self._log_scale("learned", self._value_range)
+            if self._labels_values:
+                rec.log("optimal/value_labels", self._value_labels(base.values), static=True)
             arrows = self._arrows(base.policy[None], None)
             if arrows is not None:
                 rec.log("optimal/policy", arrows, static=True)
             rec.log(
                 "optimal/q_values",
-                rr.Tensor(base.q_values, dim_names=("state", "action"), value_range=self._q_range),
+                rr.Tensor(base.q_values, dim_names=self._q_dims, value_range=self._q_range),
                 static=True,
             )
             if self.model.has_goals and self.model.time_limit is not None:
@@ -399,6 +391,63 @@ class RunRecorder:
             rec.log("learned/values", rr.DepthImage.from_fields(**fields), static=True)
             if self._directions is not None:
                 rec.log("learned/policy", rr.Arrows2D.from_fields(radii=ARROW_RADIUS, draw_order=30.0), static=True)
+
+    def _log_map(self) -> None:
+        """Cell types (with the legend of their names and colours), outlines of special cells, and discs over
+        the cells where episodes end or the agent never is (holes, goals, walls): their values mean nothing."""
+        rec = self.rec
+        cells = np.asarray(self.model.cells)
+        class_ids = cell_class_ids(cells)
+        rec.log("map", cell_annotations(), static=True)
+        rec.log("map/cells", rr.SegmentationImage(class_ids), static=True)
+        swatches, names = legend(cells)
+        rec.log("map/legend", swatches, static=True)
+        rec.log("map/legend/names", names, static=True)
+        marked = np.flatnonzero(np.isin(cells.ravel(), list(MARKED_CELLS)))
+        if marked.size:
+            boxes = rr.Boxes2D(
+                mins=self._centres[marked] - 0.5,
+                sizes=np.ones((marked.size, 2), dtype=np.float32),
+                class_ids=class_ids.ravel()[marked],
+                labels=list(cells.ravel()[marked]),
+                show_labels=False,
+                radii=0.03,
+                draw_order=20.0,
+            )
+            rec.log("map/markers", boxes, static=True)
+        inert = np.flatnonzero(self._inert)
+        if inert.size:
+            discs = rr.Points2D(
+                self._centres[inert], class_ids=class_ids.ravel()[inert], radii=0.38, show_labels=False, draw_order=25.0
+            )
+            rec.log("map/terminal", discs, static=True)
+
+    def _log_scale(self, root: str, value_range: tuple[float, float] | None) -> None:
+        """The colour scale of the heat map ``<root>/values``, with its range at both ends."""
+        if not self.grid or value_range is None:
+            return
+        image, placement, ticks = colour_scale(value_range, self.model.grid_shape)  # type: ignore[arg-type]
+        self.rec.log(f"{root}/scale", image, placement, static=True)
+        self.rec.log(f"{root}/scale_ticks", ticks, static=True)
+
+    def _value_labels(self, values: np.ndarray) -> rr.Points2D:
+        """One state's values written on its map cell (below the arrow), for maps of ``VALUE_LABEL_CELLS``."""
+        keep = self._keep
+        return rr.Points2D(self._label_positions, labels=[f"{v:.2f}" for v in np.asarray(values)[keep]], **TEXT_STYLE)
+
+    def _send_value_labels(self, path: str, timeline: str, times: np.ndarray, values: np.ndarray) -> None:
+        """``_value_labels`` of many times (k, S) in one call (the style is static, logged once)."""
+        keep = self._keep
+        if path not in self._series_styled:
+            self._series_styled.add(path)
+            self.rec.log(path, rr.Points2D.from_fields(**TEXT_STYLE), static=True)
+        labels = [f"{v:.2f}" for v in np.asarray(values)[:, keep].ravel()]
+        columns = rr.Points2D.columns(positions=np.tile(self._label_positions, (len(values), 1)), labels=labels)
+        self.rec.send_columns(
+            path,
+            indexes=[rr.TimeColumn(timeline, sequence=np.asarray(times, dtype=np.int64))],
+            columns=columns.partition([keep.size] * len(values)),
+        )
 
     # ----------------------------------------------------------------------------------------------- drawing
 
@@ -460,7 +509,7 @@ class RunRecorder:
         if self._fast_tensors:
             try:
                 if kind == "tensor":
-                    column = tensor_column(rr.Tensor(arrays[0]), "Tensor:data", arrays, ("state", "action"))
+                    column = tensor_column(rr.Tensor(arrays[0]), "Tensor:data", arrays, self._q_dims)
                 else:
                     column = tensor_column(rr.BarChart(arrays[0]), "BarChart:values", arrays, None)
                 self.rec.send_columns(
@@ -471,7 +520,7 @@ class RunRecorder:
                 self._fast_tensors = False
         for t, array in zip(times, arrays, strict=True):
             self.rec.set_time(timeline, sequence=int(t))
-            item = rr.Tensor(array, dim_names=("state", "action")) if kind == "tensor" else rr.BarChart(array)
+            item = rr.Tensor(array, dim_names=self._q_dims) if kind == "tensor" else rr.BarChart(array)
             self.rec.log(path, item)
 
     def _send_heat_maps(self, path: str, timeline: str, times: np.ndarray, values: np.ndarray, ranges: bool) -> None:
@@ -520,11 +569,26 @@ class RunRecorder:
             self._value_range = self._range(values)
             if self.grid:
                 self.rec.log("solve/values", rr.DepthImage.from_fields(depth_range=self._value_range), static=True)
+                self._log_scale("solve", self._value_range)
             self._send_heat_maps("solve/values", "iteration", iterations, values, ranges=False)
+            if self._labels_values:
+                self._send_value_labels("solve/value_labels", "iteration", iterations, values)
         if self._sweep_iterations:
-            label = "policy changes per iteration" if self.method == "policy_iteration" else "max |ΔV| per sweep"
-            self._style("solve/max_change", label)
-            self._send_series("solve/max_change", "iteration", self._sweep_iterations, self._sweep_deltas)
+            self._send_sweep_changes()
+
+    def _send_sweep_changes(self) -> None:
+        """The largest change of each sweep, and its log10 (what the view plots: it spans many decades)."""
+        iterations, deltas = np.asarray(self._sweep_iterations), np.asarray(self._sweep_deltas, dtype=np.float64)
+        if self.method == "policy_iteration":
+            self._style("solve/max_change", "policy changes per iteration")
+            self._send_series("solve/max_change", "iteration", iterations, deltas)
+            return
+        self._style("solve/max_change", "max |ΔV| per sweep")
+        self._send_series("solve/max_change", "iteration", iterations, deltas)
+        positive = deltas > 0
+        if positive.any():
+            self._style("solve/log10_max_change", "log10 max |ΔV| per sweep")
+            self._send_series("solve/log10_max_change", "iteration", iterations[positive], np.log10(deltas[positive]))
 
     def log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         """The final values heat map, the policy's arrows, Q(s, a) and the summary text."""
@@ -533,7 +597,7 @@ class RunRecorder:
         arrows = self._arrows(solution.policy, None)
         if arrows is not None:
             self.rec.log("solve/policy", arrows)
-        self.rec.log("solve/q_values", rr.Tensor(np.asarray(solution.q_values), dim_names=("state", "action")))
+        self.rec.log("solve/q_values", rr.Tensor(np.asarray(solution.q_values), dim_names=self._q_dims))
         self.log_summary(summary)
 
     # ----------------------------------------------------------------------------------------------- train
@@ -630,6 +694,8 @@ class RunRecorder:
             self._send_heat_maps("learned/values", "episode", episodes, mean.max(axis=2), self._value_range is None)
             if self.grid:
                 self._send_policies(episodes, planning.greedy(mean))
+            if self._labels_values:
+                self._send_value_labels("learned/value_labels", "episode", episodes, mean.max(axis=2))
         for (path, timeline), (times, values) in series.items():
             self._send_series(path, timeline, np.concatenate(times), np.concatenate(values))
 
@@ -652,58 +718,84 @@ class RunRecorder:
 
     def _map_view(self) -> Any:
         if self.grid:
-            return rrb.Spatial2DView(name="Map", origin="/map", contents=["/map/**"])
+            contents = ["/map/cells", "/map/markers", "/map/legend/**"]
+            bounds = heat_map_bounds(self.model.grid_shape, below=1.6)  # type: ignore[arg-type]
+            return rrb.Spatial2DView(name="Map", origin="/map", contents=contents, visual_bounds=bounds)
         return rrb.TextDocumentView(name="Config", origin="/config")
 
     def _value_view(self, root: str, name: str) -> Any:
+        """A value heat map with its colour scale, the policy's arrows, values on small maps, special cells."""
         if self.grid:
-            return rrb.Spatial2DView(
-                name=name, origin="/", contents=[f"/{root}/values", f"/{root}/policy", "/map/markers"]
-            )
+            layers = ["values", "policy"]
+            if root == "solve" or self.baseline is not None:
+                layers += ["scale", "scale_ticks"]
+            if self._labels_values:
+                layers.append("value_labels")
+            contents = [f"/{root}/{layer}" for layer in layers] + ["/map/markers"]
+            if self._inert.any():
+                contents.append("/map/terminal")
+            bounds = heat_map_bounds(self.model.grid_shape)  # type: ignore[arg-type]
+            return rrb.Spatial2DView(name=name, origin="/", contents=contents, visual_bounds=bounds)
         return rrb.BarChartView(name=name, origin=f"/{root}/values")
+
+    def _q_view(self, name: str, origin: str) -> rrb.TensorView:
+        """A Q-table as states (rows) x actions (columns) filling its view; hovering shows a value."""
+        return rrb.TensorView(
+            name=name,
+            origin=origin,
+            slice_selection=rrb.TensorSliceSelection(width=1, height=0),
+            scalar_mapping=rrb.TensorScalarMapping(colormap=COLORMAP),
+            view_fit="fill",
+        )
+
+    def _side(self, *below: Any) -> rrb.Vertical:
+        """Config and summary as tabs, above the map (and whatever else is given)."""
+        texts = rrb.Tabs(
+            rrb.TextDocumentView(name="Config", origin="/config"),
+            rrb.TextDocumentView(name="Summary", origin="/summary"),
+        )
+        return rrb.Vertical(texts, rrb.Tabs(self._map_view(), *below) if below else self._map_view())
 
     def _solve_blueprint(self) -> rrb.Blueprint:
         values_name = "V per iteration, final policy" if self.grid else "V per iteration"
+        if self.method == "policy_iteration":
+            changes = time_series("Policy changes per iteration", ["/solve/max_change"], "iteration")
+        else:
+            changes = time_series("log10 of the largest change per sweep", ["/solve/log10_max_change"], "iteration")
         main = rrb.Vertical(
             rrb.Horizontal(
                 self._value_view("solve", values_name),
-                rrb.TensorView(name="Q(s, a)", origin="/solve/q_values"),
+                self._q_view("Q(s, a)", "/solve/q_values"),
                 column_shares=[3, 2],
             ),
-            rrb.TimeSeriesView(name="Max change per sweep", origin="/solve/max_change"),
+            changes,
             row_shares=[3, 2],
         )
-        side = rrb.Vertical(
-            rrb.Tabs(
-                rrb.TextDocumentView(name="Config", origin="/config"),
-                rrb.TextDocumentView(name="Summary", origin="/summary"),
-            ),
-            self._map_view(),
-        )
         return rrb.Blueprint(
-            rrb.Horizontal(main, side, column_shares=[3, 1]),
-            rrb.TimePanel(timeline="iteration"),
+            rrb.Horizontal(main, self._side(), column_shares=[3, 1]),
+            time_panel("iteration"),
             collapse_panels=False,
         )
 
     def _train_blueprint(self) -> rrb.Blueprint:
         if self.n_tables == 1:
-            q_views = [rrb.TensorView(name="Q table (learned)", origin="/learned/q_table")]
+            q_views = [self._q_view("Q table (learned)", "/learned/q_table")]
         else:
             q_views = [
-                rrb.TensorView(name=f"Q table {self._q_path(i).rsplit('/', 1)[-1]}", origin=f"/{self._q_path(i)}")
+                self._q_view(f"Q table {self._q_path(i).rsplit('/', 1)[-1]}", f"/{self._q_path(i)}")
                 for i in range(self.n_tables)
             ]
-        q_views.append(rrb.TensorView(name="Q* (optimal)", origin="/optimal/q_values"))
+        q_views.append(self._q_view("Q* (optimal)", "/optimal/q_values"))
 
-        def series(name: str, *curves: str) -> rrb.TimeSeriesView:
-            return rrb.TimeSeriesView(name=name, origin="/curves", contents=[f"/curves/{c}" for c in curves])
+        def series(name: str, *curves: str, **options: Any) -> rrb.TimeSeriesView:
+            return time_series(name, [f"/curves/{c}" for c in curves], "episode", **options)
 
+        success = ("eval_success", "exact_success", "baseline_success")
         curves = rrb.Grid(
-            series("Success rate", "eval_success", "exact_success", "baseline_success"),
+            series("Success rate", *success, legend=rrb.Corner2D.RightBottom, y_range=(0.0, 1.0)),
             series("Episode return", "episode_return"),
             series("Episode length", "episode_length"),
-            series("Exploration and learning rate", "epsilon", "learning_rate"),
+            series("Exploration and learning rate", "epsilon", "learning_rate", legend=rrb.Corner2D.RightTop),
             series("TD error", "td_error"),
             series("Distance to V*", "distance_to_optimal"),
         )
@@ -716,16 +808,10 @@ class RunRecorder:
             curves,
             row_shares=[1, 1],
         )
-        side = rrb.Vertical(
-            rrb.Tabs(
-                rrb.TextDocumentView(name="Config", origin="/config"),
-                rrb.TextDocumentView(name="Summary", origin="/summary"),
-            ),
-            rrb.Tabs(self._map_view(), rrb.TimeSeriesView(name="SB3 logger (step timeline)", origin="/logs")),
-        )
+        logger = time_series("SB3 logger (step timeline)", ["/logs/**"], "step")
         return rrb.Blueprint(
-            rrb.Horizontal(main, side, column_shares=[4, 1]),
-            rrb.TimePanel(timeline="episode"),
+            rrb.Horizontal(main, self._side(logger), column_shares=[4, 1]),
+            time_panel("episode"),
             collapse_panels=False,
         )
 

@@ -168,7 +168,7 @@ def test_solve_recording_grid3(tmp_path: Path) -> None:
     assert {"/config", "/map", "/map/cells", "/map/markers"} <= entities(path)
 
     views = blueprint_views(path)
-    assert views["Max change per sweep"] == "TimeSeries"
+    assert views["log10 of the largest change per sweep"] == "TimeSeries"
     assert views["V per iteration, final policy"] == "2D"
     assert views["Config"] == "TextDocument" and views["Q(s, a)"] == "Tensor"
 
