@@ -12,6 +12,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -112,14 +113,20 @@ class WebViewer:
     grpc_port: int
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Stop the server (terminate, then kill if it lingers)."""
-        if self.process.poll() is None:
-            self.process.terminate()
+        """Stop the server and everything it started (the ``rerun`` script runs the viewer binary as a child):
+        its whole process group is terminated, then killed if it lingers."""
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(self.process.pid, sig)
+            except ProcessLookupError:
+                break
             try:
                 self.process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+                os.killpg(self.process.pid, signal.SIGTERM)  # a child left behind by the script
+            except (subprocess.TimeoutExpired, ProcessLookupError):
+                continue
+            break
+        self.process.wait()
 
     def __enter__(self) -> WebViewer:
         return self
@@ -134,7 +141,13 @@ def serve_web(
     """Start the web viewer on ``paths`` and wait until it reports both ports (its output is then drained)."""
     command = web_command(paths, bind, web_port, grpc_port)
     process = subprocess.Popen(
-        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, encoding="utf-8", errors="replace"
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        encoding="utf-8",
+        errors="replace",
+        start_new_session=True,  # a group of its own, stopped as one (and Ctrl-C reaches only rltab)
     )
     assert process.stdout is not None
     found: dict[str, int] = {}

@@ -1,0 +1,125 @@
+"""``rltab view``: which viewer it opens, the web viewer it serves on a headless machine, and its errors; and
+``scripts/screenshots.py`` in a real browser (slow)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+from urllib.parse import unquote, urlparse
+
+import pytest
+
+from rltab.cli import main
+from rltab.runner.view import end_fragment, has_display, native_command, recording_paths, rerun_executable
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+
+
+@pytest.fixture(scope="module")
+def solve_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("view") / "grid3"
+    assert main(["solve", str(CONFIGS / "grid3.yaml"), "--out", str(out)]) == 0
+    return out
+
+
+def test_display_decides_the_viewer() -> None:
+    assert has_display({"DISPLAY": ":0"}, "linux") and has_display({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
+    assert not has_display({}, "linux") and not has_display({"DISPLAY": ""}, "linux")
+    assert has_display({}, "darwin")  # macOS and Windows always have a window system
+
+
+def test_native_command_opens_every_recording(solve_run: Path) -> None:
+    paths = recording_paths([str(solve_run), str(solve_run / "recording.rrd")])
+    assert paths == [solve_run / "recording.rrd"] * 2
+    assert native_command(paths) == [*rerun_executable(), str(paths[0]), str(paths[1])]
+    assert (
+        end_fragment(paths) == f"#when=iteration@{json.loads((solve_run / 'summary.json').read_text())['iterations']}"
+    )
+
+
+def test_view_bad_input_is_one_line(tmp_path: Path, solve_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "empty").mkdir()
+    for target, message in (
+        (tmp_path / "missing", "no such run directory or file"),
+        (tmp_path / "empty", "no recording.rrd in this run directory"),
+        (solve_run / "summary.json", "not a Rerun recording"),
+    ):
+        assert main(["view", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err and str(target) in err
+
+
+def _get(url: str) -> tuple[int, bytes]:
+    with urllib.request.urlopen(url, timeout=30) as response:
+        return response.status, response.read()
+
+
+def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    command = [sys.executable, "-m", "rltab", "view", str(solve_run), "--port", "0", "--grpc-port", "0"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        lines = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = process.stdout.readline()  # type: ignore[union-attr]
+            assert line, f"rltab view ended early: {process.stderr.read()}"  # type: ignore[union-attr]
+            lines.append(line)
+            if line.startswith("Press Ctrl-C"):
+                break
+        url = next(line.split()[1] for line in lines if line.startswith("Open "))
+        page = urlparse(url)
+        assert page.hostname == "127.0.0.1" and page.port
+        assert "127.0.0.1" in lines[0] and "ssh -L" in "".join(lines)
+        status, body = _get(url)
+        assert status == 200 and b"Rerun" in body
+        data = urlparse(unquote(page.query.removeprefix("url=")))
+        assert data.scheme == "rerun+http" and data.hostname == "127.0.0.1" and data.path == "/proxy"
+        assert page.fragment.startswith("when=iteration@")
+        process.send_signal(signal.SIGINT)  # what Ctrl-C sends
+        assert process.wait(timeout=30) == 0
+        assert "Viewer stopped." in process.stdout.read()  # type: ignore[union-attr]
+        with pytest.raises(OSError):  # the server went away with the command
+            _get(f"http://127.0.0.1:{page.port}/")
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
+BROWSER = Path("/usr/bin/chromium")
+
+
+@pytest.mark.slow
+def test_screenshot_in_a_real_browser(solve_run: Path, tmp_path: Path) -> None:
+    if not BROWSER.exists() or shutil.which(str(BROWSER)) is None:
+        pytest.skip(f"no chromium at {BROWSER} (apt-get install chromium) for the real-browser check")
+    pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+    from rerun.chunk import RrdReader
+
+    command = [sys.executable, str(ROOT / "scripts" / "screenshots.py"), str(solve_run), "--out", str(tmp_path)]
+    result = subprocess.run([*command, "--name", "solve", "--size", "1000x600"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    recording_id = RrdReader(solve_run / "recording.rrd").recordings()[0].recording_id
+    assert report["active"] == f"Recording:rltab:{recording_id}"
+    summary = json.loads((solve_run / "summary.json").read_text())
+    assert report["recordings"][0]["timeline"] == "iteration"
+    assert report["recordings"][0]["time"] == summary["iterations"]  # opened at the end
+    names = {view["name"] for view in report["views"]}
+    assert {"V per iteration, final policy", "log10 of the largest change per sweep", "Q(s, a)"} <= names
+    assert not any(view["errors"] for view in report["views"])
+    from PIL import Image, ImageStat
+
+    with Image.open(tmp_path / "solve.png") as image:
+        assert image.size == (1000, 600)
+        assert max(ImageStat.Stat(image.convert("L")).stddev) > 10  # not a blank page
