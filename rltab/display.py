@@ -50,29 +50,49 @@ def value_list(values: np.ndarray) -> str:
 
 
 def heatmap_lines(model: TabularModel, values: np.ndarray, color: bool) -> list[str]:
-    """Values in the map's shape, each cell coloured by its value when ``color`` is on."""
+    """Values in the map's shape; with ``color``, each cell on a background by its value (rendered by rich),
+    and a last line giving the colour scale from the lowest value to the highest."""
     assert model.grid_shape is not None
     grid = np.asarray(values, dtype=float).reshape(model.grid_shape)
     low, high = float(grid.min()), float(grid.max())
     width = max(len(f"{v:.2f}") for v in grid.ravel())
-    lines = []
+    rows = []
     for r, row in enumerate(grid):
         cells = []
         for c, value in enumerate(row):
-            text = f"{value:{width}.2f}"
-            if model.cells is not None and model.cells[r, c] == "#":
-                text = WALL * width
-            if color:
-                level = 0 if high == low else int((value - low) / (high - low) * (len(RAMP) - 1))
-                fg = 16 if level >= len(RAMP) // 2 else 231
-                text = f"\x1b[48;5;{RAMP[level]}m\x1b[38;5;{fg}m{text}\x1b[0m"
-            cells.append(text)
-        lines.append(" ".join(cells))
-    return lines
+            wall = model.cells is not None and model.cells[r, c] == "#"
+            level = 0 if high == low else int((value - low) / (high - low) * (len(RAMP) - 1))
+            cells.append((WALL * width if wall else f"{value:{width}.2f}", level))
+        rows.append(cells)
+    if not color:
+        return [" ".join(text for text, _ in row) for row in rows]
+    scale = [(f"{low:.2f} ", None), *((" ", level) for level in range(len(RAMP))), (f" {high:.2f}", None)]
+    return [_rich_line(row, " ") for row in rows] + [_rich_line(scale, "")]
+
+
+def _rich_line(parts: list[tuple[str, int | None]], separator: str) -> str:
+    """One line of text pieces, each on the ``RAMP`` background of its level (None: plain), as terminal codes."""
+    from rich.console import Console
+    from rich.text import Text
+
+    line = Text()
+    for index, (text, level) in enumerate(parts):
+        if index:
+            line.append(separator)
+        style = (
+            None
+            if level is None
+            else f"{'black' if level >= len(RAMP) // 2 else 'bright_white'} on color({RAMP[level]})"
+        )
+        line.append(text, style=style)
+    console = Console(force_terminal=True, color_system="256", width=max(80, line.cell_len + 1), highlight=False)
+    with console.capture() as captured:
+        console.print(line, end="", soft_wrap=True)
+    return captured.get()
 
 
 def side_by_side(left: list[str], right: list[str], gap: int = 4) -> list[str]:
-    """Two blocks of lines next to each other (widths measured without colour codes)."""
+    """Two blocks of lines next to each other (the left block's width measured without colour codes)."""
     width = max((len(line) for line in left), default=0)
     rows = max(len(left), len(right))
     left = left + [""] * (rows - len(left))

@@ -1,0 +1,44 @@
+"""Terminal maps: the plain text the chapter prints, and the same cells coloured by rich on a terminal."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from rltab import display, planning
+from rltab.config import load_config
+from rltab.envs.factory import make_model
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def grid5():
+    config = load_config(CONFIGS / "grid5.yaml")
+    env, model = make_model(config.env, str(CONFIGS / "grid5.yaml"))
+    env.close()
+    return model, planning.value_iteration(model, 0.9, 1e-6, 10_000)
+
+
+def test_coloured_heat_map_is_the_plain_one_on_backgrounds() -> None:
+    model, solution = grid5()
+    plain = display.heatmap_lines(model, solution.values, color=False)
+    coloured = display.heatmap_lines(model, solution.values, color=True)
+    assert all("\x1b" not in line for line in plain)
+    assert [ANSI.sub("", line) for line in coloured[:-1]] == plain  # same cells, same widths
+    low, high = solution.values.min(), solution.values.max()
+    # The lowest value sits on the ramp's first background, the highest on its last.
+    assert f"48;5;{display.RAMP[0]}m{low:6.2f}" in "".join(coloured) and f"48;5;{display.RAMP[-1]}m{high:6.2f}" in (
+        "".join(coloured)
+    )
+    scale = ANSI.sub("", coloured[-1])
+    assert scale == f"{low:.2f} " + " " * len(display.RAMP) + f" {high:.2f}"
+    assert all(f"48;5;{code}m" in coloured[-1] for code in display.RAMP)
+
+
+def test_side_by_side_keeps_the_coloured_block_aligned() -> None:
+    model, solution = grid5()
+    lines = display.policy_and_values(model, solution.policy, solution.values, color=True)
+    plain = display.policy_and_values(model, solution.policy, solution.values, color=False)
+    assert [ANSI.sub("", line) for line in lines[: len(plain)]] == plain
