@@ -91,7 +91,7 @@ def legend(cells: np.ndarray) -> tuple[rr.Points2D, rr.Points2D]:
     present = sorted(set(cell_class_ids(cells).ravel().tolist()))
     names = {class_id: label for class_id, _, label, _ in CELL_CLASSES}
     positions = np.array([[0.5 + 1.2 * i, rows + 0.6] for i in range(len(present))], dtype=np.float32)
-    swatches = rr.Points2D(positions, class_ids=present, radii=0.3)
+    swatches = rr.Points2D(positions, class_ids=present, radii=0.3, show_labels=False)
     labels = rr.Points2D(positions + [0.0, 0.45], labels=[names[c] for c in present], **TEXT_STYLE)
     return swatches, labels
 

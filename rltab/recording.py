@@ -597,7 +597,8 @@ class RunRecorder:
         arrows = self._arrows(solution.policy, None)
         if arrows is not None:
             self.rec.log("solve/policy", arrows)
-        self.rec.log("solve/q_values", rr.Tensor(np.asarray(solution.q_values), dim_names=self._q_dims))
+        q_values = np.asarray(solution.q_values)
+        self.rec.log("solve/q_values", rr.Tensor(q_values, dim_names=self._q_dims, value_range=self._range(q_values)))
         self.log_summary(summary)
 
     # ----------------------------------------------------------------------------------------------- train

@@ -117,6 +117,15 @@ def viewer_state(raw: bytes) -> dict[str, Any]:
     }
 
 
+def _shrink(png: Path) -> None:
+    """Rewrite the picture with a 256-colour palette: a third of the size, for the README."""
+    from PIL import Image
+
+    with Image.open(png) as image:
+        small = image.convert("RGB").quantize(256)
+    small.save(png, optimize=True)
+
+
 def blank(png: Path) -> bool:
     """Whether a picture is one flat colour (nothing drawn)."""
     from PIL import Image, ImageStat
@@ -151,6 +160,7 @@ def screenshot(
             state = _wait_until_drawn(page, out, start + timeout)
         finally:
             context.close()
+    _shrink(out)
     state.update(
         url=viewer.url, png=str(out), blank=blank(out), seconds=round(time.monotonic() - start, 1), size=list(size)
     )
