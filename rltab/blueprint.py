@@ -1,9 +1,9 @@
 """Blueprint pieces shared by rltab's recordings, so that every recording reads at a glance the same way.
 
-The viewer opens a recording paused on its main timeline; time-series views show the whole run rather than a
-window around the time cursor; maps share one legend of cell types (an annotation context with names and
-colours) and heat maps carry their value range as a colour scale. The time panel has no field for the cursor's
-position: the viewer URL's ``#when=<timeline>@<time>`` fragment puts it at the end (``rltab view`` does).
+The viewer opens a recording on its main timeline at the latest data (the time panel has no field for the
+cursor's position; following the latest data puts a finished run at its end, where it stays), time-series views
+show the whole run rather than a window around the time cursor, maps share one legend of cell types (an
+annotation context with names and colours) and heat maps carry their value range as a colour scale.
 """
 
 from __future__ import annotations
@@ -63,11 +63,6 @@ def time_panel(timeline: str) -> rrb.TimePanel:
     """The time panel on ``timeline``, its cursor on the latest data: a finished run opens at its end and
     stays there (nothing plays back), a live one follows the training."""
     return rrb.TimePanel(timeline=timeline, play_state="following", state="expanded")
-
-
-def viewer_fragment(timeline: str, time: int) -> str:
-    """The viewer URL fragment that puts the time cursor at ``time`` on ``timeline``."""
-    return f"#when={timeline}@{int(time)}"
 
 
 def cell_class_ids(cells: np.ndarray) -> np.ndarray:

@@ -6,11 +6,14 @@ out. Per-snapshot data and curves are buffered and sent in columns (one ``send_c
 so recording costs little next to training. Every exit path closes the stream, which writes the file's footer.
 
 Entity paths
-    ``map`` (annotation context), ``map/cells`` (cell types), ``map/markers`` (outlines of special cells),
-    ``config``, ``summary``; solve (``iteration`` timeline): ``solve/values``, ``solve/max_change``,
-    ``solve/policy``, ``solve/q_values``; train: ``optimal/values``, ``optimal/policy``, ``optimal/q_values``
-    (static) and, on the ``episode`` timeline, ``learned/q_table`` (``learned/q_table/a``, ``/b`` for Double Q),
-    ``learned/values``, ``learned/policy``, ``curves/<name>``; SB3 logger values: ``logs/<key>`` (``step``).
+    ``map`` (annotation context: the legend of cell types), ``map/cells`` (cell types), ``map/markers`` (outlines
+    of special cells), ``map/terminal`` (discs over cells where episodes end), ``map/legend`` and
+    ``map/legend/names`` (swatches), ``config``, ``summary``; solve (``iteration`` timeline): ``solve/values``,
+    ``solve/max_change`` and ``solve/log10_max_change``, ``solve/policy``, ``solve/q_values``; train:
+    ``optimal/values``, ``optimal/policy``, ``optimal/q_values`` (static) and, on the ``episode`` timeline,
+    ``learned/q_table`` (``learned/q_table/a``, ``/b`` for Double Q), ``learned/values``, ``learned/policy``,
+    ``curves/<name>``; SB3 logger values: ``logs/<key>`` (``step``). Each heat map ``<root>/values`` has its colour
+    scale ``<root>/scale`` with ``<root>/scale_ticks``, and on small maps its values as ``<root>/value_labels``.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from urllib.parse import unquote, urlparse
 import pytest
 
 from rltab.cli import main
-from rltab.runner.view import end_fragment, has_display, native_command, recording_paths, rerun_executable
+from rltab.runner.view import has_display, native_command, recording_paths, rerun_executable
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -40,9 +40,6 @@ def test_native_command_opens_every_recording(solve_run: Path) -> None:
     paths = recording_paths([str(solve_run), str(solve_run / "recording.rrd")])
     assert paths == [solve_run / "recording.rrd"] * 2
     assert native_command(paths) == [*rerun_executable(), str(paths[0]), str(paths[1])]
-    assert (
-        end_fragment(paths) == f"#when=iteration@{json.loads((solve_run / 'summary.json').read_text())['iterations']}"
-    )
 
 
 def test_view_bad_input_is_one_line(tmp_path: Path, solve_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -84,7 +81,6 @@ def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Pat
         assert status == 200 and b"Rerun" in body
         data = urlparse(unquote(page.query.removeprefix("url=")))
         assert data.scheme == "rerun+http" and data.hostname == "127.0.0.1" and data.path == "/proxy"
-        assert page.fragment.startswith("when=iteration@")
         process.send_signal(signal.SIGINT)  # what Ctrl-C sends
         assert process.wait(timeout=30) == 0
         assert "Viewer stopped." in process.stdout.read()  # type: ignore[union-attr]

@@ -8,7 +8,6 @@ application, so one layout shows each in turn. Ctrl-C stops the viewer.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -29,7 +28,6 @@ START_TIMEOUT = 60.0  # seconds to wait for the web viewer to report its address
 HOSTING = re.compile(r"Hosting a web-viewer at http://[^\s:]+:(\d+)")
 LISTENING = re.compile(r"Listening for gRPC connections on [^\s]*:(\d+)")
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
-END_TIMES = {"train": ("episode", "episodes"), "solve": ("iteration", "iterations")}
 
 
 class ViewError(RltabError):
@@ -70,20 +68,6 @@ def recording_paths(targets: Sequence[str]) -> list[Path]:
     return paths
 
 
-def end_fragment(paths: Sequence[Path]) -> str:
-    """``#when=<timeline>@<last>`` for the first run with a summary, so the viewer opens at its end."""
-    for path in paths:
-        summary = path.with_name("summary.json")
-        try:
-            data = json.loads(summary.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-        timeline, key = END_TIMES.get(data.get("command"), (None, None))
-        if timeline is not None and isinstance(data.get(key), int):
-            return f"#when={timeline}@{data[key]}"
-    return ""
-
-
 def native_command(paths: Sequence[Path]) -> list[str]:
     """The command line of the native viewer on ``paths``."""
     return [*rerun_executable(), *map(str, paths)]
@@ -95,12 +79,12 @@ def web_command(paths: Sequence[Path], bind: str, web_port: int, grpc_port: int)
     return [*rerun_executable(), "--serve-web", "--bind", bind, *ports, *map(str, paths)]
 
 
-def viewer_url(host: str, web_port: int, grpc_port: int, fragment: str = "") -> str:
+def viewer_url(host: str, web_port: int, grpc_port: int) -> str:
     """The page to open: the web viewer, told where to load the data from."""
     if host in ("0.0.0.0", "::", ""):
         host = "127.0.0.1"
     data = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
-    return f"http://{host}:{web_port}/?url={data}{fragment}"
+    return f"http://{host}:{web_port}/?url={data}"
 
 
 @dataclass
@@ -174,7 +158,7 @@ def serve_web(
         viewer.stop()
         detail = next((line for line in reversed(lines) if "error" in line.lower()), lines[-1] if lines else "")
         raise ViewError(f"the Rerun web viewer did not start ({detail or 'no output'}): {' '.join(command)}")
-    url = viewer_url(bind, found["web"], found["grpc"], end_fragment(paths))
+    url = viewer_url(bind, found["web"], found["grpc"])
     return WebViewer(process, url, found["web"], found["grpc"])
 
 
