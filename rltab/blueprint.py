@@ -42,15 +42,16 @@ def time_series(
     contents: Sequence[str],
     timeline: str,
     *,
+    origin: str = "/",
     legend: rrb.Corner2D | None = None,
     y_range: tuple[float, float] | None = None,
 ) -> rrb.TimeSeriesView:
-    """A time-series view of ``contents`` that shows the whole run (data and x axis); a legend in the corner
-    ``legend`` (none: a single curve is named by the view), the y axis fixed to ``y_range`` if given."""
+    """A time-series view of ``contents`` (under ``origin``) that shows the whole run, data and x axis; a legend
+    in the corner ``legend`` (none: a single curve is named by the view), the y axis fixed to ``y_range``."""
     everything = rrb.TimeRangeBoundary.infinite()
     return rrb.TimeSeriesView(
         name=name,
-        origin="/",
+        origin=origin,
         contents=list(contents),
         time_ranges=whole_run(timeline),
         axis_x=rrb.TimeAxis(view_range=rrb.TimeRange(start=everything, end=everything)),

@@ -6,7 +6,8 @@ Entity paths
     point, markdown) and ``config`` (the resolved config), static.
 
 The blueprint has one time-series view per curve, each showing the whole run (not a window around the time
-cursor), the summary and config beside them, and the time panel on the ``episode`` timeline, paused.
+cursor, x axis included), the summary and config beside them, and the time panel on the ``episode`` timeline
+at the latest data (a finished sweep opens at its end).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from rltab.blueprint import time_panel, time_series
 from rltab.recording import APPLICATION_ID, config_markdown
 from rltab.study import CURVES
 
@@ -30,9 +32,6 @@ CURVE_VIEWS = {
 }
 BAND_WIDTH = 0.5
 MEAN_WIDTH = 2.0
-WHOLE_RUN = rrb.VisibleTimeRange(
-    "episode", start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
-)
 
 
 def entity(curve: str, point: int) -> str:
@@ -40,14 +39,17 @@ def entity(curve: str, point: int) -> str:
 
 
 def blueprint(curves: Sequence[str]) -> rrb.Blueprint:
-    """One time-series view per curve over the whole run; summary and config in tabs; paused on ``episode``."""
-    views = [rrb.TimeSeriesView(name=CURVE_VIEWS[c], origin=f"/study/{c}", time_ranges=WHOLE_RUN) for c in curves]
+    """One time-series view per curve over the whole run; summary and config in tabs; at the end of ``episode``."""
+    views = [
+        time_series(CURVE_VIEWS[c], ["$origin/**"], "episode", origin=f"/study/{c}", legend=rrb.Corner2D.RightBottom)
+        for c in curves
+    ]
     text = rrb.Tabs(
         rrb.TextDocumentView(name="Summary", origin="/summary"), rrb.TextDocumentView(name="Config", origin="/config")
     )
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(*views), text, column_shares=[3, 1]),
-        rrb.TimePanel(timeline="episode", play_state="paused"),
+        time_panel("episode"),
     )
 
 

@@ -269,7 +269,7 @@ def test_study_and_curves_pictures(study):
 
 
 # ----------------------------------------------------------------------------------------------- recording
-def test_recording_holds_every_curve_and_a_paused_whole_run_blueprint(study):
+def test_recording_holds_every_curve_and_a_whole_run_blueprint_at_the_end(study):
     path = study / "recording.rrd"
     summary = json.loads((path.parent / "summary.json").read_text())
     reader = RrdReader(path)
@@ -313,7 +313,7 @@ def test_recording_holds_every_curve_and_a_paused_whole_run_blueprint(study):
     }
     assert len(ranges) == 3 and all(r["timeline"] == "episode" for r in ranges)
     assert all(r["range"]["start"] is None and r["range"]["end"] is None for r in ranges)  # unbounded: whole run
-    assert panel == {"TimePanelBlueprint:play_state": 1, "TimePanelBlueprint:timeline": "episode"}  # 1: paused
+    assert panel == {"TimePanelBlueprint:play_state": 3, "TimePanelBlueprint:timeline": "episode"}  # 3: following
 
 
 # ----------------------------------------------------------------------------------------------- rltab plot
