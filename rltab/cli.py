@@ -8,8 +8,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 
-EXIT_BAD_INPUT = 2
-EXIT_INTERRUPTED = 130
+EXIT_BAD_INPUT = 2  # interrupted: 130 after Ctrl-C (SIGINT), 143 after SIGTERM (rltab.signals)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -65,6 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
     evaluate.add_argument("--episodes", type=int, default=1000, metavar="N", help="sampled episodes (default 1000)")
     evaluate.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the sampled episodes")
+    evaluate.add_argument(
+        "--allow-import",
+        action="store_true",
+        help="import the module a run or model names in its env id ('module:Env'); only for files you trust",
+    )
     return parser
 
 
@@ -73,10 +77,27 @@ def _one_line_warning(message: Warning | str, category: type[Warning], *args: ob
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
+    from rltab import signals
+
+    signals.install()
+    try:
+        status = _run(build_parser().parse_args(argv))
+    except KeyboardInterrupt:  # before a run directory exists (start-up, imports, loading): nothing to save
+        print("rltab: interrupted", file=sys.stderr)
+        return signals.exit_status()
+    except BrokenPipeError:  # output piped into a program that stopped reading (e.g. head)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    return signals.exit_status() if signals.received() else status
+
+
+def _run(args: argparse.Namespace) -> int:
+    """One command; bad input is one line and exit status 2."""
+    from rltab import signals
     from rltab.errors import RltabError
 
+    warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
+    signals.pause_for_test("startup")
     try:
         if args.command == "solve":
             from rltab.runner.solve import run_solve
@@ -86,10 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             from rltab.runner.train import run_train
 
             overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
-            interrupted = run_train(
-                args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet
-            )
-            return EXIT_INTERRUPTED if interrupted else 0
+            run_train(args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet)
         elif args.command == "sweep":
             from rltab.runner.sweep import run_sweep
 
@@ -98,16 +116,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             from rltab.runner.evaluate import run_eval
 
-            run_eval(args.run, args.episodes, args.seed)
+            run_eval(args.run, args.episodes, args.seed, allow_import=args.allow_import)
     except RltabError as exc:
         print(f"rltab: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("rltab: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except BrokenPipeError:  # output piped into a program that stopped reading (e.g. head)
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
     return 0
 
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import copy
 import inspect
+import os
 import re
+import stat
 import typing
 from pathlib import Path
 from typing import Any, Literal
@@ -24,6 +26,10 @@ from pydantic.fields import FieldInfo
 from rltab.errors import ConfigError
 
 SECTION_ALIASES = {"baseline": "solve"}  # DESIGN's other name for the exact-solution section
+SEED_LIMIT = 2**32  # numpy and gymnasium seeds are 32-bit
+MAX_HORIZON = 100_000  # steps per episode, or of an exact evaluation
+MAX_COUNT = 10**9  # episodes, timesteps and evaluation periods
+MAX_EVAL_EPISODES = 1_000_000  # sampled episodes per evaluation
 
 
 class _Section(BaseModel):
@@ -47,7 +53,8 @@ class EnvConfig(_Section):
     id: str = Field(min_length=1)
     kwargs: dict[str, Any] = Field(default_factory=dict)
     n_envs: int = Field(default=1, ge=1, le=256)
-    max_episode_steps: int | None = Field(default=None, ge=1)
+    max_episode_steps: int | None = Field(default=None, ge=1, le=MAX_HORIZON)
+    max_memory_mb: int = Field(default=4096, ge=1, le=10**7)
 
 
 class ExplorationConfig(_Section):
@@ -80,9 +87,9 @@ class AlgoConfig(_Section):
 class TrainConfig(_Section):
     """How long to train: a number of episodes, of timesteps, or both (whichever ends first)."""
 
-    episodes: int | None = Field(default=None, ge=1)
-    timesteps: int | None = Field(default=None, ge=1)
-    seed: int = Field(default=0, ge=0)
+    episodes: int | None = Field(default=None, ge=1, le=MAX_COUNT)
+    timesteps: int | None = Field(default=None, ge=1, le=MAX_COUNT * 1000)
+    seed: int = Field(default=0, ge=0, lt=SEED_LIMIT)
 
     @model_validator(mode="after")
     def _some_budget(self) -> TrainConfig:
@@ -94,10 +101,10 @@ class TrainConfig(_Section):
 class EvalConfig(_Section):
     """Greedy evaluation during and after training."""
 
-    every: int = Field(default=1000, ge=1)
-    episodes: int = Field(default=100, ge=1)
-    final_episodes: int = Field(default=1000, ge=1)
-    horizon: int = Field(default=1000, ge=1)
+    every: int = Field(default=1000, ge=1, le=MAX_COUNT)
+    episodes: int = Field(default=100, ge=1, le=MAX_EVAL_EPISODES)
+    final_episodes: int = Field(default=1000, ge=1, le=MAX_EVAL_EPISODES)
+    horizon: int = Field(default=1000, ge=1, le=MAX_HORIZON)
 
 
 class SolveConfig(_Section):
@@ -106,8 +113,8 @@ class SolveConfig(_Section):
     method: Literal["value_iteration", "policy_iteration"] = "value_iteration"
     gamma: float | None = Field(default=None, ge=0.0, le=1.0)
     threshold: float = Field(default=1e-6, gt=0.0)
-    max_iterations: int = Field(default=100_000, ge=1)
-    sweep: list[float] | None = None
+    max_iterations: int = Field(default=100_000, ge=1, le=10_000_000)
+    sweep: list[float] | None = Field(default=None, max_length=1000)
 
     @field_validator("sweep")
     @classmethod
@@ -122,7 +129,7 @@ class LoggingConfig(_Section):
 
     rerun: bool = True
     spawn: bool = False
-    every: int = Field(default=100, ge=1)
+    every: int = Field(default=100, ge=1, le=MAX_COUNT)
     formats: list[Literal["stdout", "csv", "tensorboard", "log", "json"]] = Field(default_factory=lambda: ["csv"])
     progress_bar: bool = True
 
@@ -177,9 +184,65 @@ _Loader.add_implicit_resolver(
 )
 
 
+MAX_BYTES = 256 * 1024  # a config is a few hundred bytes; PyYAML slows to a crawl on megabytes
+MAX_DEPTH = 32  # nesting of mappings and lists (PyYAML composes recursively)
+MAX_NODES = 20_000  # values after expanding aliases ("billion laughs" expands a few lines to 10^9)
+
+
+class YAMLLimitError(yaml.YAMLError):
+    """The YAML is well-formed but too big, too deep or too expanded to read safely."""
+
+
+def _expanded_size(node: yaml.Node, sizes: dict[int, int], open_nodes: set[int], depth: int = 0) -> int:
+    """How many values the node stands for once aliases are expanded (memoised: shared nodes count each time)."""
+    key = id(node)
+    if key in sizes:
+        return sizes[key]
+    if key in open_nodes:
+        raise YAMLLimitError("an alias refers to the value that contains it (a recursive structure)")
+    if depth > MAX_DEPTH:
+        raise YAMLLimitError(f"nested more than {MAX_DEPTH} levels deep once aliases are expanded")
+    open_nodes.add(key)
+    children: list[yaml.Node] = []
+    if isinstance(node, yaml.SequenceNode):
+        children = node.value
+    elif isinstance(node, yaml.MappingNode):
+        children = [item for pair in node.value for item in pair]
+    total = 1
+    for child in children:
+        total += _expanded_size(child, sizes, open_nodes, depth + 1)
+        if total > MAX_NODES:
+            raise YAMLLimitError(f"expands to more than {MAX_NODES:,} values (aliases repeated too often)")
+    open_nodes.discard(key)
+    sizes[key] = total
+    return total
+
+
 def parse_yaml(text: str) -> Any:
-    """Parse YAML the way configs are read: safe, and with exponent-only numbers as floats."""
-    return yaml.load(text, Loader=_Loader)
+    """Parse YAML the way configs are read: safe, exponent-only numbers as floats, and bounded work (size,
+    nesting depth, alias expansion, digits of an integer), so a hostile file is an error, not a hang."""
+    if len(text) > MAX_BYTES:
+        raise YAMLLimitError(f"longer than the {MAX_BYTES // 1024} KiB a config may have")
+    depth = 0
+    for event in yaml.parse(text, Loader=_Loader):  # the event parser is iterative: safe at any depth
+        if isinstance(event, yaml.CollectionStartEvent):
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise YAMLLimitError(f"nested more than {MAX_DEPTH} levels deep")
+        elif isinstance(event, yaml.CollectionEndEvent):
+            depth -= 1
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _expanded_size(node, {}, set())
+        try:
+            return loader.construct_document(node)
+        except ValueError as exc:  # int() refuses more than sys.get_int_max_str_digits() digits
+            raise YAMLLimitError(f"a number too long to read ({str(exc).split(';')[0]})") from None
+    finally:
+        loader.dispose()
 
 
 def _submodel(annotation: Any) -> type[BaseModel] | None:
@@ -241,6 +304,8 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
             raise ConfigError(source, key, f"unknown key {parts[-1]!r}; allowed: {allowed} (--set {item})")
         try:
             value = parse_yaml(raw) if raw.strip() else None
+        except YAMLLimitError as exc:
+            raise ConfigError(source, key, f"refused the value of --set {key}: the YAML is {exc}") from None
         except yaml.YAMLError:
             raise ConfigError(source, key, f"cannot parse the value {raw!r} of --set {key} as YAML") from None
         node = data
@@ -280,7 +345,7 @@ def _field_at(loc: tuple[Any, ...]) -> FieldInfo | None:
 
 
 def _number(value: float) -> str:
-    return f"{value:g}"
+    return f"{value:_}" if isinstance(value, int) else f"{value:g}"
 
 
 def _allowed(info: FieldInfo | None, kind: str) -> str:
@@ -311,12 +376,20 @@ def _allowed(info: FieldInfo | None, kind: str) -> str:
     return kind
 
 
+def _short(value: Any, limit: int = 60) -> str:
+    """A value's repr, cut to one short line (a 4000-digit integer or a long list stays readable)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**limit:
+        return f"an integer of {len(str(abs(value)))} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _describe(error: dict[str, Any]) -> tuple[str, str]:
     """The key path and a one-line message for the first pydantic error."""
     loc = tuple(p for p in error["loc"] if not str(p).startswith("function-"))
     key = ".".join(str(p) for p in loc)
     kind, message = error["type"], error["msg"]
-    got = f"got {error['input']!r}; " if "input" in error and not isinstance(error["input"], dict) else ""
+    got = f"got {_short(error['input'])}; " if "input" in error and not isinstance(error["input"], dict) else ""
     if kind == "extra_forbidden":
         try:
             parent = _section_at([str(p) for p in loc[:-1]]) or Config
@@ -361,18 +434,37 @@ def validate(data: Any, source: str) -> Config:
     return config
 
 
+def _read_text(path: Path, source: str) -> str:
+    """The file's text, refusing what is not a regular file (a FIFO, /dev/zero) or is over ``MAX_BYTES``."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # non-blocking: opening a FIFO must not wait for a writer
+    except FileNotFoundError:
+        raise ConfigError(source, "", "no such file") from None
+    except OSError as exc:
+        raise ConfigError(source, "", f"cannot read: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as file:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise ConfigError(source, "", "not a regular file; a config must be a YAML file")
+        if info.st_size > MAX_BYTES:
+            raise ConfigError(source, "", f"{info.st_size:,} bytes; a config may have at most {MAX_BYTES // 1024} KiB")
+        try:
+            return file.read(MAX_BYTES + 1).decode("utf-8")
+        except UnicodeDecodeError:
+            raise ConfigError(source, "", "cannot read: not UTF-8 text") from None
+        except OSError as exc:
+            raise ConfigError(source, "", f"cannot read: {exc.strerror or exc}") from None
+
+
 def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     """Read a YAML config file, apply ``--set`` overrides and validate every key."""
     path = Path(path)
     source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(source, "", "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(source, "", f"cannot read: {exc}") from None
+    text = _read_text(path, source)
     try:
         data = parse_yaml(text)
+    except YAMLLimitError as exc:
+        raise ConfigError(source, "", f"refused: the YAML is {exc}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""

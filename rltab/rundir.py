@@ -1,19 +1,50 @@
-"""Run directories: one per run, never reused, holding config.yaml, summary.json and the artefacts."""
+"""Run directories: one per run, never reused, holding config.yaml, summary.json and the artefacts.
+
+A run directory is claimed by creating its ``INCOMPLETE`` marker exclusively, so exactly one process wins it.
+Every file is written under a temporary name and renamed; the marker is removed last, after summary.json (whose
+``status`` is ``complete`` or ``interrupted``). A directory that still holds the marker was killed, ran out of
+disk or is still running.
+"""
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import shutil
 import time
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from rltab import signals
 from rltab.errors import RltabError
+
+INCOMPLETE = "INCOMPLETE"
+PARTIAL = ".partial"  # suffix of a file being written
+
+
+def _claim(path: Path, what: str) -> None:
+    """Create the marker exclusively; refuse when another run got there first."""
+    try:
+        fd = os.open(path / INCOMPLETE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        raise RltabError(f"{what}: another run has claimed this directory; rltab never overwrites a run") from None
+    except OSError as exc:
+        raise RltabError(f"{what}: cannot create the run directory: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "w") as marker:
+        marker.write(f"rltab run started by process {os.getpid()}; it has not finished (or was killed)\n")
+    if {p.name for p in path.iterdir()} != {INCOMPLETE}:  # a run finished here between our check and claim
+        (path / INCOMPLETE).unlink()
+        raise RltabError(f"{what}: already holds a run; rltab never overwrites a run")
 
 
 def create_run_dir(out: str | None, base: str, stem: str) -> Path:
-    """Create ``out`` (which must not exist or be empty), or a fresh ``base/<stem>-<timestamp>``."""
+    """Claim ``out`` (which must not exist or be empty), or a fresh ``base/<stem>-<timestamp>``."""
     if out is not None:
         path = Path(out)
         if path.exists() and not path.is_dir():
@@ -21,11 +52,10 @@ def create_run_dir(out: str | None, base: str, stem: str) -> Path:
         if path.exists() and any(path.iterdir()):
             raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
         try:
-            path.mkdir(parents=True, exist_ok=path.is_dir())  # an empty directory is fine; a racing run is not
-        except FileExistsError:
-            raise RltabError(f"--out {out}: already exists; rltab never overwrites a run") from None
+            path.mkdir(parents=True, exist_ok=True)  # an empty directory is fine; the marker decides who wins
         except OSError as exc:
             raise RltabError(f"--out {out}: cannot create the run directory: {exc.strerror or exc}") from None
+        _claim(path, f"--out {out}")
         return path
     stamp = time.strftime("%Y%m%d-%H%M%S")
     root = Path(base)
@@ -41,16 +71,101 @@ def create_run_dir(out: str | None, base: str, stem: str) -> Path:
             continue
         except OSError as exc:
             raise RltabError(f"{path}: cannot create the run directory: {exc.strerror or exc}") from None
+        _claim(path, str(path))
         return path
     raise RltabError(f"{root}: cannot find a free run directory name for {stem}-{stamp}")
 
 
+def remove_run_dir(run_dir: Path) -> None:
+    """Take back a run directory that holds nothing worth keeping (refused or interrupted before any result)."""
+    shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def is_incomplete(run_dir: Path) -> bool:
+    return (run_dir / INCOMPLETE).exists()
+
+
+def _write(path: Path, text: str) -> None:
+    """Write ``text`` under a temporary name, flush it to disk and rename it into place."""
+    tmp = path.with_name(path.name + PARTIAL)
+    with open(tmp, "w", encoding="utf-8") as file:
+        file.write(text)
+        file.flush()
+        os.fsync(file.fileno())
+    tmp.replace(path)
+
+
+@contextmanager
+def saving(run_dir: Path) -> Iterator[None]:
+    """Save files whole: signals wait until the block ends, and a write error (a full disk, a read-only
+    directory) is one line that leaves the directory marked incomplete."""
+    with signals.deferred():
+        try:
+            yield
+        except OSError as exc:
+            name = Path(exc.filename).name if exc.filename else "its files"
+            raise RltabError(
+                f"{run_dir}: cannot save {name}: {exc.strerror or exc}; the run is marked {INCOMPLETE}"
+            ) from None
+
+
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:
-    (run_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False, allow_unicode=True), encoding="utf-8")
+    with saving(run_dir):
+        _write(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False, allow_unicode=True))
 
 
-def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
-    """Write summary.json atomically, so an interrupted write never leaves half a file."""
-    tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-    tmp.replace(run_dir / "summary.json")
+def _finite(value: Any, key: str, replaced: list[str]) -> Any:
+    """``value`` with every non-finite float replaced by None (strict JSON has no Infinity or NaN)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        replaced.append(key)
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v, f"{key}.{k}" if key else str(k), replaced) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v, f"{key}[{i}]", replaced) for i, v in enumerate(value)]
+    return value
+
+
+def write_summary(run_dir: Path, summary: dict[str, Any], interrupted: bool = False) -> None:
+    """Write summary.json (strict JSON, with ``status``), then remove the marker: the run is complete."""
+    replaced: list[str] = []
+    data = _finite({**summary, "status": "interrupted" if interrupted else "complete"}, "", replaced)
+    if replaced:
+        data["non_finite"] = {"note": "these values were not finite numbers and are written as null", "keys": replaced}
+    with saving(run_dir):
+        _write(run_dir / "summary.json", json.dumps(data, indent=2, ensure_ascii=False, allow_nan=False) + "\n")
+        (run_dir / INCOMPLETE).unlink(missing_ok=True)
+
+
+def save_model(algorithm: Any, run_dir: Path) -> Path:
+    """``algorithm.save`` to a temporary name, then rename it to model.zip."""
+    partial, final = run_dir / f"model.zip{PARTIAL}", run_dir / "model.zip"
+    with saving(run_dir):
+        algorithm.save(partial)
+        partial.replace(final)
+    return final
+
+
+def recording_path(run_dir: Path) -> Path:
+    """Where a recording is written while the run lasts; ``finish_recording`` moves it to recording.rrd."""
+    return run_dir / f"recording.rrd{PARTIAL}"
+
+
+def finish_recording(recorder: Any, run_dir: Path) -> Path:
+    """Close the recording (which writes its footer), check that it reads back whole, and rename it."""
+    from rerun.chunk import RrdReader
+
+    partial = recording_path(run_dir)
+    with saving(run_dir):
+        recorder.close()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                RrdReader(partial).store()
+        except (RuntimeError, OSError) as exc:
+            raise RltabError(
+                f"{run_dir}: the recording could not be written whole ({exc}); the run is marked {INCOMPLETE}"
+            ) from None
+        final = run_dir / "recording.rrd"
+        partial.replace(final)
+    return final

@@ -141,7 +141,7 @@ def test_set_does_not_touch_its_input():
         ),
         (
             "env.bogus.x=3",
-            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps (--set env.bogus.x=3)",
+            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps, max_memory_mb (--set env.bogus.x=3)",
         ),
         ("solve.gamma.x=3", "solve.gamma: takes a single value, not sub-keys (--set solve.gamma.x=3)"),
         (
@@ -171,17 +171,17 @@ def test_set_errors(tmp_path, override, expected):
             "algo: {exploration: {start: 1}}\n",
             "algo.exploration.start: unknown key; allowed: initial, final, decay, fraction",
         ),
-        ("  bogus: 1\n", "env.bogus: unknown key; allowed: id, kwargs, n_envs, max_episode_steps"),
+        ("  bogus: 1\n", "env.bogus: unknown key; allowed: id, kwargs, n_envs, max_episode_steps, max_memory_mb"),
         ("algo: {learning_rate: 0}\n", "algo.learning_rate: got 0; allowed: a number in (0, 1]"),
         ("algo: {learning_rate: 1.5}\n", "algo.learning_rate: got 1.5; allowed: a number in (0, 1]"),
         ("algo: {learning_rate: fast}\n", "algo.learning_rate: got 'fast'; allowed: a number in (0, 1]"),
         ("algo: {gamma: 1.2}\n", "algo.gamma: got 1.2; allowed: a number in [0, 1]"),
         ("solve: {gamma: -0.1}\n", "solve.gamma: got -0.1; allowed: a number in [0, 1]"),
         ("solve: {threshold: 0}\n", "solve.threshold: got 0; allowed: a number > 0"),
-        ("train: {episodes: -5}\n", "train.episodes: got -5; allowed: an integer >= 1"),
-        ("train: {episodes: 2.5}\n", "train.episodes: got 2.5; allowed: an integer >= 1"),
-        ("train: {episodes: many}\n", "train.episodes: got 'many'; allowed: an integer >= 1"),
-        ("train: {episodes: yes}\n", "train.episodes: got True; allowed: an integer >= 1"),  # YAML 1.1 boolean
+        ("train: {episodes: -5}\n", "train.episodes: got -5; allowed: an integer in [1, 1_000_000_000]"),
+        ("train: {episodes: 2.5}\n", "train.episodes: got 2.5; allowed: an integer in [1, 1_000_000_000]"),
+        ("train: {episodes: many}\n", "train.episodes: got 'many'; allowed: an integer in [1, 1_000_000_000]"),
+        ("train: {episodes: yes}\n", "train.episodes: got True; allowed: an integer in [1, 1_000_000_000]"),  # YAML 1.1 boolean
         ("algo: {gamma: true}\n", "algo.gamma: got True; allowed: a number in [0, 1]"),
         ("train: {seed: 1}\n", "train: give 'episodes' or 'timesteps'"),
         ("env: {id: FrozenLake-v1, n_envs: 0}\n", "env.n_envs: got 0; allowed: an integer in [1, 256]"),

@@ -12,7 +12,15 @@ from rltab import display, planning
 from rltab.config import Config, load_config
 from rltab.envs.factory import make_model
 from rltab.model import TabularModel
-from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.rundir import (
+    create_run_dir,
+    finish_recording,
+    recording_path,
+    remove_run_dir,
+    saving,
+    write_config,
+    write_summary,
+)
 
 LIST_LIMIT = 100  # print the whole value function up to this many states
 CHAPTER_GRID_STATES = 9  # grids larger than the chapter's get a value heat map beside the arrows
@@ -68,13 +76,14 @@ def run_solve(
     gamma = config.baseline_gamma
     horizon = model.time_limit
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
-    write_config(run_dir, config.to_dict())
     recorder = None
-    if rerun and config.logging.rerun:
-        from rltab.recording import RunRecorder
-
-        recorder = RunRecorder.for_solve(run_dir / "recording.rrd", model, config, spawn=spawn or config.logging.spawn)
     try:
+        write_config(run_dir, config.to_dict())
+        if rerun and config.logging.rerun:
+            from rltab.recording import RunRecorder
+
+            spawn = spawn or config.logging.spawn
+            recorder = RunRecorder.for_solve(recording_path(run_dir), model, config, spawn=spawn)
         solution, seconds = solve_model(model, config, gamma, recorder.log_sweep if recorder else None)
         for line in solution_lines(model, solution, config.name, display.use_color()):
             print(line)
@@ -103,10 +112,17 @@ def run_solve(
                 )
         if config.solve.sweep:
             summary["sweep"] = gamma_sweep(model, config)
+        with saving(run_dir):
+            if recorder is not None:
+                summary["recording"] = str(run_dir / "recording.rrd")
+                recorder.log_solution(solution, summary)
+                finish_recording(recorder, run_dir)
+            write_summary(run_dir, summary)
+    except KeyboardInterrupt:  # interrupted before the result: there is nothing worth keeping
         if recorder is not None:
-            recorder.log_solution(solution, summary)
-            summary["recording"] = str(run_dir / "recording.rrd")
-        write_summary(run_dir, summary)
+            recorder.close()
+        remove_run_dir(run_dir)
+        raise
     finally:
         if recorder is not None:
             recorder.close()

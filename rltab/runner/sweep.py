@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from rltab import planning
-from rltab.config import load_config
-from rltab.engine.many import train_many
+from rltab.config import SEED_LIMIT, Config, load_config
+from rltab.engine.many import ManyResult, train_many
 from rltab.errors import ConfigError
-from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.rundir import create_run_dir, remove_run_dir, write_config, write_summary
 from rltab.runner.solve import solve_model
 
 CURVE_POINTS = 10
+MAX_SEEDS = 100_000
 
 
 def stable_from(policies_success: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
@@ -29,8 +29,8 @@ def stable_from(policies_success: np.ndarray, checkpoints: np.ndarray) -> np.nda
 
 def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | None, workers: int | None) -> Path:
     """The whole ``sweep`` command; returns the run directory."""
-    if seeds < 1:
-        raise ConfigError("--seeds", "", f"must be at least 1, got {seeds}")
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise ConfigError("--seeds", "", f"allowed: an integer in [1, {MAX_SEEDS}], got {seeds}")
     config = load_config(config_path, overrides)
     if config.algo.engine == "python":
         print("Note: rltab sweep always trains with the compiled engine (algo.engine is ignored).")
@@ -39,14 +39,23 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
     if config.train.timesteps is not None:
         raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
     base_seed = config.train.seed
+    if base_seed + seeds > SEED_LIMIT:
+        raise ConfigError(config_path, "train.seed", f"seeds {base_seed}..{base_seed + seeds - 1} pass {SEED_LIMIT - 1}")
     every = max(1, config.train.episodes // CURVE_POINTS)
     run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, config.to_dict())
         result = train_many(config, list(range(base_seed, base_seed + seeds)), workers, config_path, every)
-    except BaseException:  # refused or interrupted before any result: leave no half-written run behind
-        shutil.rmtree(run_dir, ignore_errors=True)
+        _judge(config, result, seeds, run_dir)
+    except BaseException:  # refused or interrupted before the summary: leave no half-written run behind
+        remove_run_dir(run_dir)
         raise
+    print(f"Run saved to {run_dir}")
+    return run_dir
+
+
+def _judge(config: Config, result: ManyResult, seeds: int, run_dir: Path) -> None:
+    """Judge the trained seeds exactly against the baseline and the optimum; print and save the summary."""
     model = result.model
     horizon = model.time_limit or config.eval.horizon
     baseline, _ = solve_model(model, config, config.baseline_gamma)
@@ -120,5 +129,3 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
         f"{result.seconds:.2f} s ({result.steps_per_second / 1e6:.1f}M steps/s)"
     )
     write_summary(run_dir, summary)
-    print(f"Run saved to {run_dir}")
-    return run_dir

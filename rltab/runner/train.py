@@ -13,7 +13,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
-from rltab import display, planning
+from rltab import display, planning, signals
 from rltab.algos import ALGORITHMS, TabularAlgorithm
 from rltab.config import Config, load_config
 from rltab.engine.compiled import UNLIMITED, load_kernel
@@ -22,7 +22,15 @@ from rltab.envs.factory import make_env, make_model
 from rltab.errors import ConfigError, RltabError
 from rltab.evaluation import report, sample_policy, with_horizon
 from rltab.model import TabularModel
-from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.rundir import (
+    create_run_dir,
+    finish_recording,
+    recording_path,
+    save_model,
+    saving,
+    write_config,
+    write_summary,
+)
 from rltab.runner.solve import solve_model
 
 
@@ -119,37 +127,37 @@ def run_train(
     if config.algo.engine != "python" and algorithm.simulable() is None:
         load_kernel()  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
-    write_config(run_dir, config.to_dict())
-
-    formats = list(dict.fromkeys(["csv", *config.logging.formats]))
-    logger = configure(str(run_dir), formats)
-    recorder = None
-    callbacks: list[Any] = []
-    if rerun and config.logging.rerun:
-        from rltab.callbacks import RerunCallback, RerunOutputFormat
-        from rltab.recording import RunRecorder
-
-        recorder = RunRecorder.for_train(
-            run_dir / "recording.rrd", model, config, baseline, algorithm.n_tables, spawn=spawn or config.logging.spawn
-        )
-        logger.output_formats.append(RerunOutputFormat(recorder))
-        callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
-    algorithm.set_logger(logger)
-    evaluation = PeriodicEvaluation(
-        eval_env, model, config.eval.every, config.eval.episodes, horizon, config.train.seed + 10_000, recorder
-    )
-    evaluation.width = max(5, len(str(config.train.episodes or 0)))
-    callbacks.insert(0, evaluation)
-
-    print(f"=== {config.name} ===")
-    print(f"States: {model.n_states}, Actions: {model.n_actions}")
-    print()
-    print("Training:", flush=True)
-    show_bar = config.logging.progress_bar and not quiet and sys.stderr.isatty()
+    logger, recorder, evaluation = None, None, None
     interrupted = False
     started = time.perf_counter()
     try:
-        try:
+        try:  # from here on, Ctrl-C or SIGTERM at any point still saves the run and its summary
+            write_config(run_dir, config.to_dict())
+            logger = configure(str(run_dir), list(dict.fromkeys(["csv", *config.logging.formats])))
+            callbacks: list[Any] = []
+            if rerun and config.logging.rerun:
+                from rltab.callbacks import RerunCallback, RerunOutputFormat
+                from rltab.recording import RunRecorder
+
+                spawn = spawn or config.logging.spawn
+                recorder = RunRecorder.for_train(
+                    recording_path(run_dir), model, config, baseline, algorithm.n_tables, spawn=spawn
+                )
+                logger.output_formats.append(RerunOutputFormat(recorder))
+                callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
+            algorithm.set_logger(logger)
+            evaluation = PeriodicEvaluation(
+                eval_env, model, config.eval.every, config.eval.episodes, horizon, config.train.seed + 10_000, recorder
+            )
+            evaluation.width = max(5, len(str(config.train.episodes or 0)))
+            callbacks.insert(0, evaluation)
+
+            print(f"=== {config.name} ===")
+            print(f"States: {model.n_states}, Actions: {model.n_actions}")
+            print()
+            print("Training:", flush=True)
+            show_bar = config.logging.progress_bar and not quiet and sys.stderr.isatty()
+            started = time.perf_counter()
             algorithm.learn(
                 total_timesteps=config.train.timesteps or UNLIMITED,
                 max_episodes=config.train.episodes,
@@ -159,25 +167,40 @@ def run_train(
             )
         except KeyboardInterrupt:
             interrupted = True
-            print("\nInterrupted: saving what was learned so far.", file=sys.stderr)
-        train_seconds = time.perf_counter() - started - evaluation.seconds
-        algorithm.save(run_dir / "model.zip")
-        summary = _finish(config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum, interrupted)
-        summary.update(
-            seed=seed,
-            wall_seconds=time.perf_counter() - started,
-            train_seconds=train_seconds,
-            steps_per_second=algorithm.num_timesteps / max(train_seconds, 1e-9),
-            eval_curve=[{"episode": e, "success_rate": s, "mean_return": r} for e, s, r in evaluation.curve],
-            model=str(run_dir / "model.zip"),
-            progress=str(run_dir / "progress.csv"),
-        )
-        if recorder is not None:
-            summary["recording"] = str(run_dir / "recording.rrd")
-            recorder.log_summary(summary)
-        write_summary(run_dir, summary)
+            print("\nInterrupted: saving what was learned so far.", file=sys.stderr, flush=True)
+        train_seconds = time.perf_counter() - started - (evaluation.seconds if evaluation else 0.0)
+        try:
+            signals.pause_for_test("final-evaluation")
+            summary = _finish(config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum)
+        except KeyboardInterrupt:
+            interrupted = True
+            print("\nInterrupted: saving without the final evaluation.", file=sys.stderr, flush=True)
+            summary = {**_facts(config, algorithm), "final_evaluation": "interrupted"}
+        with saving(run_dir):
+            signals.pause_for_test("saving")
+            save_model(algorithm, run_dir)
+            summary.update(
+                interrupted=interrupted,
+                seed=seed,
+                wall_seconds=time.perf_counter() - started,
+                train_seconds=train_seconds,
+                steps_per_second=algorithm.num_timesteps / max(train_seconds, 1e-9),
+                eval_curve=[
+                    {"episode": e, "success_rate": s, "mean_return": r} for e, s, r in getattr(evaluation, "curve", [])
+                ],
+                model=str(run_dir / "model.zip"),
+                progress=str(run_dir / "progress.csv"),
+            )
+            if logger is not None:
+                logger.close()
+            if recorder is not None:
+                summary["recording"] = str(run_dir / "recording.rrd")
+                recorder.log_summary(summary)
+                finish_recording(recorder, run_dir)
+            write_summary(run_dir, summary, interrupted)
     finally:
-        logger.close()
+        if logger is not None:
+            logger.close()
         if recorder is not None:
             recorder.close()
         env.close()
@@ -190,6 +213,19 @@ def run_train(
     return interrupted
 
 
+def _facts(config: Config, algorithm: Any) -> dict[str, Any]:
+    """What a run's summary says whatever happened: the command, the config's names, the counters."""
+    return {
+        "command": "train",
+        "name": config.name,
+        "algo": config.algo.name,
+        "engine": algorithm.engine_used,
+        "env_id": config.env.id,
+        "episodes": algorithm._episode_num,
+        "timesteps": algorithm.num_timesteps,
+    }
+
+
 def _finish(
     config: Config,
     model: TabularModel,
@@ -199,7 +235,6 @@ def _finish(
     baseline: planning.Solution,
     baseline_eval: planning.Evaluation,
     optimum: planning.Evaluation,
-    interrupted: bool,
 ) -> dict[str, Any]:
     """Final evaluation, the chapter's closing lines and the comparison with the exact solutions."""
     policy = algorithm.greedy_policy()
@@ -244,14 +279,7 @@ def _finish(
         print(f"Mean return of the last {len(recent)} training episodes: {train_return:.2f}")
     has_goals = model.has_goals
     return {
-        "command": "train",
-        "name": config.name,
-        "algo": config.algo.name,
-        "engine": algorithm.engine_used,
-        "env_id": config.env.id,
-        "episodes": algorithm._episode_num,
-        "timesteps": algorithm.num_timesteps,
-        "interrupted": interrupted,
+        **_facts(config, algorithm),
         "horizon": horizon,
         "gamma": config.algo.gamma,
         "baseline_gamma": config.baseline_gamma,
