@@ -442,12 +442,15 @@ def _read_text(path: Path, source: str) -> str:
         raise ConfigError(source, "", "no such file") from None
     except OSError as exc:
         raise ConfigError(source, "", f"cannot read: {exc.strerror or exc}") from None
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode):
+        os.close(fd)
+        kind = "a directory" if stat.S_ISDIR(info.st_mode) else "not a regular file"
+        raise ConfigError(source, "", f"{kind}; a config must be a YAML file")
+    if info.st_size > MAX_BYTES:
+        os.close(fd)
+        raise ConfigError(source, "", f"{info.st_size:,} bytes; a config may have at most {MAX_BYTES // 1024} KiB")
     with os.fdopen(fd, "rb") as file:
-        info = os.fstat(fd)
-        if not stat.S_ISREG(info.st_mode):
-            raise ConfigError(source, "", "not a regular file; a config must be a YAML file")
-        if info.st_size > MAX_BYTES:
-            raise ConfigError(source, "", f"{info.st_size:,} bytes; a config may have at most {MAX_BYTES // 1024} KiB")
         try:
             return file.read(MAX_BYTES + 1).decode("utf-8")
         except UnicodeDecodeError:

@@ -232,7 +232,7 @@ def test_file_level_errors(tmp_path):
     assert error_of(no_id) == f"{no_id}: env.id: required key is missing"
     blank_id = write(tmp_path, "env: {id: ''}\n", "blank_id.yaml")
     assert error_of(blank_id) == f"{blank_id}: env.id: got ''; allowed: a non-empty string"
-    assert error_of(tmp_path).startswith(f"{tmp_path}: cannot read: ")
+    assert error_of(tmp_path) == f"{tmp_path}: a directory; a config must be a YAML file"
 
 
 def test_config_error_parts(tmp_path):
