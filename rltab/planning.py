@@ -15,6 +15,7 @@ from rltab.model import TabularModel
 
 SweepCallback = Callable[[int, np.ndarray, float], None]
 TIE_TOLERANCE = 1e-12  # relative: actions this close to the best are tied (rounding differs with summation order)
+NEGLIGIBLE_MASS = 1e-12  # exact evaluation stops once the episode is still running with less probability
 
 
 @dataclass
@@ -35,6 +36,7 @@ class Evaluation:
 
     success: float  # probability of reaching a goal state within the horizon
     expected_return: float  # expected undiscounted return within the horizon
+    steps: int = 0  # steps evaluated: fewer than the horizon when the rest had probability < NEGLIGIBLE_MASS
 
 
 def q_from_values(model: TabularModel, values: np.ndarray, gamma: float) -> np.ndarray:
@@ -147,7 +149,8 @@ def _horizon(model: TabularModel, horizon: int | None) -> int:
 def evaluate_policy_exact(model: TabularModel, policy: np.ndarray, horizon: int | None = None) -> Evaluation:
     """Exact probability of reaching a goal, and expected undiscounted return, within ``horizon`` steps.
 
-    Reaching a goal counts once, at the first visit; the policy is stationary and deterministic.
+    Reaching a goal counts once, at the first visit; the policy is stationary and deterministic. Stops early
+    once the episode is still running with probability below ``NEGLIGIBLE_MASS`` (``steps`` says where).
     """
     steps = _horizon(model, horizon)
     states = np.arange(model.n_states)
@@ -158,16 +161,23 @@ def evaluate_policy_exact(model: TabularModel, policy: np.ndarray, horizon: int 
     not_goal = ~model.goal
     success = np.zeros(model.n_states)
     returns = np.zeros(model.n_states)
-    for _ in range(steps):
+    alive = np.ones(model.n_states)  # probability that the episode is still running after the steps so far
+    evaluated = 0
+    while evaluated < steps:
+        evaluated += 1
         success = goal_entry + p_pi @ (success * not_goal)
         returns = reward + p_pi @ returns
-    return Evaluation(float(model.start @ success), float(model.start @ returns))
+        alive = p_pi @ alive
+        if model.start @ alive < NEGLIGIBLE_MASS:
+            break
+    return Evaluation(float(model.start @ success), float(model.start @ returns), evaluated)
 
 
 def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> Evaluation:
     """The best achievable success probability and expected return within ``horizon`` steps.
 
-    Each is optimised separately by backward induction over non-stationary policies.
+    Each is optimised separately by backward induction over non-stationary policies. Stops early once no
+    policy keeps the episode running with probability ``NEGLIGIBLE_MASS`` or more.
     """
     steps = _horizon(model, horizon)
     shape = (model.n_states, model.n_actions)
@@ -175,10 +185,16 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
     not_goal = ~model.goal
     success = np.zeros(model.n_states)
     returns = np.zeros(model.n_states)
-    for _ in range(steps):
+    alive = np.ones(model.n_states)  # the largest probability any policy has of still running
+    evaluated = 0
+    while evaluated < steps:
+        evaluated += 1
         success = (goal_entry + (continuing @ (success * not_goal)).reshape(shape)).max(axis=1)
         returns = (reward + (continuing @ returns).reshape(shape)).max(axis=1)
-    return Evaluation(float(model.start @ success), float(model.start @ returns))
+        alive = (continuing @ alive).reshape(shape).max(axis=1)
+        if model.start @ alive < NEGLIGIBLE_MASS:
+            break
+    return Evaluation(float(model.start @ success), float(model.start @ returns), evaluated)
 
 
 def evaluate_many_exact(
@@ -211,9 +227,13 @@ def evaluate_many_exact(
         not_goal = np.tile(~model.goal, count)
         success = np.zeros(count * n_states)
         returns = np.zeros(count * n_states)
+        alive = np.ones(count * n_states)
         for _ in range(int(horizon)):
             success = goal_entry + p_pi @ (success * not_goal)
             returns = reward + p_pi @ returns
+            alive = p_pi @ alive
+            if (alive.reshape(count, n_states) @ model.start).max() < NEGLIGIBLE_MASS:
+                break
         values = np.stack(
             [success.reshape(count, n_states) @ model.start, returns.reshape(count, n_states) @ model.start]
         )

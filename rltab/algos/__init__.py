@@ -1,10 +1,10 @@
 """Tabular TD control on SB3's BaseAlgorithm: the config names map to the classes here."""
 
-import json
 import zipfile
 from pathlib import Path
 from typing import Any
 
+from rltab.algos import model_file
 from rltab.algos.base import TabularAlgorithm
 from rltab.algos.double_q import DoubleQLearning
 from rltab.algos.expected_sarsa import ExpectedSARSA
@@ -23,20 +23,22 @@ ALGORITHMS_BY_CLASS = {cls.__name__: cls for cls in ALGORITHMS.values()}
 
 
 def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
-    """Load any rltab model file, whichever algorithm saved it; a bad file is a one-line ``RltabError``."""
+    """Load any rltab model file, whichever algorithm saved it, without running anything from it.
+
+    The archive is checked before SB3 reads it (``rltab.algos.model_file``): a file that is not a model rltab
+    wrote, or that carries a pickled field rltab does not write, is a one-line ``RltabError``. An error after
+    that check is not the file's and is not reported as one.
+    """
     path = Path(path)
     if not path.is_file():
         raise RltabError(f"{path}: no such model file")
     try:
-        with zipfile.ZipFile(path) as archive:  # SB3 keeps the constructor data as JSON in "data"
-            name = json.loads(archive.read("data"))["algorithm"]
-        return ALGORITHMS_BY_CLASS[name].load(path, env=env, device="cpu")
-    except zipfile.BadZipFile:
-        raise RltabError(f"{path}: not a model file (not a zip archive)") from None
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise RltabError(f"{path}: not a model saved by rltab (missing or unreadable {exc})") from None
-    except Exception as exc:  # a damaged archive can fail anywhere in torch or SB3
-        raise RltabError(f"{path}: the model file is damaged ({type(exc).__name__}: {exc})") from None
+        cls, custom_objects = model_file.check(path, ALGORITHMS_BY_CLASS)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError) as exc:
+        raise RltabError(f"{path}: not a readable model file ({type(exc).__name__}: {exc})") from None
+    except RltabError as exc:
+        raise RltabError(f"{path}: {exc}") from None
+    return cls.load(path, env=env, device="cpu", custom_objects=custom_objects)
 
 
 __all__ = [

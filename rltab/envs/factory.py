@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import warnings
 
 import gymnasium as gym
 
 import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab.config import EnvConfig
 from rltab.errors import ConfigError, RltabError
-from rltab.model import TabularModel, check_tabular, from_env
+from rltab.model import DENSE_LIMIT, TabularModel, check_tabular, from_env
 
 
 def _reason(exc: BaseException) -> str:
@@ -21,19 +22,45 @@ def _reason(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
-def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> gym.Env:
-    """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key."""
-    module, _, name = config.id.rpartition(":")
-    if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
+TRAINING_RENDER_MODES = (None, "ansi")  # any other mode draws every step (a window at 4 fps, or images)
+
+
+def import_env_modules(modules: list[str], source: str, key: str, trusted: bool) -> None:
+    """Import the modules that register user envs. Every import a config asks for goes through here, so a
+    file from someone else (a run directory, a model) imports nothing unless the user says they trust it."""
+    for module in modules:
+        if not trusted:
+            raise ConfigError(
+                source,
+                key,
+                f"names the module {module!r} to import; rltab imports no module named by a run or model file "
+                "unless you pass --allow-import (only for files you trust)",
+            )
         try:
             importlib.import_module(module)
         except Exception as exc:
-            raise ConfigError(source, "env.id", f"cannot import {module!r} for {name!r}: {_reason(exc)}") from None
+            raise ConfigError(source, key, f"cannot import {module!r}: {_reason(exc)}") from None
+
+
+def make_env(config: EnvConfig, source: str, render_mode: str | None = None, trusted: bool = True) -> gym.Env:
+    """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key.
+
+    ``trusted=False`` (a file from someone else) refuses to import the module of a ``module:Env`` id.
+    """
+    module, _, name = config.id.rpartition(":")
+    if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
+        import_env_modules([module], source, "env.id", trusted)
     if name not in gym.registry:
         close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         raise ConfigError(source, "env.id", f"unknown environment {config.id!r}{hint}")
     kwargs = dict(config.kwargs)
+    if kwargs.get("render_mode") not in TRAINING_RENDER_MODES:
+        warnings.warn(
+            f"{source}: env.kwargs.render_mode {kwargs.pop('render_mode')!r} is ignored: rltab steps its envs "
+            "without rendering (only 'ansi' is kept)",
+            stacklevel=2,
+        )
     if config.max_episode_steps is not None:
         kwargs["max_episode_steps"] = config.max_episode_steps
     if render_mode is not None:
@@ -52,9 +79,42 @@ def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> 
     return env
 
 
-def make_model(config: EnvConfig, source: str) -> tuple[gym.Env, TabularModel]:
-    """Build one env from the config and extract its exact model."""
-    env = make_env(config, source)
+def _model_bytes(n_states: int, n_actions: int, per_pair: float) -> float:
+    """Peak bytes of ``from_env`` and the model's matrices: per transition the Python tuples read from P
+    (about 150 B), the flat arrays (40 B) and two sparse matrices (32 B); per pair the offsets and the
+    (S, A) tables; two dense matrices where they are small enough to be dense."""
+    pairs = n_states * n_actions
+    dense = pairs * n_states
+    return pairs * per_pair * 222 + pairs * 40 + (2 * 8 * dense if dense <= DENSE_LIMIT else 0)
+
+
+def _check_memory(env: gym.Env, config: EnvConfig, source: str) -> None:
+    """Estimate the model's memory from the env's spaces and a sample of its P table; refuse what won't fit."""
+    n_states, n_actions = int(env.observation_space.n), int(env.action_space.n)
+    table = getattr(env.unwrapped, "P", None)
+    sample = [table.get(s, {}) for s in range(0, n_states, max(1, n_states // 100))] if isinstance(table, dict) else []
+    lengths = [len(row.get(a) or ()) for row in sample for a in range(n_actions)] or [1]
+    per_pair = max(1.0, sum(lengths) / len(lengths))
+    needed = _model_bytes(n_states, n_actions, per_pair)
+    limit = config.max_memory_mb * 1024**2
+    if needed > limit:
+        raise ConfigError(
+            source,
+            "env.max_memory_mb",
+            f"the model of {config.id} needs about {needed / 1024**2:,.0f} MiB ({n_states:,} states x {n_actions} "
+            f"actions x {per_pair:.1f} transitions); the limit is {config.max_memory_mb:,} MiB: raise "
+            "env.max_memory_mb to build it anyway",
+        )
+
+
+def make_model(config: EnvConfig, source: str, trusted: bool = True) -> tuple[gym.Env, TabularModel]:
+    """Build one env from the config and extract its exact model (after checking it fits in memory)."""
+    env = make_env(config, source, trusted=trusted)
+    try:
+        _check_memory(env, config, source)
+    except ConfigError:
+        env.close()
+        raise
     try:
         model = from_env(env, config.id)
     except RltabError as exc:

@@ -2,24 +2,52 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from rltab import display, planning
-from rltab.config import EnvConfig, EvalConfig, load_config
+from rltab.config import MAX_EVAL_EPISODES, SEED_LIMIT, EnvConfig, EvalConfig, load_config
 from rltab.envs.factory import make_model
 from rltab.errors import RltabError
 from rltab.evaluation import report
+from rltab.rundir import is_incomplete
 
 
-def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
-    """Evaluate ``RUN_DIR`` (its model.zip and config.yaml) or a bare ``MODEL.zip`` (its saved env spec)."""
+def _env_config(spec: object, source: str) -> EnvConfig:
+    """The env a model file names, checked like a config's ``env`` section (a tampered spec is one line)."""
+    if not isinstance(spec, dict):
+        raise RltabError(f"{source}: the model's env spec is not a mapping")
+    fields = {key: spec.get(key) for key in ("id", "kwargs", "max_episode_steps")}
+    try:
+        return EnvConfig.model_validate(fields)
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        where = ".".join(str(part) for part in error["loc"])
+        raise RltabError(f"{source}: the model's env spec has a bad {where}: {error['msg']}") from None
+
+
+def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = False) -> dict:
+    """Evaluate ``RUN_DIR`` (its model.zip and config.yaml) or a bare ``MODEL.zip`` (its saved env spec).
+
+    Nothing named inside the files is imported unless ``allow_import`` (``--allow-import``).
+    """
     from rltab.algos import load_model
 
-    if episodes < 1:
-        raise RltabError(f"--episodes: must be at least 1, got {episodes}")
+    if not 1 <= episodes <= MAX_EVAL_EPISODES:
+        raise RltabError(f"--episodes: allowed: an integer in [1, {MAX_EVAL_EPISODES:_}], got {episodes}")
+    if not 0 <= seed < SEED_LIMIT:
+        raise RltabError(f"--seed: allowed: an integer in [0, {SEED_LIMIT - 1}], got {seed}")
     path = Path(target)
     run_config = None
     if path.is_dir():
+        if is_incomplete(path):
+            print(
+                f"Warning: {target} is an incomplete run (it was killed, ran out of disk or is still running); "
+                "its files may be from before the end",
+                file=sys.stderr,
+            )
         if (path / "config.yaml").is_file():
             run_config = load_config(path / "config.yaml")
         path = path / "model.zip"
@@ -29,12 +57,10 @@ def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
     if run_config is not None:
         env_config, source, horizon = run_config.env, str(Path(target) / "config.yaml"), run_config.eval.horizon
     elif algorithm.env_spec is not None:
-        spec = algorithm.env_spec
-        env_config = EnvConfig(id=spec["id"], kwargs=spec["kwargs"], max_episode_steps=spec["max_episode_steps"])
-        source, horizon = str(path), EvalConfig().horizon
+        env_config, source, horizon = _env_config(algorithm.env_spec, str(path)), str(path), EvalConfig().horizon
     else:
         raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
-    env, model = make_model(env_config, source)
+    env, model = make_model(env_config, source, trusted=allow_import)
     if (model.n_states, model.n_actions) != algorithm.q_tables.shape[1:]:
         raise RltabError(f"{path}: the model's table does not fit {env_config.id}'s spaces")
     horizon = model.time_limit or horizon

@@ -40,7 +40,9 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
         raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
     base_seed = config.train.seed
     if base_seed + seeds > SEED_LIMIT:
-        raise ConfigError(config_path, "train.seed", f"seeds {base_seed}..{base_seed + seeds - 1} pass {SEED_LIMIT - 1}")
+        raise ConfigError(
+            config_path, "train.seed", f"seeds {base_seed}..{base_seed + seeds - 1} pass {SEED_LIMIT - 1}"
+        )
     every = max(1, config.train.episodes // CURVE_POINTS)
     run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
     try:
