@@ -49,6 +49,8 @@ def create_run_dir(out: str | None, base: str, stem: str) -> Path:
         path = Path(out)
         if path.exists() and not path.is_dir():
             raise RltabError(f"--out {out}: is a file, not a directory; rltab never overwrites anything")
+        if (path / INCOMPLETE).exists():
+            raise RltabError(f"--out {out}: another run has claimed this directory; rltab never overwrites a run")
         if path.exists() and any(path.iterdir()):
             raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
         try:
@@ -103,9 +105,9 @@ def saving(run_dir: Path) -> Iterator[None]:
         try:
             yield
         except OSError as exc:
-            name = Path(exc.filename).name if exc.filename else "its files"
+            name = f" ({Path(exc.filename).name.removesuffix(PARTIAL)})" if exc.filename else ""
             raise RltabError(
-                f"{run_dir}: cannot save {name}: {exc.strerror or exc}; the run is marked {INCOMPLETE}"
+                f"{run_dir}: cannot save the run{name}: {exc.strerror or exc}; the run is marked {INCOMPLETE}"
             ) from None
 
 

@@ -8,7 +8,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -132,16 +131,18 @@ def test_ctrl_c_saves_the_model_and_a_valid_recording(tmp_path, engine):
     out = tmp_path / "run"
     process = subprocess.Popen(
         [sys.executable, "-m", "rltab", "train", "configs/frozenlake.yaml", "--out", str(out),
-         "--set", "train.episodes=100000000", "--set", f"algo.engine={engine}", "--set", "eval.every=50000"],
+         "--set", "train.episodes=100000000", "--set", f"algo.engine={engine}", "--set", "eval.every=2000"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert process.stdout is not None
-    for line in process.stdout:
-        if line.startswith("Training:"):
+    printed = []
+    for line in process.stdout:  # the first evaluation is printed from inside learn: training is under way
+        printed.append(line)
+        if line.startswith("  Episode "):
             break
-    time.sleep(2.0)
     process.send_signal(signal.SIGINT)
-    stdout, stderr = process.communicate(timeout=120)
+    stdout, stderr = process.communicate(timeout=600)
+    stdout = "".join(printed) + stdout
     assert process.returncode == 130, stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True and summary["timesteps"] > 0

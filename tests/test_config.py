@@ -141,7 +141,8 @@ def test_set_does_not_touch_its_input():
         ),
         (
             "env.bogus.x=3",
-            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps, max_memory_mb (--set env.bogus.x=3)",
+            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps, max_memory_mb "
+            "(--set env.bogus.x=3)",
         ),
         ("solve.gamma.x=3", "solve.gamma: takes a single value, not sub-keys (--set solve.gamma.x=3)"),
         (
@@ -181,7 +182,8 @@ def test_set_errors(tmp_path, override, expected):
         ("train: {episodes: -5}\n", "train.episodes: got -5; allowed: an integer in [1, 1_000_000_000]"),
         ("train: {episodes: 2.5}\n", "train.episodes: got 2.5; allowed: an integer in [1, 1_000_000_000]"),
         ("train: {episodes: many}\n", "train.episodes: got 'many'; allowed: an integer in [1, 1_000_000_000]"),
-        ("train: {episodes: yes}\n", "train.episodes: got True; allowed: an integer in [1, 1_000_000_000]"),  # YAML 1.1 boolean
+        # YAML 1.1 boolean:
+        ("train: {episodes: yes}\n", "train.episodes: got True; allowed: an integer in [1, 1_000_000_000]"),
         ("algo: {gamma: true}\n", "algo.gamma: got True; allowed: a number in [0, 1]"),
         ("train: {seed: 1}\n", "train: give 'episodes' or 'timesteps'"),
         ("env: {id: FrozenLake-v1, n_envs: 0}\n", "env.n_envs: got 0; allowed: an integer in [1, 256]"),

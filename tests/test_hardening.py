@@ -1,0 +1,372 @@
+"""Hostile input and rough endings: crafted model files, signals at every stage, shared and full disks, huge
+values. Every case ends with one line and exit status 2, or a saved run; never a traceback or a hang."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import zipfile
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+from rerun.chunk import RrdReader
+
+from rltab.algos import QLearning, TabularAlgorithm, load_model
+from rltab.errors import RltabError
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT = 600  # generous: a busy machine is slow, and no test waits for a fixed time
+
+
+def rltab(*args: str, cwd: Path = ROOT, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rltab", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+        check=False,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def one_line_error(result: subprocess.CompletedProcess) -> str:
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rltab: error: "), result.stderr
+    return lines[0]
+
+
+# ------------------------------------------------------------------------------------------------ model files
+class _CreatesFile:
+    """A pickle that creates a file when unpickled: the shape of a real attack (any callable would do)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self) -> tuple:
+        return (open, (str(self.path), "w"))
+
+
+@pytest.fixture(scope="module")
+def model_zip(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("model") / "model.zip"
+    model = QLearning("TabularPolicy", gym.make("FrozenLake-v1"), seed=0)
+    model.learn(total_timesteps=200)
+    model.save(path)
+    return path
+
+
+def tampered(source: Path, target: Path, change) -> Path:
+    """A copy of ``source`` whose ``data`` JSON went through ``change``."""
+    with zipfile.ZipFile(source) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    change(data)
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(target, "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+    return target
+
+
+def pickled(obj: object) -> dict[str, str]:
+    return {":type:": "<class 'object'>", ":serialized:": base64.b64encode(pickle.dumps(obj)).decode()}
+
+
+@pytest.mark.parametrize("field", ["_rng", "_last_obs", "ep_info_buffer", "an_extra_field"])
+def test_a_crafted_pickle_in_a_model_never_runs(model_zip, tmp_path, field):
+    marker = tmp_path / "pwned"
+    bad = tampered(model_zip, tmp_path / "model.zip", lambda data: data.update({field: pickled(_CreatesFile(marker))}))
+    with pytest.raises(RltabError, match="refused"):
+        load_model(bad)
+    assert not marker.exists()
+    line = one_line_error(rltab("eval", str(bad), "--episodes", "5"))
+    assert str(bad) in line and "refused" in line
+    assert not marker.exists()
+    QLearning.load(bad)  # SB3's own load trusts the file: it runs the payload, so the test above means something
+    assert marker.exists()
+
+
+def test_pickled_spaces_and_class_are_rebuilt_from_plain_fields(model_zip, tmp_path):
+    marker = tmp_path / "pwned"
+
+    def change(data: dict) -> None:
+        for field in ("observation_space", "policy_class", "lr_schedule"):
+            data[field] = {**data[field], ":serialized:": pickled(_CreatesFile(marker))[":serialized:"]}
+
+    model = load_model(tampered(model_zip, tmp_path / "model.zip", change))
+    assert not marker.exists()
+    assert model.observation_space == gym.spaces.Discrete(16) and model.lr_schedule(1.0) == 0.1
+    assert model.q_tables.tolist() == load_model(model_zip).q_tables.tolist()
+
+
+def test_a_model_loads_the_same_through_the_safe_path(model_zip):
+    safe, plain = load_model(model_zip), QLearning.load(model_zip)
+    assert safe.q_tables.tolist() == plain.q_tables.tolist()
+    assert safe._rng.random() == plain._rng.random()
+    assert list(safe.ep_info_buffer) == list(plain.ep_info_buffer) and safe.num_timesteps == plain.num_timesteps
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d["env_spec"].update(max_episode_steps=-5), "max_episode_steps"),
+        (lambda d: d["env_spec"].update(max_episode_steps="soon"), "max_episode_steps"),
+        (lambda d: d.update(env_spec=[1, 2]), "env spec"),
+        (lambda d: d["observation_space"].update(n="16; rm"), "observation_space"),
+        (lambda d: d.update(predict=1), "'predict'"),
+        (lambda d: d.update(env="FrozenLake-v1"), "'env'"),
+        (lambda d: d.update(learning_rate="fast"), "learning_rate"),
+    ],
+)
+def test_a_tampered_model_is_one_line(model_zip, tmp_path, change, message):
+    line = one_line_error(rltab("eval", str(tampered(model_zip, tmp_path / "model.zip", change)), "--episodes", "5"))
+    assert message in line
+
+
+def test_a_bug_while_loading_is_not_called_a_damaged_file(model_zip, monkeypatch):
+    def broken(self: TabularAlgorithm) -> None:
+        raise AttributeError("a bug in rltab")
+
+    monkeypatch.setattr(TabularAlgorithm, "_setup_model", broken)
+    with pytest.raises(AttributeError, match="a bug in rltab"):
+        load_model(model_zip)
+
+
+def test_eval_imports_no_module_a_model_names_unless_allowed(model_zip, tmp_path):
+    marker = tmp_path / "imported"
+    (tmp_path / "evil_env_module.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    bad = tampered(model_zip, tmp_path / "model.zip", lambda d: d["env_spec"].update(id="evil_env_module:Evil-v0"))
+    env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    line = one_line_error(rltab("eval", str(bad), "--episodes", "5", env=env))
+    assert "--allow-import" in line and "evil_env_module" in line and not marker.exists()
+    allowed = rltab("eval", str(bad), "--episodes", "5", "--allow-import", env=env)
+    assert marker.exists()  # the user vouched for it: imported (the env itself does not exist)
+    assert "unknown environment" in one_line_error(allowed)
+
+
+# ------------------------------------------------------------------------------------------------ signals
+def interrupt(args: list[str], wait_for: str, sig: int, hook: str = "", again: bool = False):
+    """Start ``rltab``, wait for a line starting with ``wait_for`` (stdout or stderr), send ``sig`` (twice with
+    ``again``) and return (exit status, everything printed)."""
+    env = {**os.environ, "RLTAB_TEST_PAUSE": hook} if hook else os.environ
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rltab", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    assert process.stdout is not None
+    printed = []
+    for line in process.stdout:
+        printed.append(line)
+        if line.startswith(wait_for):
+            break
+    process.send_signal(sig)
+    if again:
+        process.send_signal(sig)
+    rest, _ = process.communicate(timeout=TIMEOUT)
+    return process.returncode, "".join(printed) + rest
+
+
+TRAIN = ["train", "configs/frozenlake.yaml", "--set", "train.episodes=100000000", "--set", "eval.every=2000"]
+STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_at_start_up_exits_quietly(tmp_path, sig):
+    status, printed = interrupt([*TRAIN, "--out", str(tmp_path / "run")], "rltab-test: at startup", sig, "startup")
+    assert status == STATUS[sig] and "Traceback" not in printed
+    assert printed.splitlines()[-1] == "rltab: interrupted"
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    ("stage", "sig", "wait_for", "hook", "engine"),
+    [
+        ("training", signal.SIGTERM, "  Episode ", "", "python"),
+        ("training", signal.SIGTERM, "  Episode ", "", "compiled"),
+        ("final evaluation", signal.SIGINT, "rltab-test: at final-evaluation", "final-evaluation", "compiled"),
+        ("final evaluation", signal.SIGTERM, "rltab-test: at final-evaluation", "final-evaluation", "compiled"),
+    ],
+)
+def test_a_signal_during_a_run_saves_it_whole(tmp_path, stage, sig, wait_for, hook, engine):
+    out = tmp_path / "run"
+    args = [*TRAIN, "--out", str(out), "--set", f"algo.engine={engine}"]
+    if hook:
+        args += ["--set", "train.episodes=3000"]
+    status, printed = interrupt(args, wait_for, sig, hook)
+    assert status == STATUS[sig] and "Traceback" not in printed, printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["interrupted"] is True
+    assert summary["engine"] == engine and summary["timesteps"] > 0
+    assert ("final_evaluation" in summary) == (stage == "final evaluation")
+    assert not (out / "INCOMPLETE").exists() and sorted(p.name for p in out.iterdir()) == [
+        "config.yaml", "model.zip", "progress.csv", "recording.rrd", "summary.json"
+    ]  # fmt: skip
+    assert load_model(out / "model.zip").num_timesteps == summary["timesteps"]
+    RrdReader(out / "recording.rrd").store()  # raises unless the file is whole (footer written)
+    assert printed.rstrip().endswith(f"Run saved to {out}")
+
+
+def test_signals_while_saving_wait_until_the_files_are_whole(tmp_path):
+    out = tmp_path / "run"
+    args = [*TRAIN, "--out", str(out), "--set", "train.episodes=2000"]
+    status, printed = interrupt(args, "rltab-test: at saving", signal.SIGTERM, "saving", again=True)
+    assert status == 143 and "Traceback" not in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "complete" and summary["episodes"] == 2000  # training had finished
+    assert load_model(out / "model.zip").greedy_policy().tolist() == summary["policy"]
+    RrdReader(out / "recording.rrd").store()
+    assert not (out / "INCOMPLETE").exists()
+
+
+# ------------------------------------------------------------------------------------------------ run directories
+def test_exactly_one_of_many_runs_claims_a_shared_out(tmp_path):
+    out = str(tmp_path / "shared")
+    with ThreadPoolExecutor(6) as pool:
+        results = list(pool.map(lambda _: rltab("solve", "configs/grid3.yaml", "--out", out), range(6)))
+    winners = [r for r in results if r.returncode == 0]
+    assert len(winners) == 1
+    for loser in results:
+        if loser.returncode != 0:
+            assert "rltab never overwrites a run" in one_line_error(loser)
+    assert json.loads((tmp_path / "shared" / "summary.json").read_text())["status"] == "complete"
+    assert sorted(p.name for p in (tmp_path / "shared").iterdir()) == ["config.yaml", "recording.rrd", "summary.json"]
+
+
+def test_a_directory_claimed_by_another_run_is_refused_and_eval_says_a_run_is_incomplete(tmp_path, model_zip):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "INCOMPLETE").write_text("another run\n")
+    assert "another run has claimed" in one_line_error(rltab("solve", "configs/grid3.yaml", "--out", str(run)))
+    (run / "model.zip").write_bytes(model_zip.read_bytes())
+    result = rltab("eval", str(run), "--episodes", "5")
+    assert result.returncode == 0 and "incomplete run" in result.stderr
+
+
+@pytest.fixture
+def tiny_disk(tmp_path) -> Iterator[Path]:
+    """A real 300 KiB filesystem (tmpfs), so writes fail with ENOSPC as on a full disk."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(mount)], capture_output=True)
+    if made.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_full_disk_is_one_error_and_leaves_the_run_marked_incomplete(tiny_disk):
+    out = tiny_disk / "run"
+    result = rltab("train", "configs/frozenlake.yaml", "--out", str(out), "--quiet")
+    assert result.returncode == 2 and "Traceback" not in result.stderr and "Run saved" not in result.stdout
+    errors = [line for line in result.stderr.splitlines() if line.startswith("rltab: error:")]
+    assert len(errors) == 1 and "No space left on device" in errors[0] and "INCOMPLETE" in errors[0]
+    assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
+    assert not (out / "model.zip").exists() and not (out / "recording.rrd").exists()
+
+
+# ------------------------------------------------------------------------------------------------ bounded work
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("a: &a [1,1,1,1,1,1,1,1,1]\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\nc: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]\n"
+         "d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\ne: [*d,*d,*d,*d,*d,*d,*d,*d,*d]\n", "expands to more than"),
+        ("env: " + "[" * 5000 + "]" * 5000 + "\n", "nested more than"),
+        ("env: {id: FrozenLake-v1}\ntrain: {episodes: " + "9" * 5000 + "}\n", "a number too long"),
+        ("env: &e {id: FrozenLake-v1, kwargs: {x: *e}}\n", "recursive"),
+        ("env: {id: FrozenLake-v1}\nname: " + "x" * 300_000 + "\n", "at most 256 KiB"),
+        ("env: {id: FrozenLake-v1, max_episode_steps: 1000000000}\n", "env.max_episode_steps"),
+        ("env: {id: FrozenLake-v1}\neval: {horizon: 9223372036854775808}\n", "eval.horizon"),
+        ("env: {id: FrozenLake-v1}\neval: {episodes: 9223372036854775808}\n", "eval.episodes"),
+        ("env: {id: FrozenLake-v1}\ntrain: {episodes: 1000000000000000000000000000000}\n", "train.episodes"),
+        ("env: {id: FrozenLake-v1}\ntrain: {episodes: 10, seed: 4294967296}\n", "train.seed"),
+        ("env: {id: FrozenLake-v1}\ntrain: {episodes: 10, seed: -1}\n", "train.seed"),
+    ],
+    ids=["alias-bomb", "deep", "digits", "recursive", "big", "steps", "horizon", "episodes", "budget", "seed", "neg"],
+)  # fmt: skip
+def test_hostile_configs_are_one_line(tmp_path, text, message):
+    config = tmp_path / "hostile.yaml"
+    config.write_text(text)
+    line = one_line_error(rltab("train", str(config), "--out", str(tmp_path / "run")))
+    assert message in line and len(line) < 400
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("special", ["fifo", "/dev/zero"])
+def test_a_config_that_is_not_a_file_is_refused_at_once(tmp_path, special):
+    path = tmp_path / "fifo.yaml"
+    if special == "fifo":
+        os.mkfifo(path)
+    else:
+        path = Path(special)
+    assert "not a regular file" in one_line_error(rltab("solve", str(path)))
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "configs/grid3_qlearning.yaml", "--seed", "4294967296"],
+        ["train", "configs/grid3_qlearning.yaml", "--seed", "-1"],
+        ["sweep", "configs/frozenlake.yaml", "--seed", "4294967295", "--seeds", "2"],
+        ["sweep", "configs/frozenlake.yaml", "--seed", "-3"],
+        ["eval", "runs/none", "--seed", "-1"],
+        ["eval", "runs/none", "--seed", str(2**32)],
+    ],
+)
+def test_seeds_outside_32_bits_are_one_line(tmp_path, args):
+    assert "seed" in one_line_error(rltab(*args, cwd=ROOT))
+
+
+def test_a_model_too_big_for_the_memory_limit_is_refused_with_the_estimate(tmp_path):
+    layout = ['"' + "." * 60 + '"'] * 60
+    config = tmp_path / "big.yaml"
+    config.write_text(f"env: {{id: rltab/GridWorld-v0, kwargs: {{layout: [{', '.join(layout)}]}}, max_memory_mb: 1}}\n")
+    line = one_line_error(rltab("solve", str(config), "--out", str(tmp_path / "run")))
+    assert "3,600 states x 4 actions" in line and "env.max_memory_mb" in line
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_render_mode_that_draws_is_ignored_with_a_warning(tmp_path):
+    result = rltab(
+        "train", "configs/frozenlake.yaml", "--out", str(tmp_path / "run"), "--no-rerun",
+        "--set", "train.episodes=20", "--set", "env.kwargs.render_mode=human",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "render_mode 'human' is ignored" in result.stderr
+
+
+def test_non_finite_results_are_written_as_strict_json(tmp_path):
+    config = tmp_path / "huge.yaml"
+    config.write_text(
+        "env: {id: rltab/GridWorld-v0, kwargs: {layout: ['S.G'], rewards: {G: 1.0e308, '.': 1.0e308}},"
+        " max_episode_steps: 20}\nalgo: {gamma: 0.5}\n"
+    )
+    result = rltab("solve", str(config), "--out", str(tmp_path / "run"), "--no-rerun")
+    assert result.returncode == 0, result.stderr
+    text = (tmp_path / "run" / "summary.json").read_text()
+    summary = json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in summary.json"))
+    replaced = summary["non_finite"]["keys"]
+    assert replaced and all(summary_value(summary, key) is None for key in replaced)
+
+
+def summary_value(summary: dict, key: str) -> object:
+    value: object = summary
+    for part in key.replace("[", ".").replace("]", "").split("."):
+        value = value[int(part)] if isinstance(value, list) else value[part]  # type: ignore[index]
+    return value
