@@ -4,6 +4,8 @@ values. Every case ends with one line and exit status 2, or a saved run; never a
 from __future__ import annotations
 
 import base64
+import contextlib
+import io
 import json
 import os
 import pickle
@@ -20,6 +22,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from rltab.algos import QLearning, TabularAlgorithm, load_model
+from rltab.cli import main
 from rltab.errors import RltabError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +39,14 @@ def rltab(*args: str, cwd: Path = ROOT, env: dict[str, str] | None = None) -> su
         check=False,
         env={**os.environ, **(env or {})},
     )
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    """``rltab ARGS`` in this process: the command's own code path, without starting Python each time."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        status = main([str(ROOT / arg) if arg.startswith("configs/") else arg for arg in args])
+    return subprocess.CompletedProcess(args, status, out.getvalue(), err.getvalue())
 
 
 def one_line_error(result: subprocess.CompletedProcess) -> str:
@@ -90,7 +101,7 @@ def test_a_crafted_pickle_in_a_model_never_runs(model_zip, tmp_path, field):
     with pytest.raises(RltabError, match="refused"):
         load_model(bad)
     assert not marker.exists()
-    line = one_line_error(rltab("eval", str(bad), "--episodes", "5"))
+    line = one_line_error(cli("eval", str(bad), "--episodes", "5"))
     assert str(bad) in line and "refused" in line
     assert not marker.exists()
     QLearning.load(bad)  # SB3's own load trusts the file: it runs the payload, so the test above means something
@@ -130,7 +141,7 @@ def test_a_model_loads_the_same_through_the_safe_path(model_zip):
     ],
 )
 def test_a_tampered_model_is_one_line(model_zip, tmp_path, change, message):
-    line = one_line_error(rltab("eval", str(tampered(model_zip, tmp_path / "model.zip", change)), "--episodes", "5"))
+    line = one_line_error(cli("eval", str(tampered(model_zip, tmp_path / "model.zip", change)), "--episodes", "5"))
     assert message in line
 
 
@@ -233,6 +244,15 @@ def test_signals_while_saving_wait_until_the_files_are_whole(tmp_path):
     assert not (out / "INCOMPLETE").exists()
 
 
+def test_a_killed_run_is_visibly_incomplete(tmp_path):
+    out = tmp_path / "run"
+    status, _ = interrupt([*TRAIN, "--out", str(out)], "  Episode ", signal.SIGKILL)
+    assert status == -signal.SIGKILL
+    assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
+    result = cli("eval", str(out))
+    assert result.returncode == 2 and "incomplete run" in result.stderr
+
+
 # ------------------------------------------------------------------------------------------------ run directories
 def test_exactly_one_of_many_runs_claims_a_shared_out(tmp_path):
     out = str(tmp_path / "shared")
@@ -251,9 +271,9 @@ def test_a_directory_claimed_by_another_run_is_refused_and_eval_says_a_run_is_in
     run = tmp_path / "run"
     run.mkdir()
     (run / "INCOMPLETE").write_text("another run\n")
-    assert "another run has claimed" in one_line_error(rltab("solve", "configs/grid3.yaml", "--out", str(run)))
+    assert "another run has claimed" in one_line_error(cli("solve", "configs/grid3.yaml", "--out", str(run)))
     (run / "model.zip").write_bytes(model_zip.read_bytes())
-    result = rltab("eval", str(run), "--episodes", "5")
+    result = cli("eval", str(run), "--episodes", "5")
     assert result.returncode == 0 and "incomplete run" in result.stderr
 
 
@@ -303,7 +323,7 @@ def test_a_full_disk_is_one_error_and_leaves_the_run_marked_incomplete(tiny_disk
 def test_hostile_configs_are_one_line(tmp_path, text, message):
     config = tmp_path / "hostile.yaml"
     config.write_text(text)
-    line = one_line_error(rltab("train", str(config), "--out", str(tmp_path / "run")))
+    line = one_line_error(cli("train", str(config), "--out", str(tmp_path / "run")))
     assert message in line and len(line) < 400
     assert not (tmp_path / "run").exists()
 
@@ -315,7 +335,7 @@ def test_a_config_that_is_not_a_file_is_refused_at_once(tmp_path, special):
         os.mkfifo(path)
     else:
         path = Path(special)
-    assert "not a regular file" in one_line_error(rltab("solve", str(path)))
+    assert "not a regular file" in one_line_error(cli("solve", str(path)))
 
 
 @pytest.mark.parametrize(
@@ -330,14 +350,30 @@ def test_a_config_that_is_not_a_file_is_refused_at_once(tmp_path, special):
     ],
 )
 def test_seeds_outside_32_bits_are_one_line(tmp_path, args):
-    assert "seed" in one_line_error(rltab(*args, cwd=ROOT))
+    assert "seed" in one_line_error(cli(*args))
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("9" * 5000, "a number too long"),
+        ("[&a [1,1,1,1,1,1,1,1,1,1], [*a,*a,*a,*a,*a,*a,*a,*a,*a,*a]]", "train.episodes"),
+        ("&a [*a]", "recursive"),
+        ("[" * 100 + "]" * 100, "nested more than"),
+        (str(2**63), "train.episodes"),
+    ],
+    ids=["digits", "aliases", "recursive", "deep", "int64"],
+)
+def test_hostile_set_values_are_one_line(tmp_path, value, message):
+    result = cli("train", "configs/grid3_qlearning.yaml", "--set", f"train.episodes={value}", "--out", str(tmp_path))
+    assert message in one_line_error(result)
 
 
 def test_a_model_too_big_for_the_memory_limit_is_refused_with_the_estimate(tmp_path):
     layout = ['"' + "." * 60 + '"'] * 60
     config = tmp_path / "big.yaml"
     config.write_text(f"env: {{id: rltab/GridWorld-v0, kwargs: {{layout: [{', '.join(layout)}]}}, max_memory_mb: 1}}\n")
-    line = one_line_error(rltab("solve", str(config), "--out", str(tmp_path / "run")))
+    line = one_line_error(cli("solve", str(config), "--out", str(tmp_path / "run")))
     assert "3,600 states x 4 actions" in line and "env.max_memory_mb" in line
     assert not (tmp_path / "run").exists()
 
@@ -351,13 +387,14 @@ def test_a_render_mode_that_draws_is_ignored_with_a_warning(tmp_path):
     assert "render_mode 'human' is ignored" in result.stderr
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # 1e308 rewards overflow on purpose
 def test_non_finite_results_are_written_as_strict_json(tmp_path):
     config = tmp_path / "huge.yaml"
     config.write_text(
         "env: {id: rltab/GridWorld-v0, kwargs: {layout: ['S.G'], rewards: {G: 1.0e308, '.': 1.0e308}},"
         " max_episode_steps: 20}\nalgo: {gamma: 0.5}\n"
     )
-    result = rltab("solve", str(config), "--out", str(tmp_path / "run"), "--no-rerun")
+    result = cli("solve", str(config), "--out", str(tmp_path / "run"), "--no-rerun")
     assert result.returncode == 0, result.stderr
     text = (tmp_path / "run" / "summary.json").read_text()
     summary = json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in summary.json"))

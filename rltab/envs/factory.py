@@ -25,7 +25,7 @@ def _reason(exc: BaseException) -> str:
 TRAINING_RENDER_MODES = (None, "ansi")  # any other mode draws every step (a window at 4 fps, or images)
 
 
-def import_env_modules(modules: list[str], source: str, key: str, trusted: bool) -> None:
+def import_env_modules(modules: list[str], source: str, key: str, trusted: bool, purpose: str = "") -> None:
     """Import the modules that register user envs. Every import a config asks for goes through here, so a
     file from someone else (a run directory, a model) imports nothing unless the user says they trust it."""
     for module in modules:
@@ -39,7 +39,7 @@ def import_env_modules(modules: list[str], source: str, key: str, trusted: bool)
         try:
             importlib.import_module(module)
         except Exception as exc:
-            raise ConfigError(source, key, f"cannot import {module!r}: {_reason(exc)}") from None
+            raise ConfigError(source, key, f"cannot import {module!r}{purpose}: {_reason(exc)}") from None
 
 
 def make_env(config: EnvConfig, source: str, render_mode: str | None = None, trusted: bool = True) -> gym.Env:
@@ -49,7 +49,7 @@ def make_env(config: EnvConfig, source: str, render_mode: str | None = None, tru
     """
     module, _, name = config.id.rpartition(":")
     if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
-        import_env_modules([module], source, "env.id", trusted)
+        import_env_modules([module], source, "env.id", trusted, purpose=f" for {name!r}")
     if name not in gym.registry:
         close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
