@@ -25,11 +25,19 @@ from rltab import signals
 from rltab.errors import RltabError
 
 INCOMPLETE = "INCOMPLETE"
+MIN_FREE_BYTES = 1024**2  # with less, Rerun's rec.save() was seen to block for good (64 KiB free)
 PARTIAL = ".partial"  # suffix of a file being written
 
 
-def _claim(path: Path, what: str) -> None:
-    """Create the marker exclusively; refuse when another run got there first."""
+def _claim(path: Path, what: str, created: bool) -> None:
+    """Check the free space, then create the marker exclusively; refuse when another run got there first."""
+    free = shutil.disk_usage(path).free
+    if free < MIN_FREE_BYTES:
+        if created:
+            path.rmdir()
+        raise RltabError(
+            f"{what}: only {free / 1024**2:.2f} MiB free on its disk; a run needs {MIN_FREE_BYTES // 1024**2} MiB"
+        )
     try:
         fd = os.open(path / INCOMPLETE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     except FileExistsError:
@@ -53,11 +61,12 @@ def create_run_dir(out: str | None, base: str, stem: str) -> Path:
             raise RltabError(f"--out {out}: another run has claimed this directory; rltab never overwrites a run")
         if path.exists() and any(path.iterdir()):
             raise RltabError(f"--out {out}: already exists and is not empty; rltab never overwrites a run")
+        created = not path.exists()
         try:
             path.mkdir(parents=True, exist_ok=True)  # an empty directory is fine; the marker decides who wins
         except OSError as exc:
             raise RltabError(f"--out {out}: cannot create the run directory: {exc.strerror or exc}") from None
-        _claim(path, f"--out {out}")
+        _claim(path, f"--out {out}", created)
         return path
     stamp = time.strftime("%Y%m%d-%H%M%S")
     root = Path(base)
@@ -73,7 +82,7 @@ def create_run_dir(out: str | None, base: str, stem: str) -> Path:
             continue
         except OSError as exc:
             raise RltabError(f"{path}: cannot create the run directory: {exc.strerror or exc}") from None
-        _claim(path, str(path))
+        _claim(path, str(path), created=True)
         return path
     raise RltabError(f"{root}: cannot find a free run directory name for {stem}-{stamp}")
 
@@ -97,18 +106,20 @@ def _write(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def save_error(run_dir: Path, exc: OSError) -> RltabError:
+    """A write error (a full disk, a read-only directory) as one line; the run stays marked incomplete."""
+    name = f" ({Path(exc.filename).name.removesuffix(PARTIAL)})" if exc.filename else ""
+    return RltabError(f"{run_dir}: cannot save the run{name}: {exc.strerror or exc}; the run is marked {INCOMPLETE}")
+
+
 @contextmanager
 def saving(run_dir: Path) -> Iterator[None]:
-    """Save files whole: signals wait until the block ends, and a write error (a full disk, a read-only
-    directory) is one line that leaves the directory marked incomplete."""
+    """Save files whole: signals wait until the block ends, and a write error is one line."""
     with signals.deferred():
         try:
             yield
         except OSError as exc:
-            name = f" ({Path(exc.filename).name.removesuffix(PARTIAL)})" if exc.filename else ""
-            raise RltabError(
-                f"{run_dir}: cannot save the run{name}: {exc.strerror or exc}; the run is marked {INCOMPLETE}"
-            ) from None
+            raise save_error(run_dir, exc) from None
 
 
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:

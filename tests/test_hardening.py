@@ -9,6 +9,7 @@ import io
 import json
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from rerun.chunk import RrdReader
 from rltab.algos import QLearning, TabularAlgorithm, load_model
 from rltab.cli import main
 from rltab.errors import RltabError
+from rltab.rundir import MIN_FREE_BYTES
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 600  # generous: a busy machine is slow, and no test waits for a fixed time
@@ -278,11 +280,11 @@ def test_a_directory_claimed_by_another_run_is_refused_and_eval_says_a_run_is_in
 
 
 @pytest.fixture
-def tiny_disk(tmp_path) -> Iterator[Path]:
-    """A real 300 KiB filesystem (tmpfs), so writes fail with ENOSPC as on a full disk."""
+def small_disk(tmp_path) -> Iterator[Path]:
+    """A real 8 MiB filesystem (tmpfs), so writes fail with ENOSPC as on a full disk."""
     mount = tmp_path / "disk"
     mount.mkdir()
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(mount)], capture_output=True)
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mount)], capture_output=True)
     if made.returncode != 0:
         pytest.skip("cannot mount a tmpfs here")
     try:
@@ -291,14 +293,28 @@ def tiny_disk(tmp_path) -> Iterator[Path]:
         subprocess.run(["umount", str(mount)], check=True)
 
 
-def test_a_full_disk_is_one_error_and_leaves_the_run_marked_incomplete(tiny_disk):
-    out = tiny_disk / "run"
-    result = rltab("train", "configs/frozenlake.yaml", "--out", str(out), "--quiet")
+def fill(disk: Path, leave: int) -> None:
+    """Leave ``leave`` bytes free on ``disk``."""
+    with open(disk / "filler", "wb") as filler:
+        filler.write(b"\0" * (shutil.disk_usage(disk).free - leave))
+
+
+def test_a_full_disk_is_one_error_and_leaves_the_run_marked_incomplete(small_disk):
+    fill(small_disk, MIN_FREE_BYTES + 100 * 1024)  # room to start, not for the recording and the model
+    out = small_disk / "run"
+    result = rltab("train", "configs/frozenlake.yaml", "--out", str(out), "--quiet", "--set", "logging.every=10")
     assert result.returncode == 2 and "Traceback" not in result.stderr and "Run saved" not in result.stdout
     errors = [line for line in result.stderr.splitlines() if line.startswith("rltab: error:")]
     assert len(errors) == 1 and "No space left on device" in errors[0] and "INCOMPLETE" in errors[0]
     assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
     assert not (out / "model.zip").exists() and not (out / "recording.rrd").exists()
+
+
+def test_a_disk_too_full_to_start_is_refused_before_the_run(small_disk):
+    fill(small_disk, 16 * 1024)  # Rerun's file sink blocks for good when it cannot write its first bytes
+    out = small_disk / "run"
+    assert "MiB free on its disk" in one_line_error(cli("train", "configs/frozenlake.yaml", "--out", str(out)))
+    assert not out.exists()
 
 
 # ------------------------------------------------------------------------------------------------ bounded work

@@ -17,6 +17,7 @@ from rltab.rundir import (
     finish_recording,
     recording_path,
     remove_run_dir,
+    save_error,
     saving,
     write_config,
     write_summary,
@@ -123,6 +124,8 @@ def run_solve(
             recorder.close()
         remove_run_dir(run_dir)
         raise
+    except OSError as exc:
+        raise save_error(run_dir, exc) from None
     finally:
         if recorder is not None:
             recorder.close()

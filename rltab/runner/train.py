@@ -26,6 +26,7 @@ from rltab.rundir import (
     create_run_dir,
     finish_recording,
     recording_path,
+    save_error,
     save_model,
     saving,
     write_config,
@@ -198,6 +199,8 @@ def run_train(
                 recorder.log_summary(summary)
                 finish_recording(recorder, run_dir)
             write_summary(run_dir, summary, interrupted)
+    except OSError as exc:  # a full disk while training (SB3's CSV log) is reported as while saving
+        raise save_error(run_dir, exc) from None
     finally:
         if logger is not None:
             logger.close()
