@@ -117,6 +117,7 @@ def test_grid3_config_is_the_resolved_config(grid3_run):
         "kwargs": {"layout": ["S..", "..T", "..G"], "rewards": {"G": 10, "T": -5}, "step_reward": 0},
         "n_envs": 1,
         "max_episode_steps": None,
+        "max_memory_mb": 4096,
     }
     assert saved["solve"]["max_iterations"] == 5000
     assert saved["solve"]["gamma"] == 0.9 and saved["solve"]["threshold"] == 1e-6
@@ -393,7 +394,7 @@ def test_bad_input(bad_runs, name, with_out):
     ("args", "expected"),
     [
         (["eval", "nope"], "rltab: error: nope: no such run directory or model file"),
-        (["eval", "nope", "--episodes", "0"], "rltab: error: --episodes: must be at least 1, got 0"),
+        (["eval", "nope", "--episodes", "0"], "rltab: error: --episodes: allowed: an integer in [1, "),
         (["eval", "configs"], "rltab: error: configs: this run has no model.zip (solve and sweep runs save no model)"),
         (["train", "configs/frozenlake.yaml", "--out", "configs"],
          "rltab: error: --out configs: already exists and is not empty; rltab never overwrites a run"),
@@ -403,7 +404,8 @@ def test_eval_and_train_refuse_bad_paths_before_heavy_imports(args, expected):
     result = run_rltab(*args, python_flags=("-X", "importtime"))
     assert result.returncode == 2
     assert not imported_modules(result.stderr) & HEAVY
-    assert [line for line in result.stderr.splitlines() if not line.startswith("import time:")] == [expected]
+    (message,) = [line for line in result.stderr.splitlines() if not line.startswith("import time:")]
+    assert message.startswith(expected) and message.endswith("got 0" if "--episodes" in args else expected[-20:])
 
 
 def test_out_pointing_at_a_non_empty_directory_is_refused_and_left_alone(tmp_path):

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from rltab.errors import RltabError
+from rltab.rundir import is_incomplete
 
 SWEEP_CURVES = {"success": "exact_success", "return": "exact_return", "train_return": "train_return"}
 TRAIN_KEYS = {"success": "success_rate", "return": "mean_return"}
@@ -31,6 +32,8 @@ def read_run(path: Path) -> dict[str, Any]:
     summary_path = path / "summary.json"
     if not path.is_dir():
         raise RltabError(f"{path}: not a directory; give run directories of rltab train or rltab sweep")
+    if is_incomplete(path):
+        raise RltabError(f"{path}: an incomplete run (killed, out of disk or still running): it has no summary")
     try:
         summary = json.loads(summary_path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
