@@ -45,13 +45,13 @@ def test_bootstrap_dispatches_in_the_order_of_targets(functions):
 
 def test_one_tie_definition_for_every_greedy_choice(functions):
     big = 1e6
-    almost = [big, big * (1 + 1e-14), 0.0]  # equal up to rounding: tied, the lowest index wins
+    almost = np.array([big, big * (1 + 1e-14), 0.0])  # equal up to rounding: tied, the lowest index wins
     assert functions.greedy_action(almost) == 0
-    assert functions.double_q(np.array(almost), np.array([7.0, 8.0, 9.0]), 0, 0.0) == 7.0
-    assert functions.greedy_action([1e-14, 1e-13]) == 1  # relative, not absolute: small values still differ
-    assert functions.greedy_action([0.0, -0.0, 0.0]) == 0
+    assert functions.double_q(almost, np.array([7.0, 8.0, 9.0]), 0, 0.0) == 7.0
+    assert functions.greedy_action(np.array([1e-14, 1e-13])) == 1  # relative, not absolute: small values differ
+    assert functions.greedy_action(np.array([0.0, -0.0, 0.0])) == 0
     rng = np.random.default_rng(0)
-    picks = {functions.behaviour(np.array(almost), 0.0, rng) for _ in range(200)}
+    picks = {functions.behaviour(almost, 0.0, rng) for _ in range(200)}
     assert picks == {0, 1}
 
 
