@@ -204,7 +204,8 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
                    "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
-    assert trained["exact_success_rate"] == float(third[header.index("exact_success")])
+    # The same policy; the sweep evaluates policies in a batch, which may round the last bit differently.
+    assert trained["exact_success_rate"] == pytest.approx(float(third[header.index("exact_success")]), rel=1e-12)
 
 
 def test_a_baseline_that_did_not_converge_is_reported_as_such(tmp_path):
