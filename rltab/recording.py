@@ -3,26 +3,31 @@
 A recording holds the map (cell types), the resolved config, and either the sweeps of an exact solve or the
 snapshots and curves of a training run next to the exact baseline, plus a default blueprint that lays the views
 out. Per-snapshot data and curves are buffered and sent in columns (one ``send_columns`` per entity and flush),
-so recording costs little next to training. Every exit path closes the stream, which writes the file's footer.
+and everything that talks to the SDK runs in order on one writer thread, so recording costs little next to
+training (the compiled engine trains without the GIL meanwhile). Every exit path closes the stream, which waits
+for the writer and writes the file's footer.
 
 Entity paths
-    ``map`` (annotation context), ``map/cells`` (cell types), ``map/markers`` (outlines of special cells),
-    ``config``, ``summary``; solve (``iteration`` timeline): ``solve/values``, ``solve/max_change``,
-    ``solve/policy``, ``solve/q_values``; train: ``optimal/values``, ``optimal/policy``, ``optimal/q_values``
-    (static) and, on the ``episode`` timeline, ``learned/q_table`` (``learned/q_table/a``, ``/b`` for Double Q),
-    ``learned/values``, ``learned/policy``, ``curves/<name>``; SB3 logger values: ``logs/<key>`` (``step``).
+    ``map`` (annotation context: the legend of cell types), ``map/cells`` (cell types), ``map/markers`` (outlines
+    of special cells), ``map/terminal`` (discs over cells where episodes end), ``map/legend`` and
+    ``map/legend/names`` (swatches), ``config``, ``summary``; solve (``iteration`` timeline): ``solve/values``,
+    ``solve/max_change`` and ``solve/log10_max_change``, ``solve/policy``, ``solve/q_values``; train:
+    ``optimal/values``, ``optimal/policy``, ``optimal/q_values`` (static) and, on the ``episode`` timeline,
+    ``learned/q_table`` (``learned/q_table/a``, ``/b`` for Double Q), ``learned/values``, ``learned/policy``,
+    ``curves/<name>``; SB3 logger values: ``logs/<key>`` (``step``). Each heat map ``<root>/values`` has its colour
+    scale ``<root>/scale`` with ``<root>/scale_ticks``, and on small maps its values as ``<root>/value_labels``.
 """
 
 from __future__ import annotations
 
 import atexit
 import math
-import os
-import sys
+import queue
+import threading
 import time
 import uuid
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,22 +38,25 @@ import rerun.blueprint as rrb
 import yaml
 
 from rltab import planning
+from rltab.blueprint import (
+    COLORMAP,
+    TEXT_STYLE,
+    cell_annotations,
+    cell_class_ids,
+    colour_scale,
+    heat_map_bounds,
+    legend,
+    time_panel,
+    time_series,
+)
 from rltab.model import TabularModel
+from rltab.runner.view import has_display
 
 if TYPE_CHECKING:
     from rltab.config import Config
 
 APPLICATION_ID = "rltab"
 
-# Cell types of maps: class id, letters, label, colour.
-CELL_CLASSES: tuple[tuple[int, str, str, tuple[int, int, int]], ...] = (
-    (0, "F.", "free", (205, 222, 235)),
-    (1, "S", "start", (70, 140, 240)),
-    (2, "H", "hole", (45, 45, 70)),
-    (3, "T", "trap", (235, 125, 40)),
-    (4, "G", "goal", (60, 190, 90)),
-    (5, "#", "wall", (115, 115, 115)),
-)
 MARKED_CELLS = "SHTG#"  # cells outlined on top of heat maps
 
 # Screen direction (x right, y down) of each arrow character.
@@ -57,12 +65,14 @@ ARROW_LENGTH = 0.7  # in cells
 ARROW_RADIUS = 0.04
 OPTIMAL_COLOR = (250, 250, 250, 255)
 SUBOPTIMAL_COLOR = (235, 50, 50, 255)
-COLORMAP = "viridis"
+VALUE_LABEL_CELLS = 36  # maps up to this many cells show their values as labels
+LABEL_OFFSET = 0.3  # value labels sit this far below the cell centre (in cells), clear of the arrow
 
 DENSE_SWEEPS = 200  # solve: the value heat map of every sweep up to this one, then thinner
 SWEEP_VALUE_BUDGET = 4_000_000  # solve: at most this many logged values (frames x states) in the heat maps
 FLUSH_SECONDS = 2.0  # train: send buffered snapshots and curves at least this often (0.5 s with a live viewer)
 FLUSH_BYTES = 32 * 2**20  # ... or when this much is buffered
+FLUSH_SNAPSHOTS = 50  # ... or this many snapshots (the writer thread sends them while training goes on)
 FLUSH_TIMEOUT = 10.0  # seconds to wait for the sinks when closing
 
 CURVE_LABELS = {
@@ -127,20 +137,19 @@ def summary_markdown(summary: Mapping[str, Any], title: str = "Summary") -> str:
     return "\n".join(lines + tables) + "\n"
 
 
-def config_markdown(config: Config | Mapping[str, Any] | None, title: str) -> str:
-    """The resolved config as a YAML code block under a title."""
+def config_markdown(config: Config | Mapping[str, Any] | None, title: str, kind: str = "train") -> str:
+    """The resolved config as a YAML code block under a title: what the command used, with the discount of the
+    exact solution filled in (a solve shows only its name, env and solve sections)."""
     if config is None:
         return f"# {title}\n\n(no config)\n"
     data = config.to_dict() if hasattr(config, "to_dict") else dict(config)
+    gamma = getattr(config, "baseline_gamma", None)
+    if gamma is not None and isinstance(data.get("solve"), dict):
+        data["solve"] = {**data["solve"], "gamma": gamma}
+    if kind == "solve":
+        data = {key: data[key] for key in ("name", "env", "solve") if key in data}
     text = yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
     return f"# {title}\n\n```yaml\n{text}```\n"
-
-
-def _has_display() -> bool:
-    """Whether a native viewer window can open (on Linux it needs X11 or Wayland)."""
-    if not sys.platform.startswith("linux"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or os.environ.get("WAYLAND_SOCKET"))
 
 
 class _ArrowBatch:
@@ -208,6 +217,8 @@ class RunRecorder:
 
     Use the constructors ``for_solve`` and ``for_train``, and always ``close()`` (or use it as a context manager;
     an unclosed recorder is closed at interpreter exit). Training data is buffered: ``flush()`` sends it now.
+    Everything that talks to the SDK runs in order on the recorder's writer thread (``defer`` queues more work
+    there); ``close()`` waits for it and raises a failure of that work again.
     """
 
     def __init__(
@@ -241,6 +252,8 @@ class RunRecorder:
         self._pending_snapshots: list[tuple[int, np.ndarray]] = []
         self._pending_bytes = 0
         self._last_flush = time.monotonic()
+        self._flush_queued = False
+        self._lock = threading.RLock()  # the buffers are filled from the caller's thread and the writer's
         self._fast_tensors = True
         self._fast_scalars = True
         self._sweep_frames: list[tuple[int, np.ndarray]] = []
@@ -260,15 +273,26 @@ class RunRecorder:
             self._centres = np.stack([c + 0.5, r + 0.5], axis=1).astype(np.float32)
             self._directions = self._action_directions(model)
             self._keep = np.flatnonzero(~self._inert)
+            self._label_positions = self._centres[self._keep] + np.array([0.0, LABEL_OFFSET], dtype=np.float32)
+        self._labels_values = self.grid and model.n_states <= VALUE_LABEL_CELLS
+        actions = model.action_arrows or model.action_names or tuple(str(a) for a in range(model.n_actions))
+        self._q_dims = ("state", "action " + " ".join(actions))
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        blueprint = self._solve_blueprint() if kind == "solve" else self._train_blueprint()
-        self._open_sinks(blueprint, spawn)
+        self._tasks: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...]] | None] = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        # A daemon thread: an unclosed recorder must not hold up interpreter exit (its atexit close still joins it).
+        self._writer = threading.Thread(target=self._write, name="rltab-rerun", daemon=True)
+        self._writer.start()
         atexit.register(self.close)
         try:
-            self.rec.send_recording_name(f"{kind}: {self.name}")
-            self._log_static(config)
+            if spawn:  # starting a viewer may warn: do it here, where the caller sees the warning
+                self._open_sinks(spawn)
+            else:
+                self.defer(self._open_sinks, spawn)
+            self.defer(self.rec.send_recording_name, f"{kind}: {self.name}")
+            self.defer(self._log_static, config)
         except BaseException:
             self.close()
             raise
@@ -297,8 +321,42 @@ class RunRecorder:
 
     # ----------------------------------------------------------------------------------------------- setup
 
-    def _open_sinks(self, blueprint: rrb.Blueprint, spawn: bool) -> None:
-        if spawn and not _has_display():
+    def defer(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` on the recorder's writer thread, after everything handed to it before.
+
+        ``RerunCallback`` computes its curves and snapshots there, so the training thread only copies the data.
+        ``close`` waits for all of it; an error is raised again by the next call or by ``close``.
+        """
+        self._raise_error()
+        if self._writer.is_alive() and threading.current_thread() is not self._writer:
+            self._tasks.put((fn, args))
+        else:  # the writer itself, or after close: run it here, in order
+            fn(*args)
+
+    def _write(self) -> None:
+        """The writer thread: run the deferred calls in order until ``close`` sends None; keep the first error."""
+        while (task := self._tasks.get()) is not None:
+            fn, args = task
+            try:
+                fn(*args)
+            except BaseException as exc:  # raised again on the caller's thread
+                self._error = self._error or exc
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _wait(self) -> None:
+        """Wait for the writer thread to finish everything handed to it; re-raise the first error."""
+        if self._writer.is_alive():
+            self._tasks.put(None)
+            self._writer.join()
+        self._raise_error()
+
+    def _open_sinks(self, spawn: bool) -> None:
+        blueprint = self._solve_blueprint() if self.kind == "solve" else self._train_blueprint()
+        if spawn and not has_display():
             warnings.warn(f"no display for a Rerun viewer; recording to {self.path} only", stacklevel=4)
         elif spawn:
             try:
@@ -350,27 +408,10 @@ class RunRecorder:
     def _log_static(self, config: Config | Mapping[str, Any] | None) -> None:
         rec = self.rec
         title = f"{'Solve' if self.kind == 'solve' else 'Train'}: {self.name}"
-        rec.log("config", rr.TextDocument(config_markdown(config, title), media_type="text/markdown"), static=True)
+        text = config_markdown(config, title, self.kind)
+        rec.log("config", rr.TextDocument(text, media_type="text/markdown"), static=True)
         if self.grid:
-            cells = np.asarray(self.model.cells)
-            class_ids = np.zeros(cells.shape, dtype=np.uint8)
-            for class_id, letters, _, _ in CELL_CLASSES:
-                class_ids[np.isin(cells, list(letters))] = class_id
-            context = rr.AnnotationContext([(cid, label, color) for cid, _, label, color in CELL_CLASSES])
-            rec.log("map", context, static=True)
-            rec.log("map/cells", rr.SegmentationImage(class_ids), static=True)
-            marked = np.flatnonzero(np.isin(cells.ravel(), list(MARKED_CELLS)))
-            if marked.size:
-                boxes = rr.Boxes2D(
-                    mins=self._centres[marked] - 0.5,
-                    sizes=np.ones((marked.size, 2), dtype=np.float32),
-                    class_ids=class_ids.ravel()[marked],
-                    labels=list(cells.ravel()[marked]),
-                    show_labels=False,
-                    radii=0.03,
-                    draw_order=20.0,
-                )
-                rec.log("map/markers", boxes, static=True)
+            self._log_map()
         if self.kind == "solve":
             if self.grid:
                 fields = rr.DepthImage.from_fields(format=self._image_format(), colormap=COLORMAP)
@@ -380,12 +421,16 @@ class RunRecorder:
         if self.baseline is not None:
             base = self.baseline
             rec.log("optimal/values", self._heat_map(base.values, self._value_range), static=True)
+            self._log_scale("optimal", self._value_range)
+            self._log_scale("learned", self._value_range)
+            if self._labels_values:
+                rec.log("optimal/value_labels", self._value_labels(base.values), static=True)
             arrows = self._arrows(base.policy[None], None)
             if arrows is not None:
                 rec.log("optimal/policy", arrows, static=True)
             rec.log(
                 "optimal/q_values",
-                rr.Tensor(base.q_values, dim_names=("state", "action"), value_range=self._q_range),
+                rr.Tensor(base.q_values, dim_names=self._q_dims, value_range=self._q_range),
                 static=True,
             )
             if self.model.has_goals and self.model.time_limit is not None:
@@ -399,6 +444,63 @@ class RunRecorder:
             rec.log("learned/values", rr.DepthImage.from_fields(**fields), static=True)
             if self._directions is not None:
                 rec.log("learned/policy", rr.Arrows2D.from_fields(radii=ARROW_RADIUS, draw_order=30.0), static=True)
+
+    def _log_map(self) -> None:
+        """Cell types (with the legend of their names and colours), outlines of special cells, and discs over
+        the cells where episodes end or the agent never is (holes, goals, walls): their values mean nothing."""
+        rec = self.rec
+        cells = np.asarray(self.model.cells)
+        class_ids = cell_class_ids(cells)
+        rec.log("map", cell_annotations(), static=True)
+        rec.log("map/cells", rr.SegmentationImage(class_ids), static=True)
+        swatches, names = legend(cells)
+        rec.log("map/legend", swatches, static=True)
+        rec.log("map/legend/names", names, static=True)
+        marked = np.flatnonzero(np.isin(cells.ravel(), list(MARKED_CELLS)))
+        if marked.size:
+            boxes = rr.Boxes2D(
+                mins=self._centres[marked] - 0.5,
+                sizes=np.ones((marked.size, 2), dtype=np.float32),
+                class_ids=class_ids.ravel()[marked],
+                labels=list(cells.ravel()[marked]),
+                show_labels=False,
+                radii=0.03,
+                draw_order=20.0,
+            )
+            rec.log("map/markers", boxes, static=True)
+        inert = np.flatnonzero(self._inert)
+        if inert.size:
+            discs = rr.Points2D(
+                self._centres[inert], class_ids=class_ids.ravel()[inert], radii=0.38, show_labels=False, draw_order=25.0
+            )
+            rec.log("map/terminal", discs, static=True)
+
+    def _log_scale(self, root: str, value_range: tuple[float, float] | None) -> None:
+        """The colour scale of the heat map ``<root>/values``, with its range at both ends."""
+        if not self.grid or value_range is None:
+            return
+        image, placement, ticks = colour_scale(value_range, self.model.grid_shape)  # type: ignore[arg-type]
+        self.rec.log(f"{root}/scale", image, placement, static=True)
+        self.rec.log(f"{root}/scale_ticks", ticks, static=True)
+
+    def _value_labels(self, values: np.ndarray) -> rr.Points2D:
+        """One state's values written on its map cell (below the arrow), for maps of ``VALUE_LABEL_CELLS``."""
+        keep = self._keep
+        return rr.Points2D(self._label_positions, labels=[f"{v:.2f}" for v in np.asarray(values)[keep]], **TEXT_STYLE)
+
+    def _send_value_labels(self, path: str, timeline: str, times: np.ndarray, values: np.ndarray) -> None:
+        """``_value_labels`` of many times (k, S) in one call (the style is static, logged once)."""
+        keep = self._keep
+        if path not in self._series_styled:
+            self._series_styled.add(path)
+            self.rec.log(path, rr.Points2D.from_fields(**TEXT_STYLE), static=True)
+        labels = [f"{v:.2f}" for v in np.asarray(values)[:, keep].ravel()]
+        columns = rr.Points2D.columns(positions=np.tile(self._label_positions, (len(values), 1)), labels=labels)
+        self.rec.send_columns(
+            path,
+            indexes=[rr.TimeColumn(timeline, sequence=np.asarray(times, dtype=np.int64))],
+            columns=columns.partition([keep.size] * len(values)),
+        )
 
     # ----------------------------------------------------------------------------------------------- drawing
 
@@ -460,7 +562,7 @@ class RunRecorder:
         if self._fast_tensors:
             try:
                 if kind == "tensor":
-                    column = tensor_column(rr.Tensor(arrays[0]), "Tensor:data", arrays, ("state", "action"))
+                    column = tensor_column(rr.Tensor(arrays[0]), "Tensor:data", arrays, self._q_dims)
                 else:
                     column = tensor_column(rr.BarChart(arrays[0]), "BarChart:values", arrays, None)
                 self.rec.send_columns(
@@ -471,7 +573,7 @@ class RunRecorder:
                 self._fast_tensors = False
         for t, array in zip(times, arrays, strict=True):
             self.rec.set_time(timeline, sequence=int(t))
-            item = rr.Tensor(array, dim_names=("state", "action")) if kind == "tensor" else rr.BarChart(array)
+            item = rr.Tensor(array, dim_names=self._q_dims) if kind == "tensor" else rr.BarChart(array)
             self.rec.log(path, item)
 
     def _send_heat_maps(self, path: str, timeline: str, times: np.ndarray, values: np.ndarray, ranges: bool) -> None:
@@ -520,21 +622,40 @@ class RunRecorder:
             self._value_range = self._range(values)
             if self.grid:
                 self.rec.log("solve/values", rr.DepthImage.from_fields(depth_range=self._value_range), static=True)
+                self._log_scale("solve", self._value_range)
             self._send_heat_maps("solve/values", "iteration", iterations, values, ranges=False)
+            if self._labels_values:
+                self._send_value_labels("solve/value_labels", "iteration", iterations, values)
         if self._sweep_iterations:
-            label = "policy changes per iteration" if self.method == "policy_iteration" else "max |ΔV| per sweep"
-            self._style("solve/max_change", label)
-            self._send_series("solve/max_change", "iteration", self._sweep_iterations, self._sweep_deltas)
+            self._send_sweep_changes()
+
+    def _send_sweep_changes(self) -> None:
+        """The largest change of each sweep, and its log10 (what the view plots: it spans many decades)."""
+        iterations, deltas = np.asarray(self._sweep_iterations), np.asarray(self._sweep_deltas, dtype=np.float64)
+        if self.method == "policy_iteration":
+            self._style("solve/max_change", "policy changes per iteration")
+            self._send_series("solve/max_change", "iteration", iterations, deltas)
+            return
+        self._style("solve/max_change", "max |ΔV| per sweep")
+        self._send_series("solve/max_change", "iteration", iterations, deltas)
+        positive = deltas > 0
+        if positive.any():
+            self._style("solve/log10_max_change", "log10 max |ΔV| per sweep")
+            self._send_series("solve/log10_max_change", "iteration", iterations[positive], np.log10(deltas[positive]))
 
     def log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         """The final values heat map, the policy's arrows, Q(s, a) and the summary text."""
+        self.defer(self._log_solution, solution, dict(summary))
+
+    def _log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         self._flush_sweeps(solution.values, solution.iterations)
         self.rec.set_time("iteration", sequence=int(solution.iterations))
         arrows = self._arrows(solution.policy, None)
         if arrows is not None:
             self.rec.log("solve/policy", arrows)
-        self.rec.log("solve/q_values", rr.Tensor(np.asarray(solution.q_values), dim_names=("state", "action")))
-        self.log_summary(summary)
+        q_values = np.asarray(solution.q_values)
+        self.rec.log("solve/q_values", rr.Tensor(q_values, dim_names=self._q_dims, value_range=self._range(q_values)))
+        self._log_summary(summary)
 
     # ----------------------------------------------------------------------------------------------- train
 
@@ -556,8 +677,9 @@ class RunRecorder:
                 f"q_tables has shape {q.shape}; expected ({self.n_tables}, {self.model.n_states}, "
                 f"{self.model.n_actions})"
             )
-        self._pending_snapshots.append((int(episode), q))
-        self._pending_bytes += q.nbytes
+        with self._lock:
+            self._pending_snapshots.append((int(episode), q))
+            self._pending_bytes += q.nbytes
         self._maybe_flush()
 
     def log_curves(
@@ -567,19 +689,21 @@ class RunRecorder:
         episodes = np.asarray(episodes, dtype=np.int64).ravel()
         if episodes.size == 0:
             return
-        for name, values in curves.items():
-            values = np.asarray(values, dtype=np.float64).ravel()
+        arrays = {name: np.asarray(values, dtype=np.float64).ravel() for name, values in curves.items()}
+        for name, values in arrays.items():
             if values.shape != episodes.shape:
                 raise ValueError(f"curve {name!r}: {values.size} values for {episodes.size} episodes")
-            keep = np.isfinite(values)
-            if keep.all():
-                self._buffer_series(f"curves/{name}", "episode", episodes, values, name)
-            elif keep.any():
-                self._buffer_series(f"curves/{name}", "episode", episodes[keep], values[keep], name)
-        if self._baseline_success is not None and ("eval_success" in curves or "exact_success" in curves):
-            ends = np.unique(episodes[[0, -1]])
-            values = np.full(ends.size, self._baseline_success)
-            self._buffer_series("curves/baseline_success", "episode", ends, values, "baseline_success")
+        with self._lock:
+            for name, values in arrays.items():
+                keep = np.isfinite(values)
+                if keep.all():
+                    self._buffer_series(f"curves/{name}", "episode", episodes, values, name)
+                elif keep.any():
+                    self._buffer_series(f"curves/{name}", "episode", episodes[keep], values[keep], name)
+            if self._baseline_success is not None and ("eval_success" in curves or "exact_success" in curves):
+                ends = np.unique(episodes[[0, -1]])
+                values = np.full(ends.size, self._baseline_success)
+                self._buffer_series("curves/baseline_success", "episode", ends, values, "baseline_success")
         self._maybe_flush()
 
     def log_scalars(self, step: int, scalars: Mapping[str, float], prefix: str = "logs") -> None:
@@ -589,7 +713,8 @@ class RunRecorder:
             if math.isfinite(value):
                 parts = [rr.escape_entity_path_part(p) for p in str(key).split("/") if p]
                 path = "/".join([prefix, *parts])
-                self._buffer_series(path, "step", np.array([int(step)]), np.array([value]), str(key), curve=False)
+                with self._lock:
+                    self._buffer_series(path, "step", np.array([int(step)]), np.array([value]), str(key), False)
         self._maybe_flush()
 
     def _buffer_series(
@@ -608,19 +733,35 @@ class RunRecorder:
 
     def log_summary(self, summary: Mapping[str, Any]) -> None:
         """The final summary as a markdown table (static: shown at every time)."""
+        self.defer(self._log_summary, dict(summary))
+
+    def _log_summary(self, summary: Mapping[str, Any]) -> None:
         text = summary_markdown(summary, f"Summary: {self.name}")
         self.rec.log("summary", rr.TextDocument(text, media_type="text/markdown"), static=True)
 
     def _maybe_flush(self) -> None:
-        if self._pending_bytes >= FLUSH_BYTES or time.monotonic() - self._last_flush >= self.flush_seconds:
-            self.flush()
+        with self._lock:
+            due = not self._flush_queued and (
+                self._pending_bytes >= FLUSH_BYTES
+                or len(self._pending_snapshots) >= FLUSH_SNAPSHOTS
+                or time.monotonic() - self._last_flush >= self.flush_seconds
+            )
+            self._flush_queued |= due
+        if due:
+            self.defer(self._send)
 
     def flush(self) -> None:
-        """Send the buffered snapshots and curves to the recording now."""
-        self._last_flush = time.monotonic()
-        snapshots, self._pending_snapshots = self._pending_snapshots, []
-        series, self._pending_series = self._pending_series, {}
-        self._pending_bytes = 0
+        """Send the buffered snapshots and curves: on the writer thread, after everything handed to it before."""
+        with self._lock:
+            self._flush_queued = True
+        self.defer(self._send)
+
+    def _send(self) -> None:
+        """The writer's side of ``flush``: the buffers in columns, one ``send_columns`` per entity."""
+        with self._lock:
+            snapshots, self._pending_snapshots = self._pending_snapshots, []
+            series, self._pending_series = self._pending_series, {}
+            self._pending_bytes, self._flush_queued, self._last_flush = 0, False, time.monotonic()
         if snapshots:
             episodes = np.array([episode for episode, _ in snapshots], dtype=np.int64)
             tables = np.stack([q for _, q in snapshots])  # (k, n_tables, S, A)
@@ -630,6 +771,8 @@ class RunRecorder:
             self._send_heat_maps("learned/values", "episode", episodes, mean.max(axis=2), self._value_range is None)
             if self.grid:
                 self._send_policies(episodes, planning.greedy(mean))
+            if self._labels_values:
+                self._send_value_labels("learned/value_labels", "episode", episodes, mean.max(axis=2))
         for (path, timeline), (times, values) in series.items():
             self._send_series(path, timeline, np.concatenate(times), np.concatenate(values))
 
@@ -652,58 +795,84 @@ class RunRecorder:
 
     def _map_view(self) -> Any:
         if self.grid:
-            return rrb.Spatial2DView(name="Map", origin="/map", contents=["/map/**"])
+            contents = ["/map/cells", "/map/markers", "/map/legend/**"]
+            bounds = heat_map_bounds(self.model.grid_shape, below=1.6)  # type: ignore[arg-type]
+            return rrb.Spatial2DView(name="Map", origin="/map", contents=contents, visual_bounds=bounds)
         return rrb.TextDocumentView(name="Config", origin="/config")
 
     def _value_view(self, root: str, name: str) -> Any:
+        """A value heat map with its colour scale, the policy's arrows, values on small maps, special cells."""
         if self.grid:
-            return rrb.Spatial2DView(
-                name=name, origin="/", contents=[f"/{root}/values", f"/{root}/policy", "/map/markers"]
-            )
+            layers = ["values", "policy"]
+            if root == "solve" or self.baseline is not None:
+                layers += ["scale", "scale_ticks"]
+            if self._labels_values:
+                layers.append("value_labels")
+            contents = [f"/{root}/{layer}" for layer in layers] + ["/map/markers"]
+            if self._inert.any():
+                contents.append("/map/terminal")
+            bounds = heat_map_bounds(self.model.grid_shape)  # type: ignore[arg-type]
+            return rrb.Spatial2DView(name=name, origin="/", contents=contents, visual_bounds=bounds)
         return rrb.BarChartView(name=name, origin=f"/{root}/values")
+
+    def _q_view(self, name: str, origin: str) -> rrb.TensorView:
+        """A Q-table as states (rows) x actions (columns) filling its view; hovering shows a value."""
+        return rrb.TensorView(
+            name=name,
+            origin=origin,
+            slice_selection=rrb.TensorSliceSelection(width=1, height=0),
+            scalar_mapping=rrb.TensorScalarMapping(colormap=COLORMAP),
+            view_fit="fill",
+        )
+
+    def _side(self, *below: Any) -> rrb.Vertical:
+        """Config and summary as tabs, above the map (and whatever else is given)."""
+        texts = rrb.Tabs(
+            rrb.TextDocumentView(name="Config", origin="/config"),
+            rrb.TextDocumentView(name="Summary", origin="/summary"),
+        )
+        return rrb.Vertical(texts, rrb.Tabs(self._map_view(), *below) if below else self._map_view())
 
     def _solve_blueprint(self) -> rrb.Blueprint:
         values_name = "V per iteration, final policy" if self.grid else "V per iteration"
+        if self.method == "policy_iteration":
+            changes = time_series("Policy changes per iteration", ["/solve/max_change"], "iteration")
+        else:
+            changes = time_series("log10 of the largest change per sweep", ["/solve/log10_max_change"], "iteration")
         main = rrb.Vertical(
             rrb.Horizontal(
                 self._value_view("solve", values_name),
-                rrb.TensorView(name="Q(s, a)", origin="/solve/q_values"),
+                self._q_view("Q(s, a)", "/solve/q_values"),
                 column_shares=[3, 2],
             ),
-            rrb.TimeSeriesView(name="Max change per sweep", origin="/solve/max_change"),
+            changes,
             row_shares=[3, 2],
         )
-        side = rrb.Vertical(
-            rrb.Tabs(
-                rrb.TextDocumentView(name="Config", origin="/config"),
-                rrb.TextDocumentView(name="Summary", origin="/summary"),
-            ),
-            self._map_view(),
-        )
         return rrb.Blueprint(
-            rrb.Horizontal(main, side, column_shares=[3, 1]),
-            rrb.TimePanel(timeline="iteration"),
+            rrb.Horizontal(main, self._side(), column_shares=[3, 1]),
+            time_panel("iteration"),
             collapse_panels=False,
         )
 
     def _train_blueprint(self) -> rrb.Blueprint:
         if self.n_tables == 1:
-            q_views = [rrb.TensorView(name="Q table (learned)", origin="/learned/q_table")]
+            q_views = [self._q_view("Q table (learned)", "/learned/q_table")]
         else:
             q_views = [
-                rrb.TensorView(name=f"Q table {self._q_path(i).rsplit('/', 1)[-1]}", origin=f"/{self._q_path(i)}")
+                self._q_view(f"Q table {self._q_path(i).rsplit('/', 1)[-1]}", f"/{self._q_path(i)}")
                 for i in range(self.n_tables)
             ]
-        q_views.append(rrb.TensorView(name="Q* (optimal)", origin="/optimal/q_values"))
+        q_views.append(self._q_view("Q* (optimal)", "/optimal/q_values"))
 
-        def series(name: str, *curves: str) -> rrb.TimeSeriesView:
-            return rrb.TimeSeriesView(name=name, origin="/curves", contents=[f"/curves/{c}" for c in curves])
+        def series(name: str, *curves: str, **options: Any) -> rrb.TimeSeriesView:
+            return time_series(name, [f"/curves/{c}" for c in curves], "episode", **options)
 
+        success = ("eval_success", "exact_success", "baseline_success")
         curves = rrb.Grid(
-            series("Success rate", "eval_success", "exact_success", "baseline_success"),
+            series("Success rate", *success, legend=rrb.Corner2D.RightBottom, y_range=(0.0, 1.0)),
             series("Episode return", "episode_return"),
             series("Episode length", "episode_length"),
-            series("Exploration and learning rate", "epsilon", "learning_rate"),
+            series("Exploration and learning rate", "epsilon", "learning_rate", legend=rrb.Corner2D.RightTop),
             series("TD error", "td_error"),
             series("Distance to V*", "distance_to_optimal"),
         )
@@ -716,16 +885,10 @@ class RunRecorder:
             curves,
             row_shares=[1, 1],
         )
-        side = rrb.Vertical(
-            rrb.Tabs(
-                rrb.TextDocumentView(name="Config", origin="/config"),
-                rrb.TextDocumentView(name="Summary", origin="/summary"),
-            ),
-            rrb.Tabs(self._map_view(), rrb.TimeSeriesView(name="SB3 logger (step timeline)", origin="/logs")),
-        )
+        logger = time_series("SB3 logger (step timeline)", ["/logs/**"], "step")
         return rrb.Blueprint(
-            rrb.Horizontal(main, side, column_shares=[4, 1]),
-            rrb.TimePanel(timeline="episode"),
+            rrb.Horizontal(main, self._side(logger), column_shares=[4, 1]),
+            time_panel("episode"),
             collapse_panels=False,
         )
 
@@ -739,15 +902,18 @@ class RunRecorder:
         atexit.unregister(self.close)
         try:
             if self.kind == "solve":
-                self._flush_sweeps()
+                self.defer(self._flush_sweeps)
             self.flush()
         finally:
             try:
-                self.rec.flush(timeout_sec=FLUSH_TIMEOUT)
-            except Exception as exc:  # a live viewer that never connected: the file sink is still written
-                warnings.warn(f"Rerun: {exc}", stacklevel=2)
+                self._wait()
             finally:
-                self.rec.disconnect()
+                try:
+                    self.rec.flush(timeout_sec=FLUSH_TIMEOUT)
+                except Exception as exc:  # a live viewer that never connected: the file sink is still written
+                    warnings.warn(f"Rerun: {exc}", stacklevel=2)
+                finally:
+                    self.rec.disconnect()
 
     def __enter__(self) -> RunRecorder:
         return self
