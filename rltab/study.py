@@ -108,7 +108,7 @@ def _train_python(config: Config, seeds: Sequence[int], source: str, checkpoint_
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.logger import Logger
 
-    from rltab.engine.compiled import UNLIMITED
+    from rltab.engine.core import UNLIMITED
     from rltab.runner.train import build_algorithm, training_env
 
     class Checkpoints(BaseCallback):

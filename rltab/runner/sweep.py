@@ -108,8 +108,10 @@ def run_sweep(
     if len(jobs) == 1:  # one point: its seeds share the cores; several points: one point per core
         jobs = [replace(jobs[0], workers=cores)]
     from rltab.engine.compiled import load_kernel
+    from rltab.engine.core import BY_NAME
 
-    load_kernel()  # numba's load (or first compile after install) is not training time
+    for name in dict.fromkeys(job.config["algo"]["name"] for job in jobs if job.engine == "compiled"):
+        load_kernel(BY_NAME[name])  # numba's load (or first compile after install) of each kernel is not training
     run_dir = create_run_dir(out, resolved["out_dir"], f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, resolved)
