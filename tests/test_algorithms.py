@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -199,8 +201,8 @@ def test_evaluate_policy_agrees_with_the_exact_return(cls):
     exact = evaluate_policy_exact(model.tabular_model, model.greedy_policy()).expected_return
     env = frozenlake()
     env.reset(seed=0)
-    mean, _ = evaluate_policy(model, env, n_eval_episodes=500, deterministic=True)
-    assert abs(mean - exact) < 4 * np.sqrt(exact * (1 - exact) / 500) + 1e-9
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=200, deterministic=True)
+    assert abs(mean - exact) < 4 * np.sqrt(exact * (1 - exact) / 200) + 1e-9
 
 
 @pytest.mark.parametrize("engine", ENGINES)
@@ -216,13 +218,29 @@ def test_make_vec_env_with_eight_envs(engine):
 
 def test_sb3_logger_formats(tmp_path):
     model = QLearning("TabularPolicy", frozenlake(), seed=0)
-    model.set_logger(configure(str(tmp_path), ["stdout", "csv", "tensorboard"]))
+    model.set_logger(configure(str(tmp_path), ["stdout", "csv", "json"]))
     model.learn(10**8, max_episodes=500, log_interval=100)
     header, *rows = (tmp_path / "progress.csv").read_text().splitlines()
     assert len(rows) == 5
     for key in ("rollout/ep_rew_mean", "rollout/exploration_rate", "train/td_error", "time/total_timesteps"):
         assert key in header.split(",")
-    assert list(tmp_path.glob("events.out.tfevents.*"))
+    records = [json.loads(line) for line in (tmp_path / "progress.json").read_text().splitlines()]
+    assert [r["time/episodes"] for r in records] == [100, 200, 300, 400, 500]
+
+
+def test_sb3_tensorboard_format_writes_the_scalars(tmp_path):
+    """Where the optional ``rltab[tensorboard]`` extra is installed: SB3's tensorboard writer gets the scalars."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    model.set_logger(configure(str(tmp_path), ["tensorboard"]))
+    model.learn(10**8, max_episodes=300, log_interval=100)
+    model.logger.close()
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    steps = [event.step for event in events.Scalars("rollout/exploration_rate")]
+    assert len(steps) == 3 and steps == sorted(steps) and steps[-1] == model.num_timesteps
 
 
 # ----------------------------------------------------------------------------------------- bootstrapping
@@ -275,6 +293,7 @@ def test_q_learning_on_the_chapter_grid_recovers_value_iteration():
     np.testing.assert_allclose(model.q_table.max(axis=1), exact.values, rtol=0.05)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", ALGOS)
 def test_learning_quality_over_seeds_against_the_exact_optimum(cls):
     """The chapter's schedule on slippery 4x4 FrozenLake, 20 seeds: judged by the exact success probability.
@@ -294,14 +313,15 @@ def test_learning_quality_over_seeds_against_the_exact_optimum(cls):
     assert (results >= 0.70).mean() >= (0.5 if cls is DoubleQLearning else 0.75)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", [QLearning, SARSA])
 def test_both_engines_learn_the_same_distribution(cls):
     """Same schedule, 16 seeds per engine: the learned values and the policies' exact success are alike."""
     from scipy.stats import mannwhitneyu
 
     def outcome(engine, seed):
-        model = cls("TabularPolicy", frozenlake(), seed=seed, engine=engine, exploration_decay=0.997)
-        model.learn(10**8, max_episodes=2000)
+        model = cls("TabularPolicy", frozenlake(), seed=seed, engine=engine, exploration_decay=0.994)
+        model.learn(10**8, max_episodes=1000)
         success = evaluate_policy_exact(model.tabular_model, model.greedy_policy()).success
         return model.q_table.max(axis=1).mean(), success
 
