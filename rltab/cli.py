@@ -1,4 +1,5 @@
-"""The ``rltab`` command: train, solve, eval. Heavy imports (torch, SB3, Rerun) happen inside the commands."""
+"""The ``rltab`` command: train, solve, sweep, tune, eval. Heavy imports (torch, SB3, Rerun, Optuna, Ray) happen
+inside the commands."""
 
 from __future__ import annotations
 
@@ -60,6 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--seeds", type=int, default=100, metavar="N", help="number of seeds (default 100)")
     sweep.add_argument("--seed", type=int, metavar="N", help="the first seed (overrides train.seed)")
     sweep.add_argument("--workers", type=int, metavar="N", help="parallel workers (default: all cores)")
+    ray_help = "run on Ray: a local instance, or the cluster at ADDRESS (e.g. auto, HOST:6379); needs rltab[ray]"
+    sweep.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help=ray_help)
+
+    tune = commands.add_parser("tune", help="search the config's tune: space with Optuna, judging trials exactly")
+    common(tune, records=False)
+    tune.add_argument("--trials", type=int, default=20, metavar="N", help="trials to run here (default 20)")
+    tune.add_argument("--storage", metavar="URL", help="Optuna storage URL (default: SQLite in the run directory)")
+    tune.add_argument("--study-name", metavar="NAME", help="study to create or resume (default: the config's stem)")
+    tune.add_argument("--jobs", type=int, default=1, metavar="N", help="trials at once in this process (default 1)")
+    tune.add_argument("--seeds", type=int, default=10, metavar="N", help="seeds per trial (default 10)")
+    tune.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help=ray_help)
 
     evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
@@ -94,7 +106,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             from rltab.runner.sweep import run_sweep
 
             overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
-            run_sweep(args.config, overrides, args.seeds, args.out, args.workers)
+            run_sweep(args.config, overrides, args.seeds, args.out, args.workers, args.ray)
+        elif args.command == "tune":
+            from rltab.runner.tune import run_tune
+
+            interrupted = run_tune(
+                args.config, args.overrides, args.trials, args.storage, args.study_name, args.jobs, args.seeds,
+                args.out, args.ray,
+            )  # fmt: skip
+            return EXIT_INTERRUPTED if interrupted else 0
         else:
             from rltab.runner.evaluate import run_eval
 

@@ -127,6 +127,71 @@ class LoggingConfig(_Section):
     progress_bar: bool = True
 
 
+class ParamSpec(_Section):
+    """One dimension of a search space: a range (``low``, ``high``, optionally ``log``) or a list of ``choices``."""
+
+    low: int | float | None = None
+    high: int | float | None = None
+    log: bool = False
+    choices: list[bool | int | float | str] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data: Any) -> Any:
+        unknown = [key for key in data if key not in cls.model_fields] if isinstance(data, dict) else []
+        if unknown:
+            raise ValueError(f"unknown key {unknown[0]!r}; allowed: {', '.join(cls.model_fields)}")
+        return data
+
+    @model_validator(mode="after")
+    def _range_or_choices(self) -> ParamSpec:
+        ranged = self.low is not None or self.high is not None
+        if ranged == (self.choices is not None):
+            raise ValueError("allowed: {low, high} with an optional log, or {choices: [...]}")
+        if self.choices is not None:
+            if not self.choices or len(set(map(repr, self.choices))) < len(self.choices):
+                raise ValueError("choices: allowed: a non-empty list of distinct values")
+            if self.log:
+                raise ValueError("log: allowed only with a range {low, high}")
+        elif self.low is None or self.high is None or not self.low < self.high:
+            raise ValueError(f"got low {self.low!r}, high {self.high!r}; allowed: both, with low < high")
+        elif self.log and self.low <= 0:
+            raise ValueError(f"got low {self.low!r}; a log range needs low > 0")
+        return self
+
+
+class TuneConfig(_Section):
+    """``rltab tune``: the search space (dotted config keys), what to maximise and how to prune."""
+
+    space: dict[str, ParamSpec]
+    metric: Literal["auto", "success", "return"] = "auto"
+    pruner: Literal["successive_halving", "median", "none"] = "successive_halving"
+    rungs: int = Field(default=4, ge=1, le=10)
+    reduction_factor: int = Field(default=3, ge=2, le=10)
+    seed: int | None = Field(default=None, ge=0)
+
+    @field_validator("space")
+    @classmethod
+    def _known_leaves(cls, space: dict[str, ParamSpec]) -> dict[str, ParamSpec]:
+        if not space:
+            raise ValueError("allowed: a mapping of dotted config keys to {low, high[, log]} or {choices: [...]}")
+        for key in space:
+            parts = [SECTION_ALIASES.get(p, p) if i == 0 else p for i, p in enumerate(key.split("."))]
+            if parts[0] in ("tune", "name", "out_dir", "logging") or not all(parts):
+                raise ValueError(f"{key}: allowed: a key of env, algo, train, eval or solve")
+            try:
+                section = _section_at(parts[:-1])
+            except _KeyProblem as problem:
+                raise ValueError(f"{key}: {problem.message}") from None
+            if section is not None:
+                field = section.model_fields.get(parts[-1])
+                if field is None:
+                    raise ValueError(f"{key}: unknown key {parts[-1]!r}; allowed: {', '.join(section.model_fields)}")
+                if _submodel(field.annotation) is not None or _is_mapping(field.annotation):
+                    raise ValueError(f"{key}: is a section; give one of its keys")
+        return space
+
+
 class Config(_Section):
     """One experiment."""
 
@@ -137,6 +202,7 @@ class Config(_Section):
     eval: EvalConfig = Field(default_factory=EvalConfig)
     solve: SolveConfig = Field(default_factory=SolveConfig)
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
+    tune: TuneConfig | None = None
     out_dir: str = "runs"
 
     @property
@@ -184,6 +250,8 @@ def parse_yaml(text: str) -> Any:
 
 def _submodel(annotation: Any) -> type[BaseModel] | None:
     """The config section class an annotation stands for (``AlgoConfig``, ``TrainConfig | None``), if any."""
+    if _is_mapping(annotation):  # a mapping of free keys (env.kwargs, tune.space), not a section
+        return None
     for candidate in typing.get_args(annotation) or (annotation,):
         if inspect.isclass(candidate) and not typing.get_args(candidate) and issubclass(candidate, BaseModel):
             return candidate

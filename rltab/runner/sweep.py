@@ -14,6 +14,7 @@ from rltab.engine.many import train_many
 from rltab.errors import ConfigError
 from rltab.rundir import create_run_dir, write_config, write_summary
 from rltab.runner.solve import solve_model
+from rltab.scaleout import open_executor, train_seeds
 
 CURVE_POINTS = 10
 
@@ -27,8 +28,11 @@ def stable_from(policies_success: np.ndarray, checkpoints: np.ndarray) -> np.nda
     return checkpoints[index]
 
 
-def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | None, workers: int | None) -> Path:
-    """The whole ``sweep`` command; returns the run directory."""
+def run_sweep(
+    config_path: str, overrides: list[str], seeds: int, out: str | None, workers: int | None, ray: str | None = None
+) -> Path:
+    """The whole ``sweep`` command; returns the run directory. ``ray``: run the seeds as Ray tasks (``""`` for a
+    local instance, else a cluster's address); the results are the same."""
     if seeds < 1:
         raise ConfigError("--seeds", "", f"must be at least 1, got {seeds}")
     config = load_config(config_path, overrides)
@@ -43,7 +47,15 @@ def run_sweep(config_path: str, overrides: list[str], seeds: int, out: str | Non
     run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, config.to_dict())
-        result = train_many(config, list(range(base_seed, base_seed + seeds)), workers, config_path, every)
+        seed_list = list(range(base_seed, base_seed + seeds))
+        if ray is None:
+            result = train_many(config, seed_list, workers, config_path, every)
+        else:
+            executor = open_executor(ray)
+            try:
+                result = train_seeds(executor, config, seed_list, config_path, every)
+            finally:
+                executor.close()
     except BaseException:  # refused or interrupted before any result: leave no half-written run behind
         shutil.rmtree(run_dir, ignore_errors=True)
         raise

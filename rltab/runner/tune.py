@@ -1,0 +1,337 @@
+"""``rltab tune``: an Optuna study over a config's ``tune:`` space, its storage and the run directory's outputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import yaml
+
+from rltab.config import load_config
+from rltab.errors import ConfigError, RltabError
+from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.scaleout import open_executor
+from rltab.tuning import (
+    FAIL_REASON,
+    check_space,
+    config_data,
+    make_pruner,
+    make_sampler,
+    optimise,
+    require_tune,
+    rung_budgets,
+    score,
+    with_params,
+)
+
+if TYPE_CHECKING:
+    import optuna
+
+SPACE_ATTR, OBJECTIVE_ATTR = "rltab.space", "rltab.objective"
+
+
+def _shown(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        return url
+
+
+def open_storage(url: str) -> optuna.storages.RDBStorage:
+    """Optuna's RDB storage at ``url``; ``postgresql://`` uses psycopg (3) where psycopg2 is not installed."""
+    import optuna
+    from sqlalchemy.exc import SQLAlchemyError
+
+    engine_kwargs: dict[str, Any] = {}
+    if url.startswith(("postgresql://", "postgres://")):
+        try:
+            import psycopg2  # noqa: F401
+        except ImportError:
+            url = "postgresql+psycopg://" + url.split("://", 1)[1]
+        engine_kwargs["connect_args"] = {"connect_timeout": 10}
+    try:
+        return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+    except ImportError as exc:
+        hint = " (pip install 'rltab[postgres]')" if url.startswith("postgres") else ""
+        raise RltabError(f"--storage {_shown(url)}: missing database driver: {exc}{hint}") from None
+    except (SQLAlchemyError, ValueError) as exc:
+        detail = str(getattr(exc, "orig", None) or exc).strip().splitlines()
+        raise RltabError(
+            f"--storage {_shown(url)}: cannot open: {detail[0] if detail else type(exc).__name__}"
+        ) from None
+
+
+def _json(value: Any) -> Any:
+    return json.loads(json.dumps(value))
+
+
+def check_study(storage: optuna.storages.RDBStorage, name: str, space: Any, objective: Any, url: str) -> bool:
+    """Whether ``name`` exists in ``storage``; an error if it was made with another space or objective."""
+    try:
+        study_id = storage.get_study_id_from_name(name)
+    except KeyError:
+        return False
+    attrs = storage.get_study_user_attrs(study_id)
+    for attr, mine, what in ((SPACE_ATTR, space, "search space"), (OBJECTIVE_ATTR, objective, "config or seeds")):
+        if attr in attrs and attrs[attr] != _json(mine):
+            raise RltabError(
+                f"--study-name {name}: the study in {_shown(url)} was made with another {what}; "
+                "give another --study-name or the same config"
+            )
+    return True
+
+
+def run_tune(
+    config_path: str,
+    overrides: list[str],
+    trials: int,
+    storage: str | None,
+    study_name: str | None,
+    jobs: int,
+    n_seeds: int,
+    out: str | None,
+    ray: str | None,
+) -> bool:
+    """The whole ``tune`` command; returns whether it was interrupted."""
+    for flag, value in (("--trials", trials), ("--jobs", jobs), ("--seeds", n_seeds)):
+        if value < 1:
+            raise ConfigError(flag, "", f"must be at least 1, got {value}")
+    config = load_config(config_path, overrides)
+    tune = require_tune(config, config_path)
+    if config.train is None:
+        raise ConfigError(config_path, "train", "missing: rltab tune needs train.episodes or train.timesteps")
+    check_space(config, config_path)
+    from rltab.envs.factory import make_model
+
+    env, model = make_model(config.env, config_path)
+    env.close()
+    metric = tune.metric if tune.metric != "auto" else ("success" if model.has_goals else "return")
+    if metric == "success" and not model.has_goals:
+        raise ConfigError(config_path, "tune.metric", f"{config.env.id} has no goal states; allowed: return")
+    seeds = list(range(config.train.seed, config.train.seed + n_seeds))
+    budgets = rung_budgets(config.train.episodes, tune.rungs, tune.reduction_factor) if config.train.episodes else []
+    space = {key: spec.model_dump(exclude_defaults=True) for key, spec in tune.space.items()}
+    objective = {"config": config_data(config), "seeds": seeds, "metric": metric, "rungs": budgets}
+    name = study_name or Path(config_path).stem
+
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    rdb = open_storage(storage) if storage else None
+    if rdb is not None:
+        check_study(rdb, name, space, objective, storage)  # type: ignore[arg-type]
+    run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-tune")
+    try:
+        url = storage or f"sqlite:///{(run_dir / 'study.db').resolve()}"
+        rdb = rdb or open_storage(url)
+        study = optuna.create_study(
+            storage=rdb, study_name=name, direction="maximize", load_if_exists=True,
+            sampler=make_sampler(tune), pruner=make_pruner(tune, budgets),
+        )  # fmt: skip
+        check_study(rdb, name, space, objective, url)  # a process that created it at the same moment
+        study.set_user_attr(SPACE_ATTR, space)
+        study.set_user_attr(OBJECTIVE_ATTR, objective)
+        write_config(run_dir, config.to_dict())
+        executor = open_executor(ray, jobs)
+    except BaseException:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    earlier = len(study.get_trials(deepcopy=False))
+    what = "exact success" if metric == "success" else "exact return"
+    where = f"Ray ({executor.slots} CPUs)" if ray is not None else f"{jobs} at a time"
+    print(f"=== tune {config.name}: {trials} trials, {where}, mean {what} over {n_seeds} seeds ===")
+    print(f"Study {name!r} in {_shown(url)}" + (f" (resumed: {earlier} trials so far)" if earlier else ""))
+    if budgets and len(budgets) > 1 and tune.pruner != "none":
+        print(f"Pruning ({tune.pruner}) at episodes {', '.join(f'{b:,}' for b in budgets[:-1])}")
+    try:
+        progress = optimise(study, config, seeds, metric, executor, trials, config_path, _print_trial)
+        default = None
+        if not progress.interrupted:  # the config as given, for comparison: one more full-budget run
+            try:
+                default = executor.submit(score, config, seeds, executor.threads, metric, config_path).result()[0]
+            except KeyboardInterrupt:
+                progress.interrupted = True
+    finally:
+        executor.close()
+    _write_outputs(run_dir, study, config, config_path, metric, seeds, url, progress, default)
+    return progress.interrupted
+
+
+def _params_text(params: dict[str, Any]) -> str:
+    return ", ".join(
+        f"{key}={value:.4g}" if isinstance(value, float) else f"{key}={value}" for key, value in params.items()
+    )
+
+
+def _print_trial(trial: optuna.trial.FrozenTrial) -> None:
+    state = trial.state.name.lower()
+    if state == "fail":
+        reason = trial.user_attrs.get(FAIL_REASON, "?")
+        print(f"  trial {trial.number:3d} failed: {reason}  ({_params_text(trial.params)})")
+        return
+    at = f" at {trial.last_step:,} episodes" if state == "pruned" and trial.last_step is not None else ""
+    value = trial.value if trial.value is not None else float("nan")
+    print(f"  trial {trial.number:3d} {state}{at}: {value:.4f}  ({_params_text(trial.params)})")
+
+
+def _write_outputs(
+    run_dir: Path,
+    study: optuna.Study,
+    config: Any,
+    source: str,
+    metric: str,
+    seeds: list[int],
+    url: str,
+    progress: Any,
+    default: float | None,
+) -> None:
+    from optuna.trial import TrialState
+
+    trials = study.get_trials(deepcopy=False)
+    keys = list(config.tune.space)
+    with open(run_dir / "trials.csv", "w", newline="", encoding="utf-8") as file:
+        writer = csv.writer(file)
+        writer.writerow(["number", "state", "value", "last_episode", "seconds", *keys, FAIL_REASON])
+        for t in trials:
+            seconds = t.duration.total_seconds() if t.duration is not None else ""
+            writer.writerow(
+                [t.number, t.state.name, "" if t.value is None else t.value, t.last_step or "", seconds]
+                + [t.params.get(key, "") for key in keys]
+                + [t.user_attrs.get(FAIL_REASON, "")]
+            )
+    counts = {state.name.lower(): sum(t.state == state for t in trials) for state in TrialState}
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    best = max(complete, key=lambda t: t.value) if complete else None  # type: ignore[arg-type,return-value]
+    told = max(len(progress.told), 1)
+    summary: dict[str, Any] = {
+        "command": "tune",
+        "name": config.name,
+        "study_name": study.study_name,
+        "storage": _shown(url),
+        "metric": metric,
+        "seeds": seeds,
+        "pruner": config.tune.pruner,
+        "trials": counts,
+        "trials_this_run": len(progress.told),
+        "interrupted": progress.interrupted,
+        "best_trial": best.number if best else None,
+        "best_value": best.value if best else None,
+        "best_params": best.params if best else None,
+        "default_value": default,
+        "seconds": progress.wall_seconds,
+        "trials_per_second": len(progress.told) / max(progress.wall_seconds, 1e-9),
+        "seconds_per_trial": progress.wall_seconds / told,
+        "optuna_seconds": progress.optuna_seconds,
+        "optuna_share": progress.optuna_seconds / max(progress.wall_seconds, 1e-9),
+        "training_seconds": progress.job_seconds,
+    }
+    write_summary(run_dir, summary)
+    if best is not None:
+        best_config = with_params(config_data(config), best.params, source)
+        data = best_config.to_dict()
+        data.pop("tune", None)
+        data["name"] = f"{config.name}, tuned (trial {best.number})"
+        (run_dir / "best.yaml").write_text(yaml.safe_dump(data, sort_keys=False, allow_unicode=True), encoding="utf-8")
+    plots = _plot(study, run_dir)
+    _record(run_dir / "recording.rrd", study.study_name, trials, keys)
+    what = "exact success" if metric == "success" else "exact return"
+    share = summary["optuna_share"]
+    print(f"{len(progress.told)} trials in {progress.wall_seconds:.1f} s; Optuna's share of the time {share:.1%}")
+    if best is None:
+        print("No trial completed yet.")
+    else:
+        versus = f" (the config as given: {default:.4f})" if default is not None else ""
+        so_far = " so far" if progress.interrupted else ""
+        print(f"Best{so_far}: trial {best.number}, mean {what} {best.value:.4f}{versus}")
+        print(f"  {_params_text(best.params)}")
+        print(f"Train it: rltab train {run_dir / 'best.yaml'}")
+    if plots:
+        print(f"Plots: {', '.join(plots)}")
+    print(f"Run saved to {run_dir}")
+
+
+def _plot(study: optuna.Study, run_dir: Path) -> list[str]:
+    """Optuna's optimisation history and parameter importances (matplotlib backend) as PNG files."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from optuna.visualization import matplotlib as plots
+
+    complete = sum(t.state.name == "COMPLETE" for t in study.get_trials(deepcopy=False))
+    wanted = {"optimization_history": plots.plot_optimization_history}
+    if complete >= 2:  # importances from a single finished trial would be noise
+        wanted["param_importances"] = plots.plot_param_importances
+    written = []
+    for name, plot in wanted.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Optuna marks its matplotlib plots experimental
+            try:
+                axes = plot(study)
+            except (ValueError, RuntimeError, ZeroDivisionError):  # e.g. nothing finished yet
+                continue
+        figure = np.ravel(axes)[0].figure
+        figure.set_size_inches(8, 5)
+        figure.savefig(run_dir / f"{name}.png", dpi=110, bbox_inches="tight")
+        plt.close(figure)
+        written.append(f"{name}.png")
+    return written
+
+
+def _record(path: Path, name: str, trials: list[optuna.trial.FrozenTrial], keys: list[str]) -> None:
+    """``recording.rrd``: on the ``trial`` timeline the objective, the best so far and each numeric parameter;
+    on the ``episode`` timeline each trial's reported learning curve."""
+    import uuid
+
+    import rerun as rr
+
+    from rltab.recording import APPLICATION_ID
+
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4().hex)
+    rec.save(str(path))
+    try:
+        rec.send_recording_name(f"tune: {name}")
+        scored = [t for t in trials if t.value is not None]
+        if scored:
+            numbers = np.array([t.number for t in scored], dtype=np.int64)
+            values = np.array([t.value for t in scored], dtype=np.float64)
+            index = [rr.TimeColumn("trial", sequence=numbers)]
+            rec.send_columns("tune/objective", indexes=index, columns=rr.Scalars.columns(scalars=values))
+            complete = np.array([t.state.name == "COMPLETE" for t in scored])
+            best = np.maximum.accumulate(np.where(complete, values, -np.inf))
+            keep = np.isfinite(best)
+            rec.send_columns(
+                "tune/best",
+                indexes=[rr.TimeColumn("trial", sequence=numbers[keep])],
+                columns=rr.Scalars.columns(scalars=best[keep]),
+            )
+        for key in keys:
+            numeric = [
+                t
+                for t in trials
+                if isinstance(t.params.get(key), (int, float)) and not isinstance(t.params.get(key), bool)
+            ]
+            if numeric:
+                rec.send_columns(
+                    f"tune/params/{key}",
+                    indexes=[rr.TimeColumn("trial", sequence=[t.number for t in numeric])],
+                    columns=rr.Scalars.columns(scalars=[float(t.params[key]) for t in numeric]),
+                )
+        for t in trials:
+            if t.intermediate_values:
+                steps = sorted(t.intermediate_values)
+                rec.send_columns(
+                    f"tune/curves/trial_{t.number:04d}",
+                    indexes=[rr.TimeColumn("episode", sequence=steps)],
+                    columns=rr.Scalars.columns(scalars=[t.intermediate_values[s] for s in steps]),
+                )
+    finally:
+        rec.flush(timeout_sec=10.0)
+        rec.disconnect()

@@ -1,0 +1,144 @@
+"""Where training jobs run: threads in this process, or Ray tasks on a local Ray instance or a cluster.
+
+Both executors hand out ``concurrent.futures.Future`` objects, so a caller (the sweep, the tuner) has one code
+path for both. A job is a plain module-level function and its arguments; Ray pickles it by reference, so every
+node of a cluster needs rltab installed. Training is deterministic per seed, so where a job runs never changes
+its result.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+
+from rltab.config import Config
+from rltab.engine.many import ManyResult, train_many
+from rltab.errors import RltabError
+
+T = TypeVar("T")
+
+
+class Executor(Protocol):
+    """Runs jobs; ``slots`` of them at once, each with ``threads`` threads of its own."""
+
+    slots: int
+    threads: int
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]: ...
+
+    def close(self) -> None: ...
+
+
+class LocalExecutor:
+    """``slots`` jobs at once on a thread pool (the compiled kernel releases the GIL); the cores shared out."""
+
+    def __init__(self, slots: int = 1, threads: int | None = None) -> None:
+        self.slots = max(1, slots)
+        self.threads = threads or max(1, (os.cpu_count() or 1) // self.slots)
+        self._pool = ThreadPoolExecutor(max_workers=self.slots)
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
+        return self._pool.submit(fn, *args)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+class RayExecutor:
+    """One Ray task per job, one CPU each; ``slots`` is the cluster's CPU count.
+
+    ``address`` None: Ray's own lookup (``RAY_ADDRESS``, else a cluster started with ``ray start`` on this
+    machine, else a new local instance that ends with this executor); else ``auto`` or ``HOST:PORT`` of a head.
+    """
+
+    threads = 1
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise RltabError("--ray needs Ray: pip install 'rltab[ray]'") from None
+        self._ray = ray
+        self._started = not ray.is_initialized()
+        if self._started:
+            try:
+                ray.init(
+                    address=address, num_cpus=num_cpus, include_dashboard=False, logging_level=logging.WARNING,
+                    log_to_driver=False,
+                )  # fmt: skip
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                where = f"--ray {address}" if address else "--ray"
+                raise RltabError(f"{where}: cannot start or reach Ray: {first}") from None
+        self.slots = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._remote: dict[Callable[..., Any], Any] = {}
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
+        if fn not in self._remote:
+            self._remote[fn] = self._ray.remote(num_cpus=1, max_retries=0)(fn)
+        return self._remote[fn].remote(*args).future()
+
+    def close(self) -> None:
+        if self._started:
+            self._ray.shutdown()
+
+
+def open_executor(ray: str | None, slots: int = 1, threads: int | None = None) -> Executor:
+    """The executor the command line asked for: ``ray`` None for threads here, ``""`` for Ray's default, or an
+    address."""
+    if ray is None:
+        return LocalExecutor(slots, threads)
+    return RayExecutor(ray or None)
+
+
+def map_jobs(executor: Executor, fn: Callable[..., T], jobs: Sequence[tuple[Any, ...]]) -> list[T]:
+    """``fn(*job)`` for every job, run on ``executor``; the results in the order of ``jobs``."""
+    futures = [executor.submit(fn, *job) for job in jobs]
+    try:
+        return [future.result() for future in futures]
+    except BaseException:
+        for future in futures:
+            future.cancel()
+        raise
+
+
+def train_seeds(
+    executor: Executor,
+    config: Config,
+    seeds: Sequence[int],
+    source: str = "config",
+    checkpoint_every: int | None = None,
+) -> ManyResult:
+    """``train_many`` over ``seeds``, split into one contiguous chunk per slot of ``executor``.
+
+    The result is the one a single ``train_many`` call gives (seeds train independently), except ``seconds``:
+    the longest chunk's.
+    """
+    chunks = [list(chunk) for chunk in np.array_split(np.asarray(seeds), min(executor.slots, len(seeds)))]
+    jobs = [(config, [int(s) for s in chunk], executor.threads, source, checkpoint_every) for chunk in chunks]
+    return merge(map_jobs(executor, train_many, jobs))
+
+
+def merge(results: Sequence[ManyResult]) -> ManyResult:
+    """One ``ManyResult`` from results of the same config on disjoint seeds, in their order."""
+    if len(results) == 1:
+        return results[0]
+    first = results[0]
+    return ManyResult(
+        seeds=[seed for r in results for seed in r.seeds],
+        q_tables=np.concatenate([r.q_tables for r in results]),
+        policies=np.concatenate([r.policies for r in results]),
+        timesteps=np.concatenate([r.timesteps for r in results]),
+        episode_returns=[returns for r in results for returns in r.episode_returns],
+        exact_success=np.concatenate([r.exact_success for r in results]),
+        exact_return=np.concatenate([r.exact_return for r in results]),
+        seconds=max(r.seconds for r in results),
+        checkpoints=first.checkpoints,
+        checkpoint_success=np.concatenate([r.checkpoint_success for r in results]),
+        model=first.model,
+    )

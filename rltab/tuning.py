@@ -1,0 +1,278 @@
+"""Hyper-parameter search on Optuna: the search space of a ``tune:`` section, trials judged exactly, pruning.
+
+A trial trains its config on the same seeds in the compiled engine and scores the mean exact success (or exact
+return) of the greedy policies: no sampling noise, so two trials compare reliably, even early in training.
+
+Pruning runs a trial in rungs: ``rungs`` budgets growing by ``reduction_factor`` up to ``train.episodes``
+(e.g. E/27, E/9, E/3, E). Each rung trains from scratch with the shorter budget, which gives exactly the greedy
+policy the full run has at that episode (decay schedules are per episode; a linear schedule is stretched to
+match), so the reported values are points of the trial's exact learning curve. Rerunning from scratch costs at
+most 1/(factor-1) of a full run extra per surviving trial; a pruned trial stops at its rung. Successive halving
+fits these geometric rungs; the median rule is offered too.
+
+The driver alone talks to the study (ask, report, tell); jobs are pure training runs on an executor (threads
+here or Ray tasks), so any storage works with any executor and a cluster's workers never touch the database.
+"""
+
+from __future__ import annotations
+
+import copy
+import signal
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, wait
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from rltab.config import SECTION_ALIASES, Config, ParamSpec, TuneConfig, _field_at, validate
+from rltab.errors import ConfigError
+from rltab.scaleout import Executor
+
+if TYPE_CHECKING:
+    import optuna
+
+FAIL_REASON = "fail_reason"  # trial user attribute: why a trial failed
+
+
+def config_data(config: Config) -> dict[str, Any]:
+    """The config as a plain mapping without its ``tune`` section: what trials and ``best.yaml`` start from."""
+    data = config.to_dict()
+    data.pop("tune", None)
+    return data
+
+
+def with_params(data: dict[str, Any], params: dict[str, Any], source: str) -> Config:
+    """``data`` with each dotted key of ``params`` set, validated."""
+    data = copy.deepcopy(data)
+    for key, value in params.items():
+        parts = key.split(".")
+        parts[0] = SECTION_ALIASES.get(parts[0], parts[0])
+        node = data
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                node[part] = {}
+            node = node[part]
+        node[parts[-1]] = value
+    return validate(data, source)
+
+
+def _is_int(key: str, spec: ParamSpec) -> bool:
+    """Integer range: the schema field is an integer, or (free-form env.kwargs) both bounds are."""
+    info = _field_at(tuple(key.split(".")))
+    if info is not None:
+        return info.annotation in (int, int | None)
+    return isinstance(spec.low, int) and isinstance(spec.high, int)
+
+
+def check_space(config: Config, source: str) -> None:
+    """Every bound and choice of the space must be a value the config accepts on its own: else one line now,
+    not a study of failed trials."""
+    tune = require_tune(config, source)
+    data = config_data(config)
+    for key, spec in tune.space.items():
+        values = spec.choices if spec.choices is not None else [spec.low, spec.high]
+        for value in values:
+            if _is_int(key, spec) and spec.choices is None and not isinstance(value, int):
+                raise ConfigError(source, f"tune.space.{key}", f"got {value!r}; {key} takes an integer")
+            try:
+                with_params(data, {key: value}, source)
+            except ConfigError as exc:
+                raise ConfigError(source, f"tune.space.{key}", f"{value!r} is not allowed: {exc.message}") from None
+
+
+def require_tune(config: Config, source: str) -> TuneConfig:
+    if config.tune is None:
+        raise ConfigError(source, "tune", "missing: rltab tune needs a tune section with a search space")
+    return config.tune
+
+
+def suggest(trial: optuna.Trial, space: dict[str, ParamSpec]) -> dict[str, Any]:
+    """One value per key of the space, sampled by the study's sampler."""
+    params: dict[str, Any] = {}
+    for key, spec in space.items():
+        if spec.choices is not None:
+            params[key] = trial.suggest_categorical(key, spec.choices)
+        elif _is_int(key, spec):
+            params[key] = trial.suggest_int(key, int(spec.low), int(spec.high), log=spec.log)  # type: ignore[arg-type]
+        else:
+            params[key] = trial.suggest_float(key, float(spec.low), float(spec.high), log=spec.log)  # type: ignore[arg-type]
+    return params
+
+
+def rung_budgets(episodes: int, rungs: int, factor: int) -> list[int]:
+    """Episode budgets of the rungs: ``episodes / factor**k`` for k = rungs-1 .. 0, at least one episode each."""
+    budgets = sorted({max(1, episodes // factor**k) for k in range(rungs)})
+    budgets[-1] = episodes
+    return budgets
+
+
+def at_episodes(config: Config, episodes: int) -> Config:
+    """``config`` trained for ``episodes`` only, on the full run's exploration schedule (so its greedy policy is
+    the one the full run has after ``episodes`` episodes)."""
+    assert config.train is not None and config.train.episodes is not None
+    exploration = config.algo.exploration
+    if exploration.fraction is not None:  # linear over a fraction of the run: stretch it (may exceed 1 here)
+        stretched = exploration.fraction * config.train.episodes / episodes
+        exploration = exploration.model_copy(update={"fraction": stretched})
+    algo = config.algo.model_copy(update={"exploration": exploration})
+    return config.model_copy(update={"algo": algo, "train": config.train.model_copy(update={"episodes": episodes})})
+
+
+def score(config: Config, seeds: list[int], threads: int, metric: str, source: str) -> tuple[float, float]:
+    """A job: train ``config`` on ``seeds``; (mean exact success or return, seconds of the job)."""
+    from rltab.engine.many import train_many
+
+    begin = time.perf_counter()
+    result = train_many(config, seeds, threads, source)
+    values = result.exact_success if metric == "success" else result.exact_return
+    return float(values.mean()), time.perf_counter() - begin
+
+
+def make_sampler(tune: TuneConfig) -> optuna.samplers.BaseSampler:
+    import optuna
+
+    return optuna.samplers.TPESampler(seed=tune.seed, constant_liar=True)
+
+
+def make_pruner(tune: TuneConfig, budgets: list[int]) -> optuna.pruners.BasePruner:
+    import optuna
+
+    if tune.pruner == "none" or len(budgets) == 1:
+        return optuna.pruners.NopPruner()
+    if tune.pruner == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=tune.reduction_factor, n_warmup_steps=0)
+    return optuna.pruners.SuccessiveHalvingPruner(
+        min_resource=budgets[0], reduction_factor=tune.reduction_factor, min_early_stopping_rate=0
+    )
+
+
+def failure(exc: BaseException) -> str:
+    """One line saying why a job failed (a Ray task's error is reported by its cause)."""
+    cause = getattr(exc, "cause", None) or exc
+    text = str(cause).strip()
+    return text.splitlines()[0] if text else type(cause).__name__
+
+
+@dataclass
+class Progress:
+    """What one ``optimise`` call did, for the summary and the overhead figure."""
+
+    told: list[int] = field(default_factory=list)  # trial numbers finished here, in order
+    wall_seconds: float = 0.0
+    job_seconds: float = 0.0  # inside training jobs, summed over jobs
+    optuna_seconds: float = 0.0  # in ask, suggest, report, should_prune and tell
+    interrupted: bool = False
+
+
+@dataclass
+class _Running:
+    trial: optuna.Trial
+    config: Config
+    rung: int = 0
+
+
+class _StopOnSignal:
+    """The first Ctrl-C asks the loop to stop after the running trials; the second one aborts."""
+
+    def __init__(self) -> None:
+        self.requested = threading.Event()
+        self._previous: Any = None
+
+    def __enter__(self) -> _StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.requested.is_set():
+            raise KeyboardInterrupt
+        self.requested.set()
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def optimise(
+    study: optuna.Study,
+    config: Config,
+    seeds: list[int],
+    metric: str,
+    executor: Executor,
+    n_trials: int,
+    source: str,
+    on_trial: Callable[[optuna.trial.FrozenTrial], None] = lambda trial: None,
+) -> Progress:
+    """Run ``n_trials`` trials of ``study`` on ``executor``, ``executor.slots`` at a time (ask-and-tell)."""
+    from optuna.trial import TrialState
+
+    tune = require_tune(config, source)
+    data = config_data(config)
+    assert config.train is not None
+    budgets = rung_budgets(config.train.episodes, tune.rungs, tune.reduction_factor) if config.train.episodes else [0]
+    progress = Progress()
+    running: dict[Future[tuple[float, float]], _Running] = {}
+    asked = 0
+    begin = time.perf_counter()
+
+    def timed(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            progress.optuna_seconds += time.perf_counter() - start
+
+    def finish(run: _Running, state: TrialState, value: float | None = None, reason: str | None = None) -> None:
+        if reason is not None:
+            timed(run.trial.set_user_attr, FAIL_REASON, reason)
+        frozen = timed(study.tell, run.trial, value, state=state)
+        progress.told.append(frozen.number)
+        on_trial(frozen)
+
+    def submit(run: _Running) -> None:
+        rung_config = at_episodes(run.config, budgets[run.rung]) if budgets[0] else run.config
+        running[executor.submit(score, rung_config, seeds, executor.threads, metric, source)] = run
+
+    with _StopOnSignal() as stop:
+        try:
+            while True:
+                while not stop.requested.is_set() and asked < n_trials and len(running) < executor.slots:
+                    asked += 1
+                    trial = timed(study.ask)
+                    params = timed(suggest, trial, tune.space)
+                    try:
+                        trial_config = with_params(data, params, source)
+                    except ConfigError as exc:  # a combination the schema refuses (each value alone passed)
+                        finish(_Running(trial, config), TrialState.FAIL, reason=exc.message)
+                        continue
+                    submit(_Running(trial, trial_config))
+                if not running:
+                    break
+                done, _ = wait(list(running), timeout=0.2, return_when=FIRST_COMPLETED)
+                for future in done:
+                    run = running.pop(future)
+                    try:
+                        value, seconds = future.result()
+                    except Exception as exc:  # e.g. an env refusing a sampled value: this trial fails, not the study
+                        finish(run, TrialState.FAIL, reason=failure(exc))
+                        continue
+                    progress.job_seconds += seconds
+                    if budgets[0]:
+                        timed(run.trial.report, value, budgets[run.rung])
+                    if run.rung == len(budgets) - 1:
+                        finish(run, TrialState.COMPLETE, value)
+                        continue
+                    if timed(run.trial.should_prune):
+                        finish(run, TrialState.PRUNED)  # Optuna keeps the last reported value
+                        continue
+                    run.rung += 1
+                    submit(run)
+        except KeyboardInterrupt:  # the second Ctrl-C: give up on the running trials, keep the finished ones
+            for future, run in running.items():
+                future.cancel()
+                finish(run, TrialState.FAIL, reason="interrupted")
+            running.clear()
+        progress.interrupted = stop.requested.is_set()
+    progress.wall_seconds = time.perf_counter() - begin
+    return progress
