@@ -17,7 +17,9 @@ here or Ray tasks), so any storage works with any executor and a cluster's worke
 from __future__ import annotations
 
 import copy
+import os
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -33,6 +35,7 @@ if TYPE_CHECKING:
     import optuna
 
 FAIL_REASON = "fail_reason"  # trial user attribute: why a trial failed
+WORKER = "worker"  # trial user attribute: the host and process that ran it (studies can span machines)
 
 
 def config_data(config: Config) -> dict[str, Any]:
@@ -214,6 +217,7 @@ def optimise(
     progress = Progress()
     running: dict[Future[tuple[float, float]], _Running] = {}
     asked = 0
+    worker = f"{socket.gethostname()}:{os.getpid()}"
     begin = time.perf_counter()
 
     def timed(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
@@ -240,6 +244,7 @@ def optimise(
                 while not stop.requested.is_set() and asked < n_trials and len(running) < executor.slots:
                     asked += 1
                     trial = timed(study.ask)
+                    timed(trial.set_user_attr, WORKER, worker)
                     params = timed(suggest, trial, tune.space)
                     try:
                         trial_config = with_params(data, params, source)

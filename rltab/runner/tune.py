@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import time
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -18,6 +19,7 @@ from rltab.rundir import create_run_dir, write_config, write_summary
 from rltab.scaleout import open_executor
 from rltab.tuning import (
     FAIL_REASON,
+    WORKER,
     check_space,
     config_data,
     make_pruner,
@@ -33,6 +35,7 @@ if TYPE_CHECKING:
     import optuna
 
 SPACE_ATTR, OBJECTIVE_ATTR = "rltab.space", "rltab.objective"
+SCHEMA_ATTEMPTS = 5  # two processes opening a fresh database race to create its tables: the loser retries
 
 
 def _shown(url: str) -> str:
@@ -47,7 +50,7 @@ def _shown(url: str) -> str:
 def open_storage(url: str) -> optuna.storages.RDBStorage:
     """Optuna's RDB storage at ``url``; ``postgresql://`` uses psycopg (3) where psycopg2 is not installed."""
     import optuna
-    from sqlalchemy.exc import SQLAlchemyError
+    from sqlalchemy.exc import IntegrityError, ProgrammingError, SQLAlchemyError
 
     engine_kwargs: dict[str, Any] = {}
     if url.startswith(("postgresql://", "postgres://")):
@@ -57,7 +60,13 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
             url = "postgresql+psycopg://" + url.split("://", 1)[1]
         engine_kwargs["connect_args"] = {"connect_timeout": 10}
     try:
-        return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+        for attempt in range(SCHEMA_ATTEMPTS):
+            try:
+                return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+            except (IntegrityError, ProgrammingError):  # another process is creating the tables right now
+                if attempt == SCHEMA_ATTEMPTS - 1:
+                    raise
+                time.sleep(0.5 * (attempt + 1))
     except ImportError as exc:
         hint = " (pip install 'rltab[postgres]')" if url.startswith("postgres") else ""
         raise RltabError(f"--storage {_shown(url)}: missing database driver: {exc}{hint}") from None
@@ -198,13 +207,13 @@ def _write_outputs(
     keys = list(config.tune.space)
     with open(run_dir / "trials.csv", "w", newline="", encoding="utf-8") as file:
         writer = csv.writer(file)
-        writer.writerow(["number", "state", "value", "last_episode", "seconds", *keys, FAIL_REASON])
+        writer.writerow(["number", "state", "value", "last_episode", "seconds", *keys, WORKER, FAIL_REASON])
         for t in trials:
             seconds = t.duration.total_seconds() if t.duration is not None else ""
             writer.writerow(
                 [t.number, t.state.name, "" if t.value is None else t.value, t.last_step or "", seconds]
                 + [t.params.get(key, "") for key in keys]
-                + [t.user_attrs.get(FAIL_REASON, "")]
+                + [t.user_attrs.get(WORKER, ""), t.user_attrs.get(FAIL_REASON, "")]
             )
     counts = {state.name.lower(): sum(t.state == state for t in trials) for state in TrialState}
     complete = [t for t in trials if t.state == TrialState.COMPLETE]

@@ -1,0 +1,172 @@
+"""Scaling out on real servers: two ``rltab tune`` processes sharing one study on a throwaway PostgreSQL server,
+and ``--ray`` on a local Ray instance giving the local results. Skipped, with the reason, only where the
+server cannot be started."""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import os
+import pwd
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+import optuna
+import pytest
+
+from rltab.cli import main
+from rltab.config import load_config
+from rltab.engine.many import train_many
+from rltab.scaleout import LocalExecutor, train_seeds
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNE = """\
+env: {id: FrozenLake-v1, kwargs: {map_name: 4x4, is_slippery: true}}
+algo: {name: q_learning, exploration: {decay: 0.99}}
+train: {episodes: 900}
+tune:
+  space:
+    algo.learning_rate: {low: 0.01, high: 0.9, log: true}
+    algo.exploration.decay: {low: 0.9, high: 0.999}
+  rungs: 3
+  seed: 5
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture
+def postgres_url():
+    """A PostgreSQL server in a temporary directory on a free local port (as the ``postgres`` user under root)."""
+    initdb = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb")) or [shutil.which("initdb") or ""]
+    if not initdb[-1]:
+        pytest.skip("PostgreSQL server binaries not found (apt-get install postgresql)")
+    bindir = Path(initdb[-1]).parent
+    home = Path(tempfile.mkdtemp(prefix="rltab-pg-"))
+    run_as: list[str] = []
+    if os.geteuid() == 0:  # the server refuses to run as root
+        user = pwd.getpwnam("postgres" if "postgres" in {p.pw_name for p in pwd.getpwall()} else "nobody")
+        os.chown(home, user.pw_uid, user.pw_gid)
+        run_as = ["runuser", "-u", user.pw_name, "--"]
+    port, data = free_port(), home / "data"
+
+    def pg(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([*run_as, *args], capture_output=True, text=True, timeout=120, check=False)
+
+    steps = [
+        (str(bindir / "initdb"), "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8"),
+        (str(bindir / "pg_ctl"), "-D", str(data), "-l", str(home / "log"), "-w", "-t", "60", "start", "-o",
+         f"-p {port} -k {home} -c listen_addresses=127.0.0.1"),
+        (str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", "rltab"),
+    ]  # fmt: skip
+    for step in steps:
+        result = pg(*step)
+        if result.returncode != 0:
+            pg(str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop")
+            shutil.rmtree(home, ignore_errors=True)
+            reason = f"cannot start a PostgreSQL server: {Path(step[0]).name}: {result.stderr.strip()[:200]}"
+            print(reason)
+            pytest.skip(reason)
+    yield f"postgresql://postgres@127.0.0.1:{port}/rltab"
+    pg(str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop")
+    shutil.rmtree(home, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_two_processes_share_one_study_on_postgresql(tmp_path, postgres_url):
+    config = tmp_path / "tune.yaml"
+    config.write_text(TUNE, encoding="utf-8")
+
+    def command(i: int) -> list[str]:
+        run = str(tmp_path / f"run{i}")
+        args = ["--storage", postgres_url, "--study-name", "shared", "--trials", "5", "--seeds", "2", "--out", run]
+        return [sys.executable, "-m", "rltab", "tune", str(config), *args]
+
+    processes = [subprocess.Popen(command(i), cwd=ROOT, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for process in processes:
+        _, stderr = process.communicate(timeout=300)
+        assert process.returncode == 0, stderr
+    study = optuna.load_study(study_name="shared", storage=postgres_url.replace("://", "+psycopg://", 1))
+    trials = study.trials
+    assert sorted(t.number for t in trials) == list(range(10))  # none lost, none counted twice
+    assert {t.state for t in trials} <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}
+    workers = Counter(t.user_attrs["worker"] for t in trials)
+    assert sorted(workers.values()) == [5, 5] and len(workers) == 2
+    for i in range(2):
+        assert json.loads((tmp_path / f"run{i}" / "summary.json").read_text())["trials_this_run"] == 5
+    # the two processes really ran at the same time: their first trials overlap
+    first = {w: min((t for t in trials if t.user_attrs["worker"] == w), key=lambda t: t.number) for w in workers}
+    a, b = first.values()
+    assert a.datetime_start < b.datetime_complete and b.datetime_start < a.datetime_complete
+    # the study's best is in the last run's best.yaml
+    best = study.best_trial
+    last = max((tmp_path / f"run{i}" for i in range(2)), key=lambda p: (p / "summary.json").stat().st_mtime)
+    assert json.loads((last / "summary.json").read_text())["best_value"] == best.value
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    try:
+        import ray
+    except ImportError:
+        pytest.skip("Ray is not installed (pip install 'rltab[ray]')")
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    except Exception as exc:
+        reason = f"cannot start a local Ray instance: {exc}"
+        print(reason)
+        pytest.skip(reason)
+    yield ray
+    ray.shutdown()
+
+
+def drop_timings(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if "second" not in k}
+
+
+@pytest.mark.slow
+def test_sweep_on_ray_gives_the_local_results(tmp_path, local_ray):
+    args = ["sweep", "configs/frozenlake.yaml", "--seeds", "5", "--set", "train.episodes=800"]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    assert main([*args, "--out", str(tmp_path / "ray"), "--ray"]) == 0
+    local, on_ray = (json.loads((tmp_path / r / "summary.json").read_text()) for r in ("local", "ray"))
+    assert drop_timings(on_ray) == drop_timings(local)
+    assert len(set(local["exact_success_rate"])) > 1  # seeds really differ, so an order mix-up would show
+
+
+@pytest.mark.slow
+def test_tune_on_ray_gives_the_local_results(tmp_path, local_ray):
+    config = tmp_path / "tune.yaml"
+    config.write_text(TUNE, encoding="utf-8")
+    args = ["tune", str(config), "--trials", "6", "--seeds", "2", "--set", "tune.pruner=none"]
+    assert main([*args, "--jobs", "2", "--out", str(tmp_path / "local")]) == 0
+    assert main([*args, "--ray", "--out", str(tmp_path / "ray")]) == 0
+    tables = []
+    for run in ("local", "ray"):
+        with open(tmp_path / run / "trials.csv", newline="") as file:
+            tables.append([(r["number"], r["value"], r["algo.learning_rate"]) for r in csv.DictReader(file)])
+    assert tables[0] == tables[1] and len(tables[0]) == 6
+
+
+def test_seeds_split_over_slots_give_one_train_many_call(tmp_path):
+    """What ``--ray`` relies on: seeds trained in separate chunks merge into the result of one call."""
+    config = load_config(ROOT / "configs" / "frozenlake.yaml", ["train.episodes=500"])
+    executor = LocalExecutor(slots=3, threads=1)
+    try:
+        merged = train_seeds(executor, config, list(range(7)), checkpoint_every=100)
+    finally:
+        executor.close()
+    whole = train_many(config, list(range(7)), checkpoint_every=100)
+    assert merged.seeds == whole.seeds
+    for name in ("q_tables", "exact_success", "exact_return", "timesteps", "checkpoint_success"):
+        assert (getattr(merged, name) == getattr(whole, name)).all(), name
