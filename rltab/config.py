@@ -202,8 +202,8 @@ class Config(_Section):
     eval: EvalConfig = Field(default_factory=EvalConfig)
     solve: SolveConfig = Field(default_factory=SolveConfig)
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
-    tune: TuneConfig | None = None
     out_dir: str = "runs"
+    tune: TuneConfig | None = None
 
     @property
     def baseline_gamma(self) -> float:

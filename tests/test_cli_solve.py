@@ -226,7 +226,8 @@ BAD_INPUT = {
     "unknown-key": (
         {"exp.yaml": GRID3 + "bogus: 1\n"},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: bogus: unknown key; allowed: name, env, algo, train, eval, solve, logging, out_dir",
+        "rltab: error: exp.yaml: bogus: unknown key; allowed: name, env, algo, train, eval, solve, logging, out_dir, "
+        "tune",
     ),
     "unknown-nested-key": (
         {"exp.yaml": GRID3.replace("threshold:", "treshold:")},

@@ -136,7 +136,7 @@ def test_set_does_not_touch_its_input():
         ),
         (
             "bogus=1",
-            "bogus: unknown key 'bogus'; allowed: name, env, algo, train, eval, solve, logging, out_dir "
+            "bogus: unknown key 'bogus'; allowed: name, env, algo, train, eval, solve, logging, out_dir, tune "
             "(--set bogus=1)",
         ),
         (
@@ -165,7 +165,7 @@ def test_set_errors(tmp_path, override, expected):
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
-        ("bogus: 1\n", "bogus: unknown key; allowed: name, env, algo, train, eval, solve, logging, out_dir"),
+        ("bogus: 1\n", "bogus: unknown key; allowed: name, env, algo, train, eval, solve, logging, out_dir, tune"),
         ("algo: {lr: 0.1}\n", "algo.lr: unknown key; allowed: name, learning_rate, gamma, exploration, engine"),
         (
             "algo: {exploration: {start: 1}}\n",
