@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Protocol, TypeVar
@@ -21,6 +22,7 @@ from rltab.engine.many import ManyResult, train_many
 from rltab.errors import RltabError
 
 T = TypeVar("T")
+CONNECT_TIMEOUT = 5.0  # seconds to reach a Ray head before giving up
 
 
 class Executor(Protocol):
@@ -65,6 +67,8 @@ class RayExecutor:
             raise RltabError("--ray needs Ray: pip install 'rltab[ray]'") from None
         self._ray = ray
         self._started = not ray.is_initialized()
+        if self._started and address and address != "auto":
+            _reachable(address)
         if self._started:
             try:
                 ray.init(
@@ -86,6 +90,17 @@ class RayExecutor:
     def close(self) -> None:
         if self._started:
             self._ray.shutdown()
+
+
+def _reachable(address: str) -> None:
+    """Fail in seconds, not after Ray's minute of retries, where nothing listens at ``[ray://]HOST:PORT``."""
+    host, _, port = address.split("://")[-1].rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT).close()
+    except ValueError:
+        raise RltabError(f"--ray {address}: expected auto, HOST:PORT or ray://HOST:PORT") from None
+    except OSError as exc:
+        raise RltabError(f"--ray {address}: cannot reach a Ray head there: {exc.strerror or exc}") from None
 
 
 def open_executor(ray: str | None, slots: int = 1, threads: int | None = None) -> Executor:

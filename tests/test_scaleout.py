@@ -170,3 +170,43 @@ def test_seeds_split_over_slots_give_one_train_many_call(tmp_path):
     assert merged.seeds == whole.seeds
     for name in ("q_tables", "exact_success", "exact_return", "timesteps", "checkpoint_success"):
         assert (getattr(merged, name) == getattr(whole, name)).all(), name
+
+
+def rltab_without(blocked: list[str], args: list[str]) -> subprocess.CompletedProcess:
+    """``rltab ARGS`` in a fresh interpreter where the modules ``blocked`` cannot be imported."""
+    code = (
+        f"import sys\nfor name in {blocked!r}: sys.modules[name] = None\n"
+        f"from rltab.cli import main\nsys.exit(main({args!r}))"
+    )
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize(
+    "blocked, args, message",
+    [
+        (["ray"], ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--ray"], "pip install 'rltab[ray]'"),
+        (["psycopg", "psycopg2"], ["--storage", "postgresql://u@127.0.0.1:9/x"], "pip install 'rltab[postgres]'"),
+    ],
+)
+def test_a_missing_extra_is_one_line_naming_it(tmp_path, blocked, args, message):
+    if args[0].startswith("--"):
+        config = tmp_path / "tune.yaml"
+        config.write_text(TUNE, encoding="utf-8")
+        args = ["tune", str(config), *args]
+    out = tmp_path / "run"
+    result = rltab_without(blocked, [*args, "--out", str(out)])
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
+    assert not out.exists()
+
+
+def test_an_unreachable_ray_head_is_one_line_and_no_run_dir(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "run"
+    address = f"127.0.0.1:{free_port()}"
+    result = rltab_without(
+        [], ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--ray", address, "--out", str(out)]
+    )
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert f"--ray {address}: cannot reach a Ray head" in result.stderr
+    assert not out.exists()

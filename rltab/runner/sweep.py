@@ -44,21 +44,21 @@ def run_sweep(
         raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
     base_seed = config.train.seed
     every = max(1, config.train.episodes // CURVE_POINTS)
+    executor = open_executor(ray) if ray is not None else None  # before the run directory: Ray may be unreachable
     run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, config.to_dict())
         seed_list = list(range(base_seed, base_seed + seeds))
-        if ray is None:
+        if executor is None:
             result = train_many(config, seed_list, workers, config_path, every)
         else:
-            executor = open_executor(ray)
-            try:
-                result = train_seeds(executor, config, seed_list, config_path, every)
-            finally:
-                executor.close()
+            result = train_seeds(executor, config, seed_list, config_path, every)
     except BaseException:  # refused or interrupted before any result: leave no half-written run behind
         shutil.rmtree(run_dir, ignore_errors=True)
         raise
+    finally:
+        if executor is not None:
+            executor.close()
     model = result.model
     horizon = model.time_limit or config.eval.horizon
     baseline, _ = solve_model(model, config, config.baseline_gamma)

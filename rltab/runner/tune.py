@@ -136,8 +136,10 @@ def run_tune(
     rdb = open_storage(storage) if storage else None
     if rdb is not None:
         check_study(rdb, name, space, objective, storage)  # type: ignore[arg-type]
-    run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-tune")
+    executor = open_executor(ray, jobs)  # before the run directory: Ray may be unreachable
+    run_dir = None
     try:
+        run_dir = create_run_dir(out, config.out_dir, f"{Path(config_path).stem}-tune")
         url = storage or f"sqlite:///{(run_dir / 'study.db').resolve()}"
         rdb = rdb or open_storage(url)
         study = optuna.create_study(
@@ -148,9 +150,10 @@ def run_tune(
         study.set_user_attr(SPACE_ATTR, space)
         study.set_user_attr(OBJECTIVE_ATTR, objective)
         write_config(run_dir, config.to_dict())
-        executor = open_executor(ray, jobs)
     except BaseException:
-        shutil.rmtree(run_dir, ignore_errors=True)
+        executor.close()
+        if run_dir is not None:
+            shutil.rmtree(run_dir, ignore_errors=True)
         raise
     earlier = len(study.get_trials(deepcopy=False))
     what = "exact success" if metric == "success" else "exact return"
