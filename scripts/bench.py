@@ -17,6 +17,7 @@ import argparse
 import contextlib
 import gc
 import io
+import json
 import os
 import platform
 import shutil
@@ -567,6 +568,48 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
     report.goal("rltab solve grid3 --no-rerun < 0.5 s", seconds(t_plain), t_plain < 0.5)
 
 
+# ----------------------------------------------------------------------------------------------- 9. tune
+TUNE_SECTION = """
+tune:
+  space:
+    algo.learning_rate: {low: 0.01, high: 0.5, log: true}
+    algo.exploration.decay: {low: 0.99, high: 0.9999, log: true}
+  seed: 0
+"""
+
+
+def bench_tune(report: Report, repeats: int, quick: bool) -> None:
+    from rltab.runner.tune import run_tune
+
+    trials, episodes = (4, 2000) if quick else (20, 10_000)
+    log(f"row 9: rltab tune of the chapter's config, {trials} trials × 10 seeds × {episodes:,} episodes, {repeats}×")
+    with tempfile.TemporaryDirectory(prefix="rltab-bench-") as tmp:
+        config = Path(tmp) / "frozenlake_tune.yaml"
+        config.write_text((ROOT / "configs" / "frozenlake.yaml").read_text() + TUNE_SECTION, encoding="utf-8")
+        counter = iter(range(10**9))
+
+        def tune(pruner: str) -> dict:
+            out = Path(tmp) / f"t{next(counter)}"
+            overrides = [f"train.episodes={episodes}", f"tune.pruner={pruner}"]
+            with contextlib.redirect_stdout(io.StringIO()):
+                run_tune(str(config), overrides, trials, None, None, 1, 10, str(out), None)
+            return json.loads((out / "summary.json").read_text())
+
+        tune("none")  # warm-up (numba load)
+        runs = interleaved(
+            repeats, {"none": lambda: tune("none"), "successive_halving": lambda: tune("successive_halving")}
+        )
+    for key, pruner in (("9", "none"), ("9a", "successive_halving")):
+        rate_, share = (median([r[k] for r in runs[pruner]]) for k in ("trials_per_second", "optuna_share"))
+        train = median([r["training_seconds"] / r["seconds"] for r in runs[pruner]])
+        report.row(
+            key, f"rltab tune, chapter config, {trials} trials × 10 seeds × {episodes:,} episodes, pruner {pruner}",
+            f"{rate_:.2f} trials/s; Optuna {share:.1%} of the time, training and exact judging {train:.1%}",
+            rate_ / median([r["trials_per_second"] for r in runs["none"]]) if key == "9a" else None,
+            "row 9 (no pruning)" if key == "9a" else "",
+        )  # fmt: skip
+
+
 # ----------------------------------------------------------------------------------------------- main
 def render(report: Report, started: float, repeats: int, quick: bool) -> str:
     lines = [
@@ -598,10 +641,21 @@ def render(report: Report, started: float, repeats: int, quick: bool) -> str:
     return "\n".join(lines)
 
 
+SECTIONS = {
+    "engines": bench_engines,
+    "many": bench_many,
+    "rerun": bench_rerun,
+    "planning": bench_planning,
+    "startup": bench_startup,
+    "tune": bench_tune,
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a short smoke run (small workloads, 1 repeat)")
     parser.add_argument("--repeats", type=int, default=None, metavar="N", help="repeats per figure (default 5)")
+    parser.add_argument("--only", choices=sorted(SECTIONS), action="append", help="run only these sections")
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 5)
     if repeats < 1:
@@ -610,8 +664,9 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     report = Report()
     load_before = load_average()
-    for section in (bench_engines, bench_many, bench_rerun, bench_planning, bench_startup):
-        section(report, repeats, args.quick)
+    for name, section in SECTIONS.items():
+        if not args.only or name in args.only:
+            section(report, repeats, args.quick)
     report.notes.append(f"load average (1 min) before the run: {load_before}, after: {load_average()}")
     print(render(report, started, repeats, args.quick))
     return 0

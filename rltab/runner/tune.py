@@ -62,7 +62,10 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
     try:
         for attempt in range(SCHEMA_ATTEMPTS):
             try:
-                return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+                storage = optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+                if url.startswith("sqlite:"):
+                    _fast_sqlite(storage)
+                return storage
             except (IntegrityError, ProgrammingError):  # another process is creating the tables right now
                 if attempt == SCHEMA_ATTEMPTS - 1:
                     raise
@@ -75,6 +78,19 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
         raise RltabError(
             f"--storage {_shown(url)}: cannot open: {detail[0] if detail else type(exc).__name__}"
         ) from None
+
+
+def _fast_sqlite(storage: optuna.storages.RDBStorage) -> None:
+    """Write-ahead log and no fsync per commit: a third of the time per trial, the file still safe from crashes
+    of the process (not of the machine's power)."""
+    from sqlalchemy import event
+
+    def pragmas(connection: Any, record: Any) -> None:
+        connection.execute("PRAGMA journal_mode=WAL")
+        connection.execute("PRAGMA synchronous=NORMAL")
+
+    event.listen(storage.engine, "connect", pragmas)
+    storage.engine.dispose()  # connections opened before the listener get replaced
 
 
 def _json(value: Any) -> Any:
