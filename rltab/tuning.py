@@ -73,6 +73,10 @@ def check_space(config: Config, source: str) -> None:
     not a study of failed trials."""
     tune = require_tune(config, source)
     data = config_data(config)
+    if "train.seed" in tune.space:
+        raise ConfigError(
+            source, "tune.space.train.seed", "every trial trains on the same seeds (--seeds from train.seed)"
+        )
     for key, spec in tune.space.items():
         values = spec.choices if spec.choices is not None else [spec.low, spec.high]
         for value in values:
@@ -110,6 +114,18 @@ def rung_budgets(episodes: int, rungs: int, factor: int) -> list[int]:
     return budgets
 
 
+def rungs_of(config: Config) -> list[int]:
+    """The episode budgets at which a trial of ``config`` reports to the pruner; ``[]`` where trials run whole:
+    no pruner, a step budget alone, or a training budget that is itself being tuned."""
+    tune, train = config.tune, config.train
+    if tune is None or train is None or tune.pruner == "none" or train.episodes is None:
+        return []
+    if any(key.startswith("train.") for key in tune.space):
+        return []
+    budgets = rung_budgets(train.episodes, tune.rungs, tune.reduction_factor)
+    return budgets if len(budgets) > 1 else []
+
+
 def at_episodes(config: Config, episodes: int) -> Config:
     """``config`` trained for ``episodes`` only, on the full run's exploration schedule (so its greedy policy is
     the one the full run has after ``episodes`` episodes)."""
@@ -141,7 +157,7 @@ def make_sampler(tune: TuneConfig) -> optuna.samplers.BaseSampler:
 def make_pruner(tune: TuneConfig, budgets: list[int]) -> optuna.pruners.BasePruner:
     import optuna
 
-    if tune.pruner == "none" or len(budgets) == 1:
+    if not budgets:
         return optuna.pruners.NopPruner()
     if tune.pruner == "median":
         return optuna.pruners.MedianPruner(n_startup_trials=tune.reduction_factor, n_warmup_steps=0)
@@ -212,8 +228,7 @@ def optimise(
 
     tune = require_tune(config, source)
     data = config_data(config)
-    assert config.train is not None
-    budgets = rung_budgets(config.train.episodes, tune.rungs, tune.reduction_factor) if config.train.episodes else [0]
+    budgets: list[int | None] = [*rungs_of(config)] or [None]  # None: the trial's own budget, in one job
     progress = Progress()
     running: dict[Future[tuple[float, float]], _Running] = {}
     asked = 0
@@ -235,7 +250,8 @@ def optimise(
         on_trial(frozen)
 
     def submit(run: _Running) -> None:
-        rung_config = at_episodes(run.config, budgets[run.rung]) if budgets[0] else run.config
+        last = run.rung == len(budgets) - 1
+        rung_config = run.config if last else at_episodes(run.config, budgets[run.rung])  # type: ignore[arg-type]
         running[executor.submit(score, rung_config, seeds, executor.threads, metric, source)] = run
 
     with _StopOnSignal() as stop:
@@ -263,7 +279,7 @@ def optimise(
                         finish(run, TrialState.FAIL, reason=failure(exc))
                         continue
                     progress.job_seconds += seconds
-                    if budgets[0]:
+                    if budgets[run.rung] is not None:
                         timed(run.trial.report, value, budgets[run.rung])
                     if run.rung == len(budgets) - 1:
                         finish(run, TrialState.COMPLETE, value)

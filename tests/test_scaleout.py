@@ -19,6 +19,7 @@ from pathlib import Path
 
 import optuna
 import pytest
+from test_tune import TUNE
 
 from rltab.cli import main
 from rltab.config import load_config
@@ -26,17 +27,6 @@ from rltab.engine.many import train_many
 from rltab.scaleout import LocalExecutor, train_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
-TUNE = """\
-env: {id: FrozenLake-v1, kwargs: {map_name: 4x4, is_slippery: true}}
-algo: {name: q_learning, exploration: {decay: 0.99}}
-train: {episodes: 900}
-tune:
-  space:
-    algo.learning_rate: {low: 0.01, high: 0.9, log: true}
-    algo.exploration.decay: {low: 0.9, high: 0.999}
-  rungs: 3
-  seed: 5
-"""
 
 
 def free_port() -> int:

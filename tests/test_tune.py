@@ -129,6 +129,22 @@ def test_pruned_trials_stop_at_a_rung_with_its_exact_value(tmp_path):
         assert train_many(trial_config, [0, 1, 2]).exact_success.mean() == float(row["value"])
 
 
+def test_a_tuned_budget_runs_trials_whole_with_integer_values(tmp_path, capsys):
+    text = TUNE.replace(
+        "    algo.exploration.decay: {low: 0.9, high: 0.999}\n", "    train.episodes: {low: 100, high: 400}\n"
+    )
+    run = tmp_path / "run"
+    assert tune(str(write(tmp_path, text)), "--trials", "3", "--seeds", "2", "--out", str(run)) == 0
+    assert "No pruning" in capsys.readouterr().out
+    config = load_config(write(tmp_path, text))
+    for row in trials_csv(run):
+        assert row["state"] == "COMPLETE" and row["last_episode"] == ""  # one job, nothing reported
+        params = {"algo.learning_rate": float(row["algo.learning_rate"]), "train.episodes": int(row["train.episodes"])}
+        assert 100 <= params["train.episodes"] <= 400
+        value = train_many(with_params(config.to_dict(), params, "test"), [0, 1]).exact_success.mean()
+        assert value == float(row["value"])
+
+
 def test_same_storage_and_study_name_resume_the_study(tmp_path, capsys):
     storage = f"sqlite:///{tmp_path / 'shared.db'}"
     config = str(write(tmp_path))
@@ -167,6 +183,7 @@ BAD_SPACES = {
     "a section": ("tune:\n  space:\n    algo.exploration: {low: 0.5, high: 0.9}\n", "is a section"),
     "out of the schema": ("tune:\n  space:\n    algo.learning_rate: {low: 0.5, high: 2}\n", "2 is not allowed"),
     "bad choice": ("tune:\n  space:\n    algo.name: {choices: [sarsa, dqn]}\n", "'dqn' is not allowed"),
+    "the seeds": ("tune:\n  space:\n    train.seed: {low: 0, high: 9}\n", "every trial trains on the same seeds"),
     "float for an int": ("tune:\n  space:\n    train.episodes: {low: 10, high: 20.5}\n", "takes an integer"),
 }
 

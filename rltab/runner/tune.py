@@ -26,7 +26,7 @@ from rltab.tuning import (
     make_sampler,
     optimise,
     require_tune,
-    rung_budgets,
+    rungs_of,
     score,
     with_params,
 )
@@ -141,9 +141,9 @@ def run_tune(
     if metric == "success" and not model.has_goals:
         raise ConfigError(config_path, "tune.metric", f"{config.env.id} has no goal states; allowed: return")
     seeds = list(range(config.train.seed, config.train.seed + n_seeds))
-    budgets = rung_budgets(config.train.episodes, tune.rungs, tune.reduction_factor) if config.train.episodes else []
+    budgets = rungs_of(config)
     space = {key: spec.model_dump(exclude_defaults=True) for key, spec in tune.space.items()}
-    objective = {"config": config_data(config), "seeds": seeds, "metric": metric, "rungs": budgets}
+    objective = {"config": config_data(config), "seeds": seeds, "metric": metric}
     name = study_name or Path(config_path).stem
 
     import optuna
@@ -176,8 +176,10 @@ def run_tune(
     where = f"Ray ({executor.slots} CPUs)" if ray is not None else f"{jobs} at a time"
     print(f"=== tune {config.name}: {trials} trials, {where}, mean {what} over {n_seeds} seeds ===")
     print(f"Study {name!r} in {_shown(url)}" + (f" (resumed: {earlier} trials so far)" if earlier else ""))
-    if budgets and len(budgets) > 1 and tune.pruner != "none":
+    if budgets:
         print(f"Pruning ({tune.pruner}) at episodes {', '.join(f'{b:,}' for b in budgets[:-1])}")
+    elif tune.pruner != "none":
+        print("No pruning: it needs a train.episodes budget that is not itself tuned")
     try:
         progress = optimise(study, config, seeds, metric, executor, trials, config_path, _print_trial)
         default = None
