@@ -13,13 +13,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
-from rltab.config import load_config
+from rltab.config import Config, load_config
 from rltab.errors import ConfigError, RltabError
 from rltab.rundir import create_run_dir, write_config, write_summary
 from rltab.scaleout import open_executor
 from rltab.tuning import (
     FAIL_REASON,
     WORKER,
+    Progress,
     check_space,
     config_data,
     make_pruner,
@@ -214,18 +215,20 @@ def _print_trial(trial: optuna.trial.FrozenTrial) -> None:
 def _write_outputs(
     run_dir: Path,
     study: optuna.Study,
-    config: Any,
+    config: Config,
     source: str,
     metric: str,
     seeds: list[int],
     url: str,
-    progress: Any,
+    progress: Progress,
     default: float | None,
 ) -> None:
+    """trials.csv, summary.json, best.yaml, the plots and the recording, for the whole study; the best printed."""
     from optuna.trial import TrialState
 
     trials = study.get_trials(deepcopy=False)
-    keys = list(config.tune.space)
+    tune = require_tune(config, source)
+    keys = list(tune.space)
     with open(run_dir / "trials.csv", "w", newline="", encoding="utf-8") as file:
         writer = csv.writer(file)
         writer.writerow(["number", "state", "value", "last_episode", "seconds", *keys, WORKER, FAIL_REASON])
@@ -247,7 +250,7 @@ def _write_outputs(
         "storage": _shown(url),
         "metric": metric,
         "seeds": seeds,
-        "pruner": config.tune.pruner,
+        "pruner": tune.pruner,
         "trials": counts,
         "trials_this_run": len(progress.told),
         "interrupted": progress.interrupted,
