@@ -250,3 +250,29 @@ def test_ctrl_c_finishes_the_running_trial_keeps_the_study_and_exits_130(tmp_pat
     states = {t.state for t in study.trials}
     assert states <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}  # none left running
     assert len(study.trials) == summary["trials_this_run"] >= 1
+
+
+NO_GOAL = """\
+env: {id: rltab/GridWorld-v0, kwargs: {layout: ["S..", "...", "..T"], rewards: {T: 5}}}
+algo: {name: q_learning, exploration: {decay: 0.99}}
+train: {episodes: 300}
+tune:
+  space:
+    algo.learning_rate: {low: 0.05, high: 0.9}
+"""
+
+
+def test_without_goal_cells_the_objective_is_the_exact_return(tmp_path, capsys):
+    config = write(tmp_path, NO_GOAL)
+    run = tmp_path / "run"
+    assert tune(str(config), "--trials", "2", "--seeds", "2", "--set", "tune.pruner=none", "--out", str(run)) == 0
+    assert "mean exact return over 2 seeds" in capsys.readouterr().out
+    row = trials_csv(run)[0]
+    trial_config = with_params(
+        load_config(config).to_dict(), {"algo.learning_rate": float(row["algo.learning_rate"])}, "t"
+    )
+    assert train_many(trial_config, [0, 1]).exact_return.mean() == float(row["value"])
+    out = tmp_path / "refused"
+    assert tune(str(config), "--set", "tune.metric=success", "--out", str(out)) == 2
+    assert "tune.metric: rltab/GridWorld-v0 has no goal states; allowed: return" in capsys.readouterr().err
+    assert not out.exists()
