@@ -265,7 +265,7 @@ def optimise(
                     try:
                         trial_config = with_params(data, params, source)
                     except ConfigError as exc:  # a combination the schema refuses (each value alone passed)
-                        finish(_Running(trial, config), TrialState.FAIL, reason=exc.message)
+                        finish(_Running(trial, config), TrialState.FAIL, reason=f"{exc.key}: {exc.message}")
                         continue
                     submit(_Running(trial, trial_config))
                 if not running:
