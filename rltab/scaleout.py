@@ -15,10 +15,6 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Protocol, TypeVar
 
-import numpy as np
-
-from rltab.config import Config
-from rltab.engine.many import ManyResult, train_many
 from rltab.errors import RltabError
 
 T = TypeVar("T")
@@ -122,38 +118,17 @@ def map_jobs(executor: Executor, fn: Callable[..., T], jobs: Sequence[tuple[Any,
         raise
 
 
-def train_seeds(
-    executor: Executor,
-    config: Config,
-    seeds: Sequence[int],
-    source: str = "config",
-    checkpoint_every: int | None = None,
-) -> ManyResult:
-    """``train_many`` over ``seeds``, split into one contiguous chunk per slot of ``executor``.
+def chunked_map(
+    executor: Executor, split: Callable[[Any, int], list[Any]], merge: Callable[[list[Any]], Any]
+) -> Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]]:
+    """A ``map_fn(fn, jobs)`` on ``executor`` that keeps every slot busy: each job is cut by ``split(job, parts)``
+    into enough pieces (e.g. chunks of its seeds), the pieces run as separate jobs, and ``merge`` joins each
+    job's results again."""
 
-    The result is the one a single ``train_many`` call gives (seeds train independently), except ``seconds``:
-    the longest chunk's.
-    """
-    chunks = [list(chunk) for chunk in np.array_split(np.asarray(seeds), min(executor.slots, len(seeds)))]
-    jobs = [(config, [int(s) for s in chunk], executor.threads, source, checkpoint_every) for chunk in chunks]
-    return merge(map_jobs(executor, train_many, jobs))
+    def map_fn(fn: Callable[[Any], Any], jobs: Sequence[Any]) -> list[Any]:
+        parts = max(1, -(-executor.slots // max(len(jobs), 1)))
+        pieces = [split(job, parts) for job in jobs]
+        results = iter(map_jobs(executor, fn, [(piece,) for group in pieces for piece in group]))
+        return [merge([next(results) for _ in group]) for group in pieces]
 
-
-def merge(results: Sequence[ManyResult]) -> ManyResult:
-    """One ``ManyResult`` from results of the same config on disjoint seeds, in their order."""
-    if len(results) == 1:
-        return results[0]
-    first = results[0]
-    return ManyResult(
-        seeds=[seed for r in results for seed in r.seeds],
-        q_tables=np.concatenate([r.q_tables for r in results]),
-        policies=np.concatenate([r.policies for r in results]),
-        timesteps=np.concatenate([r.timesteps for r in results]),
-        episode_returns=[returns for r in results for returns in r.episode_returns],
-        exact_success=np.concatenate([r.exact_success for r in results]),
-        exact_return=np.concatenate([r.exact_return for r in results]),
-        seconds=max(r.seconds for r in results),
-        checkpoints=first.checkpoints,
-        checkpoint_success=np.concatenate([r.checkpoint_success for r in results]),
-        model=first.model,
-    )
+    return map_fn

@@ -16,15 +16,14 @@ import sys
 import tempfile
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import optuna
 import pytest
 from test_tune import TUNE
 
 from rltab.cli import main
-from rltab.config import load_config
-from rltab.engine.many import train_many
-from rltab.scaleout import LocalExecutor, train_seeds
+from rltab.scaleout import LocalExecutor, chunked_map
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -120,18 +119,35 @@ def local_ray():
     ray.shutdown()
 
 
-def drop_timings(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if "second" not in k}
+def drop_timings(value: Any) -> Any:
+    """``value`` without the keys that are timings (``seconds``, ``train_seconds``, ``steps_per_second``...)."""
+    if isinstance(value, dict):
+        return {k: drop_timings(v) for k, v in value.items() if "second" not in k}
+    if isinstance(value, list):
+        return [drop_timings(v) for v in value]
+    return value
+
+
+def sweep_outputs(run: Path) -> tuple[Any, list[dict[str, str]]]:
+    """What a sweep found, without its timings: summary.json and the rows of results.csv."""
+    with open(run / "results.csv", newline="") as file:
+        rows = drop_timings(list(csv.DictReader(file)))
+    return drop_timings(json.loads((run / "summary.json").read_text())), rows
+
+
+SWEEP = ["sweep", "configs/frozenlake.yaml", "--seeds", "5", "--set", "train.episodes=800", "--no-plots"]
+GRID = ["--grid", "algo.learning_rate=0.1,0.5"]
 
 
 @pytest.mark.slow
-def test_sweep_on_ray_gives_the_local_results(tmp_path, local_ray):
-    args = ["sweep", "configs/frozenlake.yaml", "--seeds", "5", "--set", "train.episodes=800"]
-    assert main([*args, "--out", str(tmp_path / "local")]) == 0
-    assert main([*args, "--out", str(tmp_path / "ray"), "--ray"]) == 0
-    local, on_ray = (json.loads((tmp_path / r / "summary.json").read_text()) for r in ("local", "ray"))
-    assert drop_timings(on_ray) == drop_timings(local)
-    assert len(set(local["exact_success_rate"])) > 1  # seeds really differ, so an order mix-up would show
+@pytest.mark.parametrize("grid", [[], GRID], ids=["seeds", "grid"])
+def test_sweep_on_ray_gives_the_local_results(tmp_path, local_ray, grid):
+    assert main([*SWEEP, *grid, "--out", str(tmp_path / "local")]) == 0
+    assert main([*SWEEP, *grid, "--out", str(tmp_path / "ray"), "--ray"]) == 0
+    local, on_ray = sweep_outputs(tmp_path / "local"), sweep_outputs(tmp_path / "ray")
+    assert on_ray == local
+    assert len(local[1]) == 5 * (2 if grid else 1)
+    assert len({row["exact_success"] for row in local[1]}) > len(local[1]) // 2  # seeds differ: a mix-up shows
 
 
 @pytest.mark.slow
@@ -148,18 +164,19 @@ def test_tune_on_ray_gives_the_local_results(tmp_path, local_ray):
     assert tables[0] == tables[1] and len(tables[0]) == 6
 
 
-def test_seeds_split_over_slots_give_one_train_many_call(tmp_path):
-    """What ``--ray`` relies on: seeds trained in separate chunks merge into the result of one call."""
-    config = load_config(ROOT / "configs" / "frozenlake.yaml", ["train.episodes=500"])
+def test_seeds_split_over_slots_give_the_sweep_of_one_job_per_point(tmp_path):
+    """What ``--ray`` relies on: the points' seeds trained in separate chunks and joined give the same sweep."""
+    from rltab.runner.sweep import _joined, _seed_chunks, run_sweep
+
     executor = LocalExecutor(slots=3, threads=1)
     try:
-        merged = train_seeds(executor, config, list(range(7)), checkpoint_every=100)
+        args = ("configs/frozenlake.yaml", ["train.episodes=500"], 4)
+        chunked = run_sweep(*args, out=str(tmp_path / "chunked"), grid_options=GRID[1:], plots=False,
+                            map_fn=chunked_map(executor, _seed_chunks, _joined))  # fmt: skip
     finally:
         executor.close()
-    whole = train_many(config, list(range(7)), checkpoint_every=100)
-    assert merged.seeds == whole.seeds
-    for name in ("q_tables", "exact_success", "exact_return", "timesteps", "checkpoint_success"):
-        assert (getattr(merged, name) == getattr(whole, name)).all(), name
+    whole = run_sweep(*args, out=str(tmp_path / "whole"), grid_options=GRID[1:], plots=False)
+    assert sweep_outputs(chunked) == sweep_outputs(whole)
 
 
 def rltab_without(blocked: list[str], args: list[str]) -> subprocess.CompletedProcess:

@@ -16,7 +16,8 @@ from stable_baselines3.common.logger import configure
 from rltab import display, planning
 from rltab.algos import ALGORITHMS, TabularAlgorithm
 from rltab.config import Config, load_config
-from rltab.engine.compiled import UNLIMITED, load_kernel
+from rltab.engine.compiled import load_kernel
+from rltab.engine.core import UNLIMITED
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.envs.factory import make_env, make_model
 from rltab.errors import ConfigError, RltabError
@@ -117,7 +118,7 @@ def run_train(
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
     if config.algo.engine != "python" and algorithm.simulable() is None:
-        load_kernel()  # numba's load (or first compile after install) is not training time
+        load_kernel(algorithm.target)  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
     write_config(run_dir, config.to_dict())
 
@@ -219,7 +220,8 @@ def _finish(
     best = optimum.success if model.has_goals else optimum.expected_return
     print(f"Exact {what} within {horizon} steps (from the model):")
     print(f"  learned policy     {_rate(learned)}")
-    print(f"  value iteration    {_rate(base)}   (gamma = {config.baseline_gamma})")
+    converged = "" if baseline.converged else f", NOT converged in {baseline.iterations} iterations"
+    print(f"  value iteration    {_rate(base)}   (gamma = {config.baseline_gamma}{converged})")
     print(f"  best possible      {_rate(best)}   (finite-horizon optimum)")
     if model.has_goals and not np.allclose(
         [learned, base, best], [final.exact_return, baseline_eval.expected_return, optimum.expected_return]
@@ -255,6 +257,7 @@ def _finish(
         "horizon": horizon,
         "gamma": config.algo.gamma,
         "baseline_gamma": config.baseline_gamma,
+        "converged": baseline.converged,  # the baseline's value iteration within solve.max_iterations
         "success_rate": final.success_rate,
         "mean_return": final.mean_return,
         "train_return_mean": train_return,
