@@ -5,7 +5,8 @@ Run from the repository root:
     python scripts/bench.py               # the full run (about 3 minutes on 2 cores)
     python scripts/bench.py --quick       # a short smoke run
     python scripts/bench.py --repeats 9   # more repeats per figure
-    python scripts/bench.py --only study  # one section (repeatable): engines, many, rerun, planning, startup, study
+    python scripts/bench.py --only study  # one section (repeatable): engines, many, rerun, planning, startup, study,
+                                          # train-startup
 
 Every figure is the median over ``--repeats`` runs; baselines and the rltab measurements they are compared
 with are interleaved repeat by repeat, so drift of a shared machine hits both alike. Ratios are computed from
@@ -21,6 +22,7 @@ import io
 import json
 import os
 import platform
+import resource
 import shutil
 import statistics
 import subprocess
@@ -160,6 +162,7 @@ def machine_line() -> str:
         f"SciPy {version('scipy')}",
         f"gymnasium {version('gymnasium')}",
         f"SB3 {version('stable_baselines3')}",
+        f"torch {version('torch')}",
         f"rerun-sdk {version('rerun-sdk')}",
         f"rltab {version('rltab')}",
     ]
@@ -529,10 +532,14 @@ def rltab_command() -> list[str]:
     return [found] if found else [sys.executable, "-m", "rltab"]
 
 
-def wall(command: list[str]) -> float:
+def wall(command: list[str], check: bool = True) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of the child process) of running ``command``."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.perf_counter() - start
+    subprocess.run(command, cwd=ROOT, check=check, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    elapsed = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return elapsed, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
 
 
 def bench_startup(report: Report, repeats: int, quick: bool) -> None:
@@ -548,6 +555,7 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
         tasks = {
             "python": lambda: wall([sys.executable, "-c", "pass"]),
             "help": lambda: wall([*rltab, "--help"]),
+            "bad": lambda: wall([*rltab, "train", "configs/frozenlake.yaml", "--set", "algo.gamma=2"], check=False),
             "plain": lambda: wall(solve("--no-rerun")),
             "rerun": lambda: wall(solve()),
         }
@@ -555,18 +563,49 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
         if on_path and Path(on_path).resolve() != Path(rltab[0]).resolve():
             tasks["path"] = lambda: wall([on_path, "--help"])
         runs = interleaved(repeats, tasks)
-    base, t_help, t_plain, t_rerun = (median(runs[name]) for name in ("python", "help", "plain", "rerun"))
-    report.row("8", "python -c pass (interpreter start-up)", seconds(base))
-    report.row("8a", "rltab --help", seconds(t_help), t_help / base, "row 8")
-    report.row("8b", "rltab solve configs/grid3.yaml --no-rerun", seconds(t_plain), t_plain / base, "row 8")
-    report.row(
-        "8c", "rltab solve configs/grid3.yaml (with recording.rrd)", seconds(t_rerun), t_rerun / t_plain, "row 8b"
+    (base, t_help, t_bad, t_plain, t_rerun), (c_base, c_help, c_bad, c_plain, c_rerun) = (
+        [median([r[i] for r in runs[n]]) for n in ("python", "help", "bad", "plain", "rerun")] for i in (0, 1)
     )
+    report.row("8", "python -c pass (interpreter start-up)", seconds(base))
+    report.row("8a", "rltab --help", seconds(t_help), t_help / base, "row 8", c_help / c_base)
+    report.row("8e", "rltab train with a bad config value (exit 2)", seconds(t_bad), t_bad / t_help, "row 8a",
+               c_bad / c_help)  # fmt: skip
+    report.row("8b", "rltab solve configs/grid3.yaml --no-rerun", seconds(t_plain), t_plain / base, "row 8",
+               c_plain / c_base)  # fmt: skip
+    report.row("8c", "rltab solve configs/grid3.yaml (with recording.rrd)", seconds(t_rerun), t_rerun / t_plain,
+               "row 8b", c_rerun / c_plain)  # fmt: skip
     if "path" in runs:
-        t_path = median(runs["path"])
+        t_path = median([r[0] for r in runs["path"]])
         report.row("8d", f"rltab --help through PATH ({on_path})", seconds(t_path), t_path / t_help, "row 8a")
     report.goal("rltab --help < 0.3 s", seconds(t_help), t_help < 0.3)
     report.goal("rltab solve grid3 --no-rerun < 0.5 s", seconds(t_plain), t_plain < 0.5)
+    report.goal("rltab solve grid3 with its recording ≤ 0.6 s", seconds(t_rerun), t_rerun <= 0.6)
+    ratio = t_bad / t_help
+    report.goal("a bad train config fails about as fast as --help (≤ 1.5×)", f"{ratio:.2f}×", ratio <= 1.5)
+
+
+# ----------------------------------------------------------------------------------------------- 10. train budget
+def bench_train_startup(report: Report, repeats: int, quick: bool) -> None:
+    """The whole ``rltab train configs/frozenlake.yaml`` process against the floor every SB3 command pays."""
+    rltab = rltab_command()
+    log(f"row 10: whole-process rltab train configs/frozenlake.yaml vs import stable_baselines3, {repeats} repeats")
+    with tempfile.TemporaryDirectory(prefix="rltab-bench-") as tmp:
+        counter = iter(range(10**9))
+
+        def train() -> tuple[float, float]:
+            return wall([*rltab, "train", "configs/frozenlake.yaml", "--quiet", "--out", f"{tmp}/t{next(counter)}"])
+
+        train()  # numba's cache and the file cache warm, as for any run after the first
+        runs = interleaved(repeats, {"floor": lambda: wall([sys.executable, "-c", "import stable_baselines3"]),
+                                     "train": train})  # fmt: skip
+    (floor, whole), (c_floor, c_whole) = ([median([r[i] for r in runs[n]]) for n in ("floor", "train")] for i in (0, 1))
+    report.row("10", 'python -c "import stable_baselines3" (the floor of any SB3 command)', seconds(floor))
+    report.row(
+        "10a", "rltab train configs/frozenlake.yaml, whole process, with its recording",
+        f"{seconds(whole)} (+{seconds(whole - floor)}; CPU time +{seconds(c_whole - c_floor)})", whole / floor,
+        "row 10", c_whole / c_floor,
+    )  # fmt: skip
+    report.goal("rltab train frozenlake ≤ floor + 1.0 s", f"+{seconds(whole - floor)}", whole - floor <= 1.0)
 
 
 # ----------------------------------------------------------------------------------------------- 9. studies
@@ -633,7 +672,7 @@ def bench_study(report: Report, repeats: int, quick: bool) -> None:
                 None if quick else t_plots < 10)  # fmt: skip
 
 
-# ----------------------------------------------------------------------------------------------- 10. tune
+# ----------------------------------------------------------------------------------------------- 11. tune
 TUNE_SECTION = """
 tune:
   space:
@@ -647,7 +686,7 @@ def bench_tune(report: Report, repeats: int, quick: bool) -> None:
     from rltab.runner.tune import run_tune
 
     trials, episodes = (4, 2000) if quick else (20, 10_000)
-    log(f"row 10: rltab tune of the chapter's config, {trials} trials × 10 seeds × {episodes:,} episodes, {repeats}×")
+    log(f"row 11: rltab tune of the chapter's config, {trials} trials × 10 seeds × {episodes:,} episodes, {repeats}×")
     with tempfile.TemporaryDirectory(prefix="rltab-bench-") as tmp:
         config = Path(tmp) / "frozenlake_tune.yaml"
         config.write_text((ROOT / "configs" / "frozenlake.yaml").read_text() + TUNE_SECTION, encoding="utf-8")
@@ -664,14 +703,14 @@ def bench_tune(report: Report, repeats: int, quick: bool) -> None:
         runs = interleaved(
             repeats, {"none": lambda: tune("none"), "successive_halving": lambda: tune("successive_halving")}
         )
-    for key, pruner in (("10", "none"), ("10a", "successive_halving")):
+    for key, pruner in (("11", "none"), ("11a", "successive_halving")):
         rate_, share = (median([r[k] for r in runs[pruner]]) for k in ("trials_per_second", "optuna_share"))
         train = median([r["training_seconds"] / r["seconds"] for r in runs[pruner]])
         report.row(
             key, f"rltab tune, chapter config, {trials} trials × 10 seeds × {episodes:,} episodes, pruner {pruner}",
             f"{rate_:.2f} trials/s; Optuna {share:.1%} of the time, training and exact judging {train:.1%}",
-            rate_ / median([r["trials_per_second"] for r in runs["none"]]) if key == "10a" else None,
-            "row 10 (no pruning)" if key == "10a" else "",
+            rate_ / median([r["trials_per_second"] for r in runs["none"]]) if key == "11a" else None,
+            "row 11 (no pruning)" if key == "11a" else "",
         )  # fmt: skip
 
 
@@ -683,7 +722,8 @@ def render(report: Report, started: float, repeats: int, quick: bool) -> str:
         f"Machine: {machine_line()}",
         "",
         f"Medians over {repeats} repeat(s), baseline and measurement interleaved; ratios from medians measured in "
-        "this run. Ratio: by wall time (the figures); ratio (CPU time): by CPU time of this process, all threads, "
+        "this run. Ratio: by wall time (the figures); ratio (CPU time): by CPU time of this process (rows 8 and 10: of "
+        "the command run), all threads, "
         "which a busy shared machine disturbs less.",
         "",
         "| # | what | median | ratio | ratio (CPU time) | vs |",
@@ -714,6 +754,7 @@ SECTIONS = {
     "startup": bench_startup,
     "study": bench_study,
     "tune": bench_tune,
+    "train-startup": bench_train_startup,
 }
 
 
