@@ -1,5 +1,5 @@
-"""The ``rltab`` command: train, solve, sweep, plot, eval, view. Heavy imports (torch, SB3, Rerun) happen in
-the commands."""
+"""The ``rltab`` command: train, solve, sweep, plot, tune, eval, view. Heavy imports (torch, SB3, Rerun, Optuna,
+Ray) happen in the commands."""
 
 from __future__ import annotations
 
@@ -77,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="the metric that sorts the table and makes study.png (default sweep.metric, else exact success)",
     )
     sweep.add_argument("--no-plots", action="store_true", help="write no PNGs and no recording.rrd")
+    ray_help = "run on Ray: a local instance, or the cluster at ADDRESS (e.g. auto, HOST:6379); needs rltab[ray]"
+    sweep.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help=ray_help)
 
     plot = commands.add_parser("plot", help="compare the learning curves of saved runs and sweeps on one figure")
     plot.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories of rltab train or rltab sweep")
@@ -87,6 +89,15 @@ def build_parser() -> argparse.ArgumentParser:
         "while training (default: success where the env has goals)",
     )
     plot.add_argument("--out", metavar="FILE.png", help="where to write the figure (default plot-<time>.png)")
+
+    tune = commands.add_parser("tune", help="search the config's tune: space with Optuna, judging trials exactly")
+    common(tune, records=False)
+    tune.add_argument("--trials", type=int, default=20, metavar="N", help="trials to run here (default 20)")
+    tune.add_argument("--storage", metavar="URL", help="Optuna storage URL (default: SQLite in the run directory)")
+    tune.add_argument("--study-name", metavar="NAME", help="study to create or resume (default: the config's stem)")
+    tune.add_argument("--jobs", type=int, default=1, metavar="N", help="trials at once in this process (default 1)")
+    tune.add_argument("--seeds", type=int, default=10, metavar="N", help="seeds per trial (default 10)")
+    tune.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help=ray_help)
 
     evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
@@ -169,11 +180,20 @@ def _run(args: argparse.Namespace) -> int:
                 args.grid,
                 args.metric,
                 plots=not args.no_plots,
+                ray=args.ray,
             )
         elif args.command == "plot":
             from rltab.runner.plot import run_plot
 
             run_plot(args.runs, args.metric, args.out)
+        elif args.command == "tune":
+            from rltab.runner.tune import run_tune
+
+            interrupted = run_tune(
+                args.config, args.overrides, args.trials, args.storage, args.study_name, args.jobs, args.seeds,
+                args.out, args.ray,
+            )  # fmt: skip
+            return signals.exit_status() if interrupted else 0
         elif args.command == "view":
             from rltab.runner.view import run_view
 

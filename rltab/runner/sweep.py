@@ -22,6 +22,7 @@ from rltab.config import MAX_SEEDS, SEED_LIMIT, dotted_key, read_config_data, va
 from rltab.errors import ConfigError
 from rltab.grid import merge_grids, point_configs, point_label
 from rltab.rundir import create_run_dir, remove_run_dir, write_config, write_summary
+from rltab.scaleout import chunked_map, open_executor
 from rltab.study import (
     CI_METHOD,
     CURVES,
@@ -101,8 +102,11 @@ def run_sweep(
     metric: str | None = None,
     map_fn: MapFn | None = None,
     plots: bool = True,
+    ray: str | None = None,
 ) -> Path:
-    """The whole ``sweep`` command; returns the run directory. ``map_fn`` runs the points (see ``run_jobs``)."""
+    """The whole ``sweep`` command; returns the run directory. ``map_fn`` runs the points (see ``run_jobs``);
+    ``ray`` runs them as Ray tasks instead (``""``: Ray's default instance, else a cluster's address), with the
+    same results."""
     if workers is not None and workers < 1:
         raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
     resolved, grid, jobs, primary = plan(config_path, overrides, grid_options or [], seeds, metric)
@@ -114,6 +118,9 @@ def run_sweep(
 
     for name in dict.fromkeys(job.config["algo"]["name"] for job in jobs if job.engine == "compiled"):
         load_kernel(BY_NAME[name])  # numba's load (or first compile after install) of each kernel is not training
+    executor = open_executor(ray) if ray is not None else None  # before the run directory: Ray may be unreachable
+    if executor is not None:
+        map_fn = chunked_map(executor, _seed_chunks, _joined)
     run_dir = create_run_dir(out, resolved["out_dir"], f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, resolved)
@@ -139,8 +146,30 @@ def run_sweep(
     except BaseException:  # refused or interrupted before the summary: leave no half-written run behind
         remove_run_dir(run_dir)
         raise
+    finally:
+        if executor is not None:
+            executor.close()
     print(f"Run saved to {run_dir}")
     return run_dir
+
+
+def _seed_chunks(job: Job, parts: int) -> list[Job]:
+    """A point as up to ``parts`` jobs on contiguous chunks of its seeds, one thread each (one Ray task each)."""
+    chunks = np.array_split(np.asarray(job.seeds), min(parts, len(job.seeds)))
+    return [replace(job, seeds=tuple(int(s) for s in chunk), workers=1) for chunk in chunks]
+
+
+def _joined(results: list[PointResult]) -> PointResult:
+    """The chunks of one point as one result (seeds train independently: the same as one job over all seeds)."""
+    first = results[0]
+    return replace(
+        first,
+        seeds=[seed for r in results for seed in r.seeds],
+        metrics={name: np.concatenate([r.metrics[name] for r in results]) for name in first.metrics},
+        steps=np.concatenate([r.steps for r in results]),
+        seconds=max(r.seconds for r in results),
+        curves={name: np.concatenate([r.curves[name] for r in results]) for name in first.curves},
+    )
 
 
 def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any]) -> None:
