@@ -22,7 +22,7 @@ import gymnasium as gym
 import pytest
 from rerun.chunk import RrdReader
 
-from rltab.algos import QLearning, TabularAlgorithm, load_model
+from rltab.algos import ALGORITHMS, QLearning, TabularAlgorithm, load_model, model_file
 from rltab.cli import main
 from rltab.errors import RltabError
 from rltab.rundir import MIN_FREE_BYTES
@@ -128,6 +128,18 @@ def test_a_model_loads_the_same_through_the_safe_path(model_zip):
     assert safe.q_tables.tolist() == plain.q_tables.tolist()
     assert safe._rng.random() == plain._rng.random()
     assert list(safe.ep_info_buffer) == list(plain.ep_info_buffer) and safe.num_timesteps == plain.num_timesteps
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp_path, name):
+    model = ALGORITHMS[name]("TabularPolicy", gym.make("FrozenLake-v1"), seed=0)
+    model.learn(total_timesteps=50)
+    model.save(tmp_path / "m.zip")
+    with zipfile.ZipFile(tmp_path / "m.zip") as archive:
+        data = json.loads(archive.read("data"))
+    pickled_fields = {key for key, value in data.items() if isinstance(value, dict) and ":serialized:" in value}
+    assert pickled_fields <= model_file.PICKLED | model_file.REBUILT, "teach rltab/algos/model_file.py the new field"
+    assert load_model(tmp_path / "m.zip").q_tables.tolist() == model.q_tables.tolist()
 
 
 @pytest.mark.parametrize(

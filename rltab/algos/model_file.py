@@ -34,7 +34,8 @@ MAX_TOTAL_BYTES = 8 * 1024**3  # all entries once unpacked (a zip bomb declares 
 ENTRIES = {"data", "policy.pth", "pytorch_variables.pth", "_stable_baselines3_version", "system_info.txt"}
 SPACES = ("observation_space", "action_space")
 # Pickled fields rltab writes whose content matters, and the only classes their pickles may name.
-PICKLED = {"_last_obs", "_last_episode_starts", "ep_info_buffer", "ep_success_buffer", "_rng"}
+GENERATORS = ("_rng", "_env_rng", "_predict_rng")
+PICKLED = {"_last_obs", "_last_episode_starts", "ep_info_buffer", "ep_success_buffer", *GENERATORS}
 REBUILT = {"policy_class", "lr_schedule", *SPACES}  # rebuilt from plain values, whatever the file holds
 SAFE_GLOBALS = {
     ("numpy", "dtype"),
@@ -57,7 +58,7 @@ EXPECTED_TYPES = {
     "_last_episode_starts": (np.ndarray, type(None)),
     "ep_info_buffer": (deque, type(None)),
     "ep_success_buffer": (deque, type(None)),
-    "_rng": (np.random.Generator, type(None)),
+    **{field: (np.random.Generator, type(None)) for field in GENERATORS},
 }
 
 
