@@ -33,8 +33,6 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
 
     Nothing named inside the files is imported unless ``allow_import`` (``--allow-import``).
     """
-    from rltab.algos import load_model
-
     if not 1 <= episodes <= MAX_EVAL_EPISODES:
         raise RltabError(f"--episodes: allowed: an integer in [1, {MAX_EVAL_EPISODES:_}], got {episodes}")
     if not 0 <= seed < SEED_LIMIT:
@@ -53,6 +51,10 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
         path = path / "model.zip"
         if not path.is_file():
             raise RltabError(f"{target}: this run has no model.zip (solve and sweep runs save no model)")
+    elif not path.is_file():
+        raise RltabError(f"{target}: no such run directory or model file")
+    from rltab.algos import load_model  # torch and SB3: only once the arguments are known to be good
+
     algorithm = load_model(path)
     if run_config is not None:
         env_config, source, horizon = run_config.env, str(Path(target) / "config.yaml"), run_config.eval.horizon
