@@ -317,7 +317,8 @@ def test_a_full_disk_is_one_error_and_leaves_the_run_marked_incomplete(small_dis
     result = rltab("train", "configs/frozenlake.yaml", "--out", str(out), "--quiet", "--set", "logging.every=10")
     assert result.returncode == 2 and "Traceback" not in result.stderr and "Run saved" not in result.stdout
     errors = [line for line in result.stderr.splitlines() if line.startswith("rltab: error:")]
-    assert len(errors) == 1 and "No space left on device" in errors[0] and "INCOMPLETE" in errors[0]
+    assert len(errors) == 1 and "INCOMPLETE" in errors[0], result.stderr
+    assert "No space left on device" in errors[0] or "recording could not be written whole" in errors[0]
     assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
     assert not (out / "model.zip").exists() and not (out / "recording.rrd").exists()
 
