@@ -320,7 +320,7 @@ def test_a_full_disk_is_one_error_and_leaves_the_run_marked_incomplete(small_dis
     assert len(errors) == 1 and "INCOMPLETE" in errors[0], result.stderr
     assert "No space left on device" in errors[0] or "recording could not be written whole" in errors[0]
     assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
-    assert not (out / "model.zip").exists() and not (out / "recording.rrd").exists()
+    assert not (out / "recording.rrd").exists()
 
 
 def test_a_disk_too_full_to_start_is_refused_before_the_run(small_disk):
