@@ -22,7 +22,7 @@ import gymnasium as gym
 import pytest
 from rerun.chunk import RrdReader
 
-from rltab.algos import QLearning, TabularAlgorithm, load_model
+from rltab.algos import ALGORITHMS, QLearning, TabularAlgorithm, load_model, model_file
 from rltab.cli import main
 from rltab.errors import RltabError
 from rltab.rundir import MIN_FREE_BYTES
@@ -128,6 +128,18 @@ def test_a_model_loads_the_same_through_the_safe_path(model_zip):
     assert safe.q_tables.tolist() == plain.q_tables.tolist()
     assert safe._rng.random() == plain._rng.random()
     assert list(safe.ep_info_buffer) == list(plain.ep_info_buffer) and safe.num_timesteps == plain.num_timesteps
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp_path, name):
+    model = ALGORITHMS[name]("TabularPolicy", gym.make("FrozenLake-v1"), seed=0)
+    model.learn(total_timesteps=50)
+    model.save(tmp_path / "m.zip")
+    with zipfile.ZipFile(tmp_path / "m.zip") as archive:
+        data = json.loads(archive.read("data"))
+    pickled_fields = {key for key, value in data.items() if isinstance(value, dict) and ":serialized:" in value}
+    assert pickled_fields <= model_file.PICKLED | model_file.REBUILT, "teach rltab/algos/model_file.py the new field"
+    assert load_model(tmp_path / "m.zip").q_tables.tolist() == model.q_tables.tolist()
 
 
 @pytest.mark.parametrize(
@@ -305,12 +317,10 @@ def test_a_full_disk_is_one_error_and_leaves_the_run_marked_incomplete(small_dis
     result = rltab("train", "configs/frozenlake.yaml", "--out", str(out), "--quiet", "--set", "logging.every=10")
     assert result.returncode == 2 and "Traceback" not in result.stderr and "Run saved" not in result.stdout
     errors = [line for line in result.stderr.splitlines() if line.startswith("rltab: error:")]
-    # The first write to fail names ENOSPC; where that is Rerun's own sink (on its thread), the check of the
-    # recording before "Run saved" is what reports it.
-    assert len(errors) == 1 and "INCOMPLETE" in errors[0]
-    assert "No space left on device" in errors[0] or "the recording could not be written" in errors[0]
+    assert len(errors) == 1 and "INCOMPLETE" in errors[0], result.stderr
+    assert "No space left on device" in errors[0] or "recording could not be written whole" in errors[0]
     assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
-    assert not (out / "recording.rrd").exists()  # what could not be written whole keeps its .partial name
+    assert not (out / "recording.rrd").exists()
 
 
 def test_a_disk_too_full_to_start_is_refused_before_the_run(small_disk):
