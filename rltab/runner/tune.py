@@ -304,16 +304,17 @@ def _plot(study: optuna.Study, run_dir: Path) -> list[str]:
         wanted["param_importances"] = plots.plot_param_importances
     written = []
     for name, plot in wanted.items():
-        with warnings.catch_warnings():
+        # Optuna switches matplotlib to its ggplot style for good: keep that inside these figures.
+        with warnings.catch_warnings(), matplotlib.rc_context():
             warnings.simplefilter("ignore")  # Optuna marks its matplotlib plots experimental
             try:
                 axes = plot(study)
             except (ValueError, RuntimeError, ZeroDivisionError):  # e.g. nothing finished yet
                 continue
-        figure = np.ravel(axes)[0].figure
-        figure.set_size_inches(8, 5)
-        figure.savefig(run_dir / f"{name}.png", dpi=110, bbox_inches="tight")
-        plt.close(figure)
+            figure = np.ravel(axes)[0].figure
+            figure.set_size_inches(8, 5)
+            figure.savefig(run_dir / f"{name}.png", dpi=110, bbox_inches="tight")
+            plt.close(figure)
         written.append(f"{name}.png")
     return written
 
