@@ -24,6 +24,7 @@ from pydantic.fields import FieldInfo
 from rltab.errors import ConfigError
 
 SECTION_ALIASES = {"baseline": "solve"}  # DESIGN's other name for the exact-solution section
+MODULE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 
 
 class _Section(BaseModel):
@@ -48,6 +49,15 @@ class EnvConfig(_Section):
     kwargs: dict[str, Any] = Field(default_factory=dict)
     n_envs: int = Field(default=1, ge=1, le=256)
     max_episode_steps: int | None = Field(default=None, ge=1)
+    modules: list[str] = Field(default_factory=list, alias="import")  # imported before gymnasium.make
+
+    @field_validator("modules")
+    @classmethod
+    def _module_names(cls, values: list[str]) -> list[str]:
+        for name in values:
+            if not MODULE_NAME.match(name):
+                raise ValueError(f"{name!r} is not a module name; allowed: a list of them, e.g. [my_package.envs]")
+        return values
 
 
 class ExplorationConfig(_Section):
@@ -75,6 +85,7 @@ class AlgoConfig(_Section):
     gamma: float = Field(default=0.99, ge=0.0, le=1.0)
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
     engine: Literal["auto", "python", "compiled"] = "auto"
+    max_states: int = Field(default=100_000, ge=1)  # cap of the growing state index (non-finite observations)
 
 
 class TrainConfig(_Section):
@@ -108,6 +119,7 @@ class SolveConfig(_Section):
     threshold: float = Field(default=1e-6, gt=0.0)
     max_iterations: int = Field(default=100_000, ge=1)
     sweep: list[float] | None = None
+    horizon: int | None = Field(default=None, ge=1)  # also the discounted finite-horizon solution over N steps
 
     @field_validator("sweep")
     @classmethod
@@ -145,7 +157,7 @@ class Config(_Section):
         return self.algo.gamma if self.solve.gamma is None else self.solve.gamma
 
     def to_dict(self) -> dict[str, Any]:
-        return self.model_dump(mode="json")
+        return self.model_dump(mode="json", by_alias=True)
 
 
 class _Loader(yaml.SafeLoader):
@@ -190,6 +202,11 @@ def _submodel(annotation: Any) -> type[BaseModel] | None:
     return None
 
 
+def _fields(model: type[BaseModel]) -> dict[str, FieldInfo]:
+    """A section's fields by their YAML key (``import`` for ``EnvConfig.modules``)."""
+    return {info.alias or name: info for name, info in model.model_fields.items()}
+
+
 def _is_mapping(annotation: Any) -> bool:
     return any(c is dict or typing.get_origin(c) is dict for c in (annotation, *typing.get_args(annotation)))
 
@@ -205,9 +222,9 @@ def _section_at(parts: list[str]) -> type[BaseModel] | None:
     model: type[BaseModel] = Config
     for depth, part in enumerate(parts):
         key = ".".join(parts[: depth + 1])
-        field = model.model_fields.get(part)
+        field = _fields(model).get(part)
         if field is None:
-            raise _KeyProblem(key, f"unknown key {part!r}; allowed: {', '.join(model.model_fields)}")
+            raise _KeyProblem(key, f"unknown key {part!r}; allowed: {', '.join(_fields(model))}")
         sub = _submodel(field.annotation)
         if sub is not None:
             model = sub
@@ -236,8 +253,8 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
             section = _section_at(parts[:-1])
         except _KeyProblem as problem:
             raise ConfigError(source, problem.key, f"{problem.message} (--set {item})") from None
-        if section is not None and parts[-1] not in section.model_fields:
-            allowed = ", ".join(section.model_fields)
+        if section is not None and parts[-1] not in _fields(section):
+            allowed = ", ".join(_fields(section))
             raise ConfigError(source, key, f"unknown key {parts[-1]!r}; allowed: {allowed} (--set {item})")
         try:
             value = parse_yaml(raw) if raw.strip() else None
@@ -272,7 +289,7 @@ def _field_at(loc: tuple[Any, ...]) -> FieldInfo | None:
     for part in loc:
         if model is None or not isinstance(part, str):
             return None
-        info = model.model_fields.get(part)
+        info = _fields(model).get(part)
         if info is None:
             return None
         model = _submodel(info.annotation)
@@ -322,7 +339,7 @@ def _describe(error: dict[str, Any]) -> tuple[str, str]:
             parent = _section_at([str(p) for p in loc[:-1]]) or Config
         except _KeyProblem:
             parent = Config
-        return key, "unknown key; allowed: " + ", ".join(parent.model_fields)
+        return key, "unknown key; allowed: " + ", ".join(_fields(parent))
     if kind == "missing":
         return key, "required key is missing"
     if kind == "string_too_short":
@@ -336,7 +353,7 @@ def _describe(error: dict[str, Any]) -> tuple[str, str]:
     if base in _KINDS and kind.endswith(("_type", "_parsing", "_from_float")):
         info = _field_at(loc)
         if base == "model" and info is not None and _submodel(info.annotation) is not None:
-            fields = ", ".join(_submodel(info.annotation).model_fields)  # type: ignore[union-attr]
+            fields = ", ".join(_fields(_submodel(info.annotation)))  # type: ignore[arg-type]
             return key, f"{got}allowed: a mapping with keys {fields}"
         return key, f"{got}allowed: {_allowed(info, _KINDS[base])}"
     message = message.removeprefix("Value error, ")

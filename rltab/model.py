@@ -17,6 +17,8 @@ from rltab.errors import RltabError
 
 # gymnasium's own bookkeeping wrappers: they check call order and cut episodes, and change no dynamics.
 BOOKKEEPING_WRAPPERS = {"TimeLimit", "OrderEnforcing", "PassiveEnvChecker"}
+# Envs whose step() is exactly a sample from their P table (any other env can say so: ``follows_p_table``).
+P_TABLE_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv", "GridWorld"}
 DENSE_LIMIT = 2_000_000  # entries of the (S*A, S) matrix below which a dense array is faster than sparse
 
 # Arrows for each action by its meaning, per environment family (the unwrapped class name).
@@ -47,6 +49,7 @@ class TabularModel:
     action_arrows: tuple[str, ...] = ()
     grid_shape: tuple[int, int] | None = None
     cells: np.ndarray | None = None  # (rows, cols) cell-type letters for maps
+    mask: np.ndarray | None = None  # (S, A) bool: the allowed actions per state; None allows every action
     _matrices: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
@@ -94,6 +97,25 @@ class TabularModel:
         return self._matrices["G"]
 
     @property
+    def allowed(self) -> np.ndarray:
+        """The allowed (state, action) pairs, shape (S, A): the mask, or every pair."""
+        if self.mask is None:
+            return np.ones((self.n_states, self.n_actions), dtype=bool)
+        return self.mask
+
+    def to_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(P, R) in pymdptoolbox's conventions, for other solvers: P (A, S, S) row-stochastic, R (S, A) expected.
+
+        An episode's end is not expressible in (P, R); the arrays are exact where terminating transitions enter
+        absorbing zero-reward states, as in gymnasium's toy-text envs and ``rltab/MDP-v0``.
+        """
+        rows = np.repeat(np.arange(self.n_states * self.n_actions), np.diff(self.offsets))
+        P = np.zeros((self.n_states * self.n_actions, self.n_states))
+        np.add.at(P, (rows, self.next_states), self.probs)
+        P = P.reshape(self.n_states, self.n_actions, self.n_states).transpose(1, 0, 2)
+        return np.ascontiguousarray(P), self.expected_reward.copy()
+
+    @property
     def has_goals(self) -> bool:
         return bool(self.goal.any())
 
@@ -119,7 +141,10 @@ def _time_limit(env: gym.Env) -> int | None:
     if wrapper is not None:
         return int(wrapper._max_episode_steps)
     spec = getattr(env, "spec", None)
-    return spec.max_episode_steps if spec is not None and spec.max_episode_steps else None
+    if spec is not None and spec.max_episode_steps:
+        return spec.max_episode_steps
+    own = getattr(env.unwrapped, "time_limit", None)  # an env that truncates by itself, as rltab/MDP-v0 does
+    return own if isinstance(own, int) and not isinstance(own, bool) and own > 0 else None
 
 
 def _cells(unwrapped: Any, n_states: int) -> np.ndarray | None:
@@ -161,14 +186,56 @@ def check_tabular(env: gym.Env | Any, what: str = "environment") -> None:
             raise RltabError(f"{what}: {name} is Discrete(n={space.n}, start={space.start}); rltab needs start=0")
 
 
-def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
-    """Extract the TabularModel of a gymnasium env that exposes ``unwrapped.P``."""
+def no_model_reason(env_id: str) -> str:
+    """Why exact planning and evaluation are not available for an env without a ``P`` table."""
+    return f"{env_id} has no transition model"
+
+
+def has_model(env: gym.Env) -> bool:
+    """Whether the env exposes a ``P`` table (``unwrapped.P``) that rltab can read as a TabularModel."""
+    return isinstance(getattr(env.unwrapped, "P", None), dict)
+
+
+def follows_p_table(env: gym.Env) -> bool:
+    """Whether the env's ``step`` is exactly a sample from its ``P`` table.
+
+    True for gymnasium's toy-text envs and GridWorld (not Taxi with ``fickle_passenger``), and for any env whose
+    unwrapped class or instance sets ``follows_p_table = True``: the opt-in for a user's own env.
+    """
+    base = env.unwrapped
+    if getattr(base, "follows_p_table", None) is True:
+        return True
+    return type(base).__name__ in P_TABLE_ENVS and not getattr(base, "fickle_passenger", False)
+
+
+def env_action_mask(env: gym.Env, n_states: int, n_actions: int) -> np.ndarray | None:
+    """The allowed actions per state, shape (S, A), from ``unwrapped.state_action_mask`` (rltab/MDP-v0) or, for
+    envs that report ``info["action_mask"]`` and compute it with ``unwrapped.action_mask(state)`` (Taxi), from
+    that method; None when the env has neither."""
+    base = env.unwrapped
+    table = getattr(base, "state_action_mask", None)
+    if table is None and callable(getattr(base, "action_mask", None)):
+        table = np.stack([np.asarray(base.action_mask(s)) for s in range(n_states)])
+    if table is None:
+        return None
+    mask = np.asarray(table).astype(bool)
+    if mask.shape != (n_states, n_actions) or not mask.any(axis=1).all():
+        raise RltabError(f"the action mask has shape {mask.shape} or a state without allowed actions")
+    return mask
+
+
+def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False) -> TabularModel:
+    """Extract the TabularModel of a gymnasium env that exposes ``unwrapped.P``.
+
+    The model carries the env's own state-action mask (``rltab/MDP-v0``'s ``mask``); with ``action_mask`` it
+    also takes the mask of envs that only report ``info["action_mask"]``, such as Taxi.
+    """
     name = env_id or (env.spec.id if getattr(env, "spec", None) else type(env.unwrapped).__name__)
     check_tabular(env, name)
     unwrapped = env.unwrapped
     table = getattr(unwrapped, "P", None)
-    if not isinstance(table, dict):
-        raise RltabError(f"{name}: the environment has no transition table 'P' (unwrapped.P), so it has no model")
+    if not has_model(env):
+        raise RltabError(f"{name}: {no_model_reason(name)} (no table unwrapped.P)")
     n_states, n_actions = int(env.observation_space.n), int(env.action_space.n)
     lengths = np.zeros(n_states * n_actions, dtype=np.int64)
     flat: list[tuple[float, int, float, bool]] = []
@@ -228,4 +295,14 @@ def from_env(env: gym.Env, env_id: str | None = None) -> TabularModel:
         action_arrows=arrows,
         grid_shape=tuple(cells.shape) if cells is not None else None,
         cells=cells,
+        mask=_model_mask(env, n_states, n_actions, action_mask, name),
     )
+
+
+def _model_mask(env: gym.Env, n_states: int, n_actions: int, requested: bool, name: str) -> np.ndarray | None:
+    if not requested and getattr(env.unwrapped, "state_action_mask", None) is None:
+        return None
+    try:
+        return env_action_mask(env, n_states, n_actions)
+    except RltabError as exc:
+        raise RltabError(f"{name}: {exc}") from None

@@ -2,6 +2,7 @@
 
 These are the ground truth the learning algorithms are judged against. Everything is vectorised over the
 model's (states x actions, states) matrix, which is dense for small models and scipy.sparse for large ones.
+Where the model has an action mask, every max and every greedy choice is over the allowed actions only.
 """
 
 from __future__ import annotations
@@ -30,6 +31,14 @@ class Solution:
 
 
 @dataclass
+class FiniteHorizonSolution:
+    """Discounted backward induction over ``horizon`` steps (pymdptoolbox's ``FiniteHorizon``)."""
+
+    values: np.ndarray  # (horizon + 1, S): values[t] is the optimal value with horizon - t steps to go
+    policy: np.ndarray  # (horizon, S): the optimal action at step t, ties to the lowest index
+
+
+@dataclass
 class Evaluation:
     """Exact finite-horizon performance of a policy from the start distribution."""
 
@@ -42,13 +51,18 @@ def q_from_values(model: TabularModel, values: np.ndarray, gamma: float) -> np.n
     return model.expected_reward + gamma * (model.continuing @ values).reshape(model.n_states, model.n_actions)
 
 
-def greedy(q_values: np.ndarray) -> np.ndarray:
-    """The greedy action per state; ties go to the lowest action index.
+def masked(q_values: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """Q with the disallowed actions at -inf, so that a max or an argmax never picks them."""
+    return q_values if mask is None else np.where(mask, q_values, -np.inf)
+
+
+def greedy(q_values: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """The greedy action per state over the allowed actions; ties go to the lowest action index.
 
     Actions whose values differ from the best only by rounding count as tied, so that the choice does not
     depend on the order in which a dense or a sparse product happened to add up the same numbers.
     """
-    q_values = np.asarray(q_values, dtype=float)
+    q_values = masked(np.asarray(q_values, dtype=float), mask)
     best = q_values.max(axis=-1, keepdims=True)
     tolerance = TIE_TOLERANCE * np.maximum(1.0, np.abs(best))
     return np.argmax(q_values >= best - tolerance, axis=-1)
@@ -63,7 +77,7 @@ def value_iteration(
 ) -> Solution:
     """Synchronous value iteration; stops after the first sweep whose largest change is below ``threshold``."""
     values = np.zeros(model.n_states)
-    reward, continuing = model.expected_reward, model.continuing
+    reward, continuing = masked(model.expected_reward, model.mask), model.continuing
     shape = (model.n_states, model.n_actions)
     deltas = []
     converged = False
@@ -78,7 +92,7 @@ def value_iteration(
             converged = True
             break
     q_values = q_from_values(model, values, gamma)
-    return Solution(values, q_values, greedy(q_values), len(deltas), converged, np.asarray(deltas))
+    return Solution(values, q_values, greedy(q_values, model.mask), len(deltas), converged, np.asarray(deltas))
 
 
 def evaluate_stationary(model: TabularModel, policy: np.ndarray, gamma: float) -> np.ndarray:
@@ -100,13 +114,13 @@ def policy_iteration(
     """Howard's policy iteration; a state's action changes only on a strict improvement, so it terminates."""
     if gamma >= 1.0:
         raise ValueError("policy iteration needs gamma < 1 (the policy-evaluation system may be singular)")
-    policy = np.zeros(model.n_states, dtype=np.int64)
+    policy = np.argmax(model.allowed, axis=1)  # the lowest allowed action in each state
     changes = []
     converged = False
     for iteration in range(1, max_iterations + 1):
         values = evaluate_stationary(model, policy, gamma)
         q_values = q_from_values(model, values, gamma)
-        best = greedy(q_values)
+        best = greedy(q_values, model.mask)
         current = q_values[np.arange(model.n_states), policy]
         improve = q_values[np.arange(model.n_states), best] > current + 1e-12 * np.maximum(1.0, np.abs(current))
         changes.append(int(improve.sum()))
@@ -117,7 +131,9 @@ def policy_iteration(
             break
         policy = np.where(improve, best, policy)
     q_values = q_from_values(model, values, gamma)
-    return Solution(values, q_values, greedy(q_values), len(changes), converged, np.asarray(changes, dtype=float))
+    return Solution(
+        values, q_values, greedy(q_values, model.mask), len(changes), converged, np.asarray(changes, dtype=float)
+    )
 
 
 def reachable(model: TabularModel, policy: np.ndarray) -> np.ndarray:
@@ -171,7 +187,8 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
     """
     steps = _horizon(model, horizon)
     shape = (model.n_states, model.n_actions)
-    continuing, goal_entry, reward = model.continuing, model.goal_entry, model.expected_reward
+    continuing = model.continuing
+    goal_entry, reward = masked(model.goal_entry, model.mask), masked(model.expected_reward, model.mask)
     not_goal = ~model.goal
     success = np.zeros(model.n_states)
     returns = np.zeros(model.n_states)
@@ -179,6 +196,30 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
         success = (goal_entry + (continuing @ (success * not_goal)).reshape(shape)).max(axis=1)
         returns = (reward + (continuing @ returns).reshape(shape)).max(axis=1)
     return Evaluation(float(model.start @ success), float(model.start @ returns))
+
+
+def finite_horizon(
+    model: TabularModel, gamma: float, horizon: int, terminal_values: np.ndarray | None = None
+) -> FiniteHorizonSolution:
+    """Optimal discounted values and a per-step policy for ``horizon`` steps, by backward induction.
+
+    The same as pymdptoolbox's ``FiniteHorizon(P, R, gamma, horizon, h=terminal_values)``: ``values[horizon]``
+    is ``terminal_values`` (default 0), and ``values[t] = max_a R(s, a) + gamma * sum_s' P(s' | s, a)
+    values[t + 1](s')``, where an episode's end contributes nothing after it.
+    """
+    if int(horizon) < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon!r}")
+    steps = int(horizon)
+    shape = (model.n_states, model.n_actions)
+    values = np.zeros((steps + 1, model.n_states))
+    if terminal_values is not None:
+        values[steps] = np.asarray(terminal_values, dtype=float).reshape(model.n_states)
+    policy = np.zeros((steps, model.n_states), dtype=np.int64)
+    for t in range(steps - 1, -1, -1):
+        q_values = model.expected_reward + gamma * (model.continuing @ values[t + 1]).reshape(shape)
+        policy[t] = greedy(q_values, model.mask)
+        values[t] = q_values[np.arange(model.n_states), policy[t]]
+    return FiniteHorizonSolution(values, policy)
 
 
 def evaluate_many_exact(

@@ -231,7 +231,8 @@ BAD_INPUT = {
     "unknown-nested-key": (
         {"exp.yaml": GRID3.replace("threshold:", "treshold:")},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: solve.treshold: unknown key; allowed: method, gamma, threshold, max_iterations, sweep",
+        "rltab: error: exp.yaml: solve.treshold: unknown key; allowed: method, gamma, threshold, max_iterations, "
+        "sweep, horizon",
     ),
     "wrong-type": (
         {"exp.yaml": GRID3.replace("gamma: 0.9", "gamma: high")},
@@ -292,7 +293,7 @@ BAD_INPUT = {
         {"exp.yaml": GRID3},
         ["solve", "exp.yaml", "--set", "solve.gama=0.5"],
         "rltab: error: exp.yaml: solve.gama: unknown key 'gama'; allowed: method, gamma, threshold, max_iterations, "
-        "sweep (--set solve.gama=0.5)",
+        "sweep, horizon (--set solve.gama=0.5)",
     ),
     "set-out-of-range": (
         {"exp.yaml": GRID3},

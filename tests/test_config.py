@@ -131,7 +131,7 @@ def test_set_does_not_touch_its_input():
     [
         (
             "algo.bogus=1",
-            "algo.bogus: unknown key 'bogus'; allowed: name, learning_rate, gamma, exploration, engine "
+            "algo.bogus: unknown key 'bogus'; allowed: name, learning_rate, gamma, exploration, engine, max_states "
             "(--set algo.bogus=1)",
         ),
         (
@@ -141,7 +141,8 @@ def test_set_does_not_touch_its_input():
         ),
         (
             "env.bogus.x=3",
-            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps (--set env.bogus.x=3)",
+            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps, import "
+            "(--set env.bogus.x=3)",
         ),
         ("solve.gamma.x=3", "solve.gamma: takes a single value, not sub-keys (--set solve.gamma.x=3)"),
         (
@@ -166,12 +167,15 @@ def test_set_errors(tmp_path, override, expected):
     ("text", "expected"),
     [
         ("bogus: 1\n", "bogus: unknown key; allowed: name, env, algo, train, eval, solve, logging, out_dir"),
-        ("algo: {lr: 0.1}\n", "algo.lr: unknown key; allowed: name, learning_rate, gamma, exploration, engine"),
+        (
+            "algo: {lr: 0.1}\n",
+            "algo.lr: unknown key; allowed: name, learning_rate, gamma, exploration, engine, max_states",
+        ),
         (
             "algo: {exploration: {start: 1}}\n",
             "algo.exploration.start: unknown key; allowed: initial, final, decay, fraction",
         ),
-        ("  bogus: 1\n", "env.bogus: unknown key; allowed: id, kwargs, n_envs, max_episode_steps"),
+        ("  bogus: 1\n", "env.bogus: unknown key; allowed: id, kwargs, n_envs, max_episode_steps, import"),
         ("algo: {learning_rate: 0}\n", "algo.learning_rate: got 0; allowed: a number in (0, 1]"),
         ("algo: {learning_rate: 1.5}\n", "algo.learning_rate: got 1.5; allowed: a number in (0, 1]"),
         ("algo: {learning_rate: fast}\n", "algo.learning_rate: got 'fast'; allowed: a number in (0, 1]"),
@@ -187,7 +191,10 @@ def test_set_errors(tmp_path, override, expected):
         ("env: {id: FrozenLake-v1, n_envs: 0}\n", "env.n_envs: got 0; allowed: an integer in [1, 256]"),
         ("algo: {name: dqn}\n", "algo.name: got 'dqn'; allowed: 'q_learning', 'sarsa', 'double_q' or 'expected_sarsa'"),
         ("algo: {engine: gpu}\n", "algo.engine: got 'gpu'; allowed: 'auto', 'python' or 'compiled'"),
-        ("algo: 3\n", "algo: got 3; allowed: a mapping with keys name, learning_rate, gamma, exploration, engine"),
+        (
+            "algo: 3\n",
+            "algo: got 3; allowed: a mapping with keys name, learning_rate, gamma, exploration, engine, max_states",
+        ),
         ("logging: {rerun: maybe}\n", "logging.rerun: got 'maybe'; allowed: true or false"),
         (
             "logging: {formats: [csv, xml]}\n",

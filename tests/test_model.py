@@ -180,9 +180,7 @@ def test_refuses_box_action_space():
 def test_refuses_discrete_env_without_table():
     with pytest.raises(RltabError) as info:
         from_env(NoTable(), "no-table")
-    assert str(info.value) == (
-        "no-table: the environment has no transition table 'P' (unwrapped.P), so it has no model"
-    )
+    assert str(info.value) == "no-table: no-table has no transition model (no table unwrapped.P)"
 
 
 def test_refuses_a_table_that_is_not_a_distribution():

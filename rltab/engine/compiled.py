@@ -19,12 +19,11 @@ import numpy as np
 from numba import njit
 
 from rltab.engine.targets import bootstrap
-from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel
+from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel, follows_p_table
 
 UNLIMITED = 2**62  # "no budget" for step and episode counts
-# Envs whose step() is exactly a sample from their P table. TimeLimit is simulated from the model's time limit;
-# Monitor only counts (unless it writes a file, which the simulation would not).
-SIMULABLE_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv", "GridWorld"}
+# TimeLimit is simulated from the model's time limit; Monitor only counts (unless it writes a file, which the
+# simulation would not).
 TRANSPARENT_WRAPPERS = BOOKKEEPING_WRAPPERS | {"Monitor"}
 
 
@@ -33,10 +32,10 @@ def why_not_simulable(envs: Sequence[gym.Env]) -> str | None:
     first_spec = getattr(envs[0], "spec", None)
     for env in envs:
         base = env.unwrapped
-        if type(base).__name__ not in SIMULABLE_ENVS:
-            return f"{type(base).__name__} is not known to follow its P table"
         if getattr(base, "fickle_passenger", False):
             return "Taxi with fickle_passenger changes the destination outside its P table"
+        if not follows_p_table(env):
+            return f"{type(base).__name__} is not known to follow its P table (see follows_p_table)"
         layer: Any = env
         while isinstance(layer, gym.Wrapper):
             name = type(layer).__name__

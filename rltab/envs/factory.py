@@ -21,14 +21,24 @@ def _reason(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
-def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> gym.Env:
-    """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key."""
-    module, _, name = config.id.rpartition(":")
-    if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
+def import_env_modules(modules: list[str], source: str, key: str, what: str = "") -> None:
+    """Import the user's modules that register envs (``env.import``, or the module of a ``module:Env-v0`` id).
+
+    This runs the user's code, like RL Zoo's ``--gym-packages``; every import a config asks for goes through here.
+    """
+    for module in modules:
         try:
             importlib.import_module(module)
         except Exception as exc:
-            raise ConfigError(source, "env.id", f"cannot import {module!r} for {name!r}: {_reason(exc)}") from None
+            raise ConfigError(source, key, f"cannot import {module!r}{what}: {_reason(exc)}") from None
+
+
+def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> gym.Env:
+    """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key."""
+    import_env_modules(config.modules, source, "env.import")
+    module, _, name = config.id.rpartition(":")
+    if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
+        import_env_modules([module], source, "env.id", f" for {name!r}")
     if name not in gym.registry:
         close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
