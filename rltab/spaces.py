@@ -1,0 +1,255 @@
+"""State indexing: any finite observation space as rows 0..n-1 of a Q-table.
+
+- ``Discrete(n, start=k)``: observation ``k + i`` is row ``i``.
+- ``Tuple``, ``Dict``, ``MultiDiscrete``, ``MultiBinary`` of finite parts and integer ``Box`` spaces with finite
+  bounds: one row per combination, by mixed radix (the first part is the most significant digit), exact and
+  reversible, as long as the combinations fit in ``max_states``.
+- Anything else (float ``Box``, images whose combinations do not fit, ``Text``, spaces holding such parts): a
+  growing index that gives each new observation the next row, keyed by a hash of its bytes, up to
+  ``max_states`` rows; seeing one more distinct observation raises ``StateCapError``.
+
+Every index works on single observations (``index``) and on a ``VecEnv``'s batches (``indices``), and can be
+saved as plain data (``state``) and rebuilt from it (``index_from_state``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from rltab.errors import RltabError
+
+DIGEST_SIZE = 16  # bytes of each observation's hash in the growing index
+
+
+class StateCapError(RltabError):
+    """More distinct observations than ``algo.max_states``."""
+
+
+def _radices(space: spaces.Space) -> tuple[list[int], list[int]] | None:
+    """Lowest value and number of values of each scalar part, in order; None when a part is not finite."""
+    if isinstance(space, spaces.Discrete):
+        return [int(space.start)], [int(space.n)]
+    if isinstance(space, spaces.MultiDiscrete):
+        return np.ravel(space.start).astype(int).tolist(), np.ravel(space.nvec).astype(int).tolist()
+    if isinstance(space, spaces.MultiBinary):
+        size = int(np.prod(space.shape))
+        return [0] * size, [2] * size
+    if isinstance(space, spaces.Box):
+        if not np.issubdtype(space.dtype, np.integer) or not space.is_bounded("both"):
+            return None
+        low, high = np.ravel(space.low).astype(np.int64), np.ravel(space.high).astype(np.int64)
+        return low.tolist(), (high - low + 1).tolist()
+    if isinstance(space, (spaces.Tuple, spaces.Dict)):
+        lows: list[int] = []
+        sizes: list[int] = []
+        for part in _parts(space):
+            found = _radices(part)
+            if found is None:
+                return None
+            lows += found[0]
+            sizes += found[1]
+        return lows, sizes
+    return None
+
+
+def _parts(space: spaces.Tuple | spaces.Dict) -> list[spaces.Space]:
+    return list(space.spaces.values()) if isinstance(space, spaces.Dict) else list(space.spaces)
+
+
+def _columns(space: spaces.Space, batch: Any, count: int) -> np.ndarray:
+    """A batch of ``count`` observations as an int64 array (count, parts) of their scalar parts."""
+    if isinstance(space, spaces.Tuple):
+        return np.hstack([_columns(part, batch[i], count) for i, part in enumerate(space.spaces)])
+    if isinstance(space, spaces.Dict):
+        return np.hstack([_columns(part, batch[key], count) for key, part in space.spaces.items()])
+    return np.asarray(batch).astype(np.int64).reshape(count, -1)
+
+
+def _rebuild(space: spaces.Space, digits: list[int]) -> Any:
+    """The observation whose scalar parts are ``digits`` (consumed from the front)."""
+    if isinstance(space, spaces.Discrete):
+        return digits.pop(0)
+    if isinstance(space, spaces.Tuple):
+        return tuple(_rebuild(part, digits) for part in space.spaces)
+    if isinstance(space, spaces.Dict):
+        return {key: _rebuild(part, digits) for key, part in space.spaces.items()}
+    size = int(np.prod(space.shape))
+    values, digits[:size] = digits[:size], []
+    return np.asarray(values, dtype=space.dtype).reshape(space.shape)
+
+
+def _element(space: spaces.Space, batch: Any, i: int) -> Any:
+    """Observation ``i`` of a VecEnv batch."""
+    if isinstance(space, spaces.Tuple):
+        return tuple(_element(part, batch[j], i) for j, part in enumerate(space.spaces))
+    if isinstance(space, spaces.Dict):
+        return {key: _element(part, batch[key], i) for key, part in space.spaces.items()}
+    return batch[i]
+
+
+def _one(space: spaces.Space, observation: Any) -> Any:
+    """A single observation as a VecEnv batch of one."""
+    if isinstance(space, spaces.Tuple):
+        return tuple(_one(part, observation[j]) for j, part in enumerate(space.spaces))
+    if isinstance(space, spaces.Dict):
+        return {key: _one(part, observation[key]) for key, part in space.spaces.items()}
+    return [observation]
+
+
+def _bytes(observation: Any) -> bytes:
+    """The bytes that identify an observation: its parts' dtypes, shapes and contents, in order."""
+    if isinstance(observation, dict):
+        return b"".join(repr(key).encode() + b"=" + _bytes(value) for key, value in sorted(observation.items()))
+    if isinstance(observation, (tuple, list)):
+        return b"(" + b",".join(_bytes(value) for value in observation) + b")"
+    if isinstance(observation, str):
+        return b"s" + observation.encode("utf-8")
+    array = np.ascontiguousarray(observation)
+    return f"{array.dtype.str}{array.shape}".encode() + array.tobytes()
+
+
+class StateIndex:
+    """Observations to Q-table rows and back. Subclasses: ``DiscreteIndex``, ``RadixIndex``, ``GrowingIndex``."""
+
+    kind: str
+    exact = True  # every row stands for one known observation of the space, and rows can be turned back
+
+    def __init__(self, space: spaces.Space, n_states: int) -> None:
+        self.space = space
+        self.n_states = n_states  # rows of the Q-table
+
+    def indices(self, batch: Any, count: int) -> np.ndarray:
+        """The rows of a VecEnv batch of ``count`` observations."""
+        raise NotImplementedError
+
+    def index(self, observation: Any) -> int:
+        """The row of one observation."""
+        return int(self.indices(_one(self.space, observation), 1)[0])
+
+    def lookup(self, batch: Any, count: int) -> np.ndarray:
+        """Like ``indices``, but an observation never seen is -1 instead of a new row (for ``predict``)."""
+        return self.indices(batch, count)
+
+    def observation(self, row: int) -> Any:
+        """The observation a row stands for."""
+        raise NotImplementedError
+
+    def state(self) -> dict[str, Any]:
+        """Plain data to save; ``index_from_state`` rebuilds the index from it and the space."""
+        return {"kind": self.kind, "n_states": self.n_states}
+
+
+class DiscreteIndex(StateIndex):
+    """``Discrete(n, start=k)``: row = observation - k."""
+
+    kind = "discrete"
+
+    def __init__(self, space: spaces.Discrete) -> None:
+        super().__init__(space, int(space.n))
+        self.start = int(space.start)
+
+    def indices(self, batch: Any, count: int) -> np.ndarray:
+        return np.asarray(batch, dtype=np.int64).reshape(count) - self.start
+
+    def observation(self, row: int) -> int:
+        return self.start + int(row)
+
+
+class RadixIndex(StateIndex):
+    """Finite structured spaces: row = mixed-radix number of the parts' offsets from their lowest value."""
+
+    kind = "radix"
+
+    def __init__(self, space: spaces.Space, lows: list[int], sizes: list[int]) -> None:
+        super().__init__(space, int(np.prod(sizes, dtype=object)))
+        self.lows = np.asarray(lows, dtype=np.int64)
+        self.sizes = tuple(int(s) for s in sizes)  # the radices; also the Q-table's shape per part
+
+    def indices(self, batch: Any, count: int) -> np.ndarray:
+        digits = _columns(self.space, batch, count) - self.lows
+        outside = (digits < 0) | (digits >= np.asarray(self.sizes))
+        if outside.any():
+            raise RltabError(f"observation outside the observation space {self.space}")
+        return np.ravel_multi_index(tuple(digits.T), self.sizes).astype(np.int64)
+
+    def observation(self, row: int) -> Any:
+        digits = np.unravel_index(int(row), self.sizes)
+        return _rebuild(self.space, [int(d) + int(low) for d, low in zip(digits, self.lows, strict=True)])
+
+
+class GrowingIndex(StateIndex):
+    """Any observation: rows in order of first sight, keyed by a hash of the observation's bytes."""
+
+    kind = "growing"
+    exact = False
+
+    def __init__(self, space: spaces.Space, max_states: int, keys: list[bytes] | None = None) -> None:
+        super().__init__(space, int(max_states))
+        self.rows: dict[bytes, int] = {key: row for row, key in enumerate(keys or [])}
+        self.first_seen: dict[int, Any] = {}  # row -> observation, for the ones seen in this process
+
+    @property
+    def size(self) -> int:
+        """How many distinct observations have a row."""
+        return len(self.rows)
+
+    @staticmethod
+    def key(observation: Any) -> bytes:
+        return hashlib.blake2b(_bytes(observation), digest_size=DIGEST_SIZE).digest()
+
+    def _rows(self, batch: Any, count: int, grow: bool) -> np.ndarray:
+        result = np.empty(count, dtype=np.int64)
+        for i in range(count):
+            observation = _element(self.space, batch, i)
+            key = self.key(observation)
+            row = self.rows.get(key)
+            if row is None and grow:
+                if len(self.rows) >= self.n_states:
+                    raise StateCapError(
+                        f"more than algo.max_states = {self.n_states} distinct observations; "
+                        "raise algo.max_states or use an observation space with fewer values"
+                    )
+                row = self.rows[key] = len(self.rows)
+                self.first_seen[row] = observation
+            result[i] = -1 if row is None else row
+        return result
+
+    def indices(self, batch: Any, count: int) -> np.ndarray:
+        return self._rows(batch, count, grow=True)
+
+    def lookup(self, batch: Any, count: int) -> np.ndarray:
+        return self._rows(batch, count, grow=False)
+
+    def observation(self, row: int) -> Any:
+        if row not in self.first_seen:
+            raise KeyError(f"row {row} has no observation remembered in this process")
+        return self.first_seen[row]
+
+    def state(self) -> dict[str, Any]:
+        ordered = sorted(self.rows, key=self.rows.__getitem__)
+        return {**super().state(), "keys": [key.hex() for key in ordered]}
+
+
+def make_index(space: spaces.Space, max_states: int) -> StateIndex:
+    """The index for an observation space: exact where its values fit in ``max_states`` rows, else growing."""
+    if isinstance(space, spaces.Discrete):
+        return DiscreteIndex(space)
+    found = _radices(space)
+    if found is not None and int(np.prod(found[1], dtype=object)) <= max_states:
+        return RadixIndex(space, *found)
+    return GrowingIndex(space, max_states)
+
+
+def index_from_state(space: spaces.Space, state: dict[str, Any]) -> StateIndex:
+    """Rebuild a saved index; a ``RltabError`` when it does not belong to this space."""
+    kind, n_states = state.get("kind"), int(state.get("n_states", -1))
+    if kind == "growing":
+        return GrowingIndex(space, n_states, [bytes.fromhex(key) for key in state.get("keys", [])])
+    index = make_index(space, max(n_states, 1))
+    if index.kind != kind or index.n_states != n_states:
+        raise RltabError(f"the saved state index ({kind}, {n_states} states) does not fit the space {space}")
+    return index

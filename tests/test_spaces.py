@@ -1,0 +1,136 @@
+"""State indexing: exact, reversible indices for finite spaces and a capped growing index for the rest."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from rltab.errors import RltabError
+from rltab.spaces import (
+    DiscreteIndex,
+    GrowingIndex,
+    RadixIndex,
+    StateCapError,
+    index_from_state,
+    make_index,
+)
+
+FINITE = {
+    "discrete-start": spaces.Discrete(5, start=-2),
+    "tuple-blackjack": spaces.Tuple((spaces.Discrete(32), spaces.Discrete(11), spaces.Discrete(2))),
+    "dict": spaces.Dict({"b": spaces.Discrete(3, start=1), "a": spaces.MultiBinary(2)}),
+    "multidiscrete": spaces.MultiDiscrete([3, 4], start=[1, -1]),
+    "multibinary": spaces.MultiBinary((2, 2)),
+    "int-box": spaces.Box(low=np.array([-1, 0]), high=np.array([1, 3]), dtype=np.int32),
+    "nested": spaces.Tuple((spaces.Discrete(2), spaces.Dict({"x": spaces.MultiDiscrete([2, 3])}))),
+}
+
+
+def same(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, tuple):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    return np.array_equal(np.asarray(a), np.asarray(b)) and np.asarray(a).dtype == np.asarray(b).dtype
+
+
+@pytest.mark.parametrize("name", FINITE)
+def test_finite_spaces_index_every_value_once_and_back(name):
+    space = FINITE[name]
+    index = make_index(space, max_states=10_000)
+    assert index.exact and isinstance(index, (DiscreteIndex, RadixIndex))
+    rows = [index.observation(row) for row in range(index.n_states)]
+    assert all(space.contains(obs) for obs in rows)  # every row is a value of the space
+    assert [index.index(obs) for obs in rows] == list(range(index.n_states))  # and the index inverts it
+    space.seed(0)
+    for _ in range(50):
+        obs = space.sample()
+        assert same(index.observation(index.index(obs)), obs)
+    assert index_from_state(space, index.state()).n_states == index.n_states
+
+
+def test_sizes_are_the_product_of_the_parts_first_part_most_significant():
+    index = make_index(FINITE["tuple-blackjack"], 10_000)
+    assert index.n_states == 32 * 11 * 2 and index.sizes == (32, 11, 2)
+    assert index.index((0, 0, 1)) == 1 and index.index((1, 0, 0)) == 22 and index.index((31, 10, 1)) == 703
+    assert index.observation(703) == (31, 10, 1)
+    assert make_index(FINITE["discrete-start"], 10).index(-2) == 0
+
+
+def test_batches_from_a_vec_env_index_like_single_observations():
+    space = FINITE["tuple-blackjack"]
+    index = make_index(space, 10_000)
+    observations = [(4, 10, 0), (21, 1, 1), (13, 5, 0)]
+    batch = tuple(np.array(column) for column in zip(*observations, strict=True))  # DummyVecEnv's layout
+    assert index.indices(batch, 3).tolist() == [index.index(obs) for obs in observations]
+    dict_space = FINITE["dict"]
+    dict_index = make_index(dict_space, 100)
+    dict_obs = [{"a": np.array([0, 1], np.int8), "b": 3}, {"a": np.array([1, 1], np.int8), "b": 1}]
+    dict_batch = {"a": np.stack([o["a"] for o in dict_obs]), "b": np.array([o["b"] for o in dict_obs])}
+    assert dict_index.indices(dict_batch, 2).tolist() == [dict_index.index(o) for o in dict_obs]
+
+
+def test_an_observation_outside_the_space_is_refused():
+    index = make_index(FINITE["multidiscrete"], 100)
+    with pytest.raises(RltabError, match="outside the observation space"):
+        index.index(np.array([0, 0]))  # start is [1, -1]
+
+
+def test_spaces_too_large_or_not_finite_get_a_growing_index():
+    image = spaces.Box(0, 255, (7, 7, 3), np.uint8)  # finite, but 256**147 values
+    assert isinstance(make_index(image, 1000), GrowingIndex)
+    assert isinstance(make_index(spaces.Box(-1.0, 1.0, (2,)), 1000), GrowingIndex)
+    assert isinstance(make_index(spaces.Box(0, 2, (2,), np.int64), 8), GrowingIndex)  # 9 values > 8 rows
+    assert isinstance(make_index(spaces.Box(0, 2, (2,), np.int64), 9), RadixIndex)
+    text = spaces.Dict({"direction": spaces.Discrete(4), "mission": spaces.Text(20)})
+    assert isinstance(make_index(text, 1000), GrowingIndex)
+
+
+def test_growing_index_rows_in_order_of_first_sight_and_save_round_trip():
+    space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    index = make_index(space, max_states=3)
+    a, b = np.array([0.5, -0.5], np.float32), np.array([0.25, 0.0], np.float32)
+    assert [index.index(a), index.index(b), index.index(a.copy())] == [0, 1, 0]
+    assert index.size == 2 and index.n_states == 3
+    assert same(index.observation(1), b)
+    assert index.lookup(np.stack([b, -a]), 2).tolist() == [1, -1]  # never seen: -1, and no new row
+    assert index.size == 2
+    restored = index_from_state(space, index.state())
+    assert isinstance(restored, GrowingIndex) and restored.n_states == 3
+    assert [restored.index(b), restored.index(a)] == [1, 0]
+    assert restored.index(-a) == 2
+
+
+def test_growing_index_tells_apart_dtypes_and_structures_and_text():
+    space = spaces.Dict({"direction": spaces.Discrete(4), "mission": spaces.Text(20)})
+    index = make_index(space, 100)
+    rows = [
+        index.index({"direction": 0, "mission": "go"}),
+        index.index({"direction": 1, "mission": "go"}),
+        index.index({"direction": 0, "mission": "get"}),
+        index.index({"mission": "go", "direction": 0}),
+    ]
+    assert rows == [0, 1, 2, 0]
+    assert GrowingIndex.key(np.int64(1)) != GrowingIndex.key(np.int32(1))
+    assert GrowingIndex.key((1, (2, 3))) != GrowingIndex.key(((1, 2), 3))
+
+
+def test_the_cap_is_one_clear_error():
+    index = make_index(spaces.Box(-1.0, 1.0, (1,)), max_states=2)
+    index.index(np.array([0.1], np.float32))
+    index.index(np.array([0.2], np.float32))
+    with pytest.raises(StateCapError, match=r"more than algo.max_states = 2 distinct observations"):
+        index.index(np.array([0.3], np.float32))
+    assert index.size == 2
+
+
+def test_a_saved_index_must_fit_the_space():
+    state = make_index(spaces.Discrete(4), 10).state()
+    with pytest.raises(RltabError, match="does not fit the space"):
+        index_from_state(spaces.Discrete(5), state)
+    grid = list(itertools.product(range(2), range(3)))
+    radix = make_index(spaces.MultiDiscrete([2, 3]), 10)
+    assert [tuple(radix.observation(r)) for r in range(6)] == grid
