@@ -231,11 +231,11 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False)
     also takes the mask of envs that only report ``info["action_mask"]``, such as Taxi.
     """
     name = env_id or (env.spec.id if getattr(env, "spec", None) else type(env.unwrapped).__name__)
-    check_tabular(env, name)
     unwrapped = env.unwrapped
     table = getattr(unwrapped, "P", None)
-    if not has_model(env):
+    if not has_model(env) and isinstance(env.action_space, gym.spaces.Discrete):
         raise RltabError(f"{name}: {no_model_reason(name)} (no table unwrapped.P)")
+    check_tabular(env, name)
     n_states, n_actions = int(env.observation_space.n), int(env.action_space.n)
     lengths = np.zeros(n_states * n_actions, dtype=np.int64)
     flat: list[tuple[float, int, float, bool]] = []
@@ -276,7 +276,8 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False)
     else:
         goal = np.zeros(n_states, dtype=bool)
         goal[next_states[terminated]] = True
-    names, arrows = ACTION_LABELS.get(type(unwrapped).__name__, ((), ()))
+    own = tuple(getattr(unwrapped, "action_names", None) or ())  # e.g. rltab/MDP-v0's action_names
+    names, arrows = ACTION_LABELS.get(type(unwrapped).__name__, (own, own))
     if len(names) != n_actions:
         names, arrows = tuple(str(a) for a in range(n_actions)), ()
     return TabularModel(

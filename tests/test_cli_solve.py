@@ -255,11 +255,10 @@ BAD_INPUT = {
         "rltab: error: exp.yaml: env.id: unknown environment 'FrozenLak-v1'; did you mean FrozenLake-v1, "
         "FrozenLake8x8-v1?",
     ),
-    "not-tabular": (
+    "no-model": (
         {"exp.yaml": CARTPOLE},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: env.id: observation_space is Box(shape=(4,), float32); rltab needs Discrete "
-        "observation and action spaces (a tabular env)",
+        "rltab: error: exp.yaml: env.id: CartPole-v1 has no transition model (no table unwrapped.P)",
     ),
     "kwarg-rejected": (
         {"exp.yaml": GRID3},

@@ -138,7 +138,7 @@ def test_large_map_is_sparse():
 
 
 def test_refuses_cartpole():
-    with pytest.raises(RltabError, match=r"CartPole-v1: observation_space is Box\(shape=\(4,\), float32\)"):
+    with pytest.raises(RltabError, match=r"^CartPole-v1: CartPole-v1 has no transition model \(no table unwrapped"):
         from_env(gym.make("CartPole-v1"))
 
 
@@ -192,6 +192,7 @@ def test_refuses_a_table_that_is_not_a_distribution():
 def test_refuses_discrete_with_offset():
     class Shifted(NoTable):
         observation_space = spaces.Discrete(4, start=1)
+        P: dict = {}
 
     with pytest.raises(RltabError, match="start=1"):
         from_env(Shifted(), "shifted")
@@ -222,11 +223,7 @@ def test_make_env_accepts_gymnasiums_module_form():
     [
         ("Taxi-v9", {}, "env.id: unknown environment 'Taxi-v9'; did you mean Taxi-v4?"),
         ("NoSuchThing-v0", {}, "env.id: unknown environment 'NoSuchThing-v0'; see gymnasium.pprint_registry()"),
-        (
-            "Blackjack-v1",
-            {},
-            "env.id: observation_space is Tuple; rltab needs Discrete observation and action spaces (a tabular env)",
-        ),
+        ("Blackjack-v1", {}, "env.id: Blackjack-v1 has no transition model (no table unwrapped.P)"),
         ("FrozenLake-v1", {"map_name": "5x5"}, "env.kwargs: FrozenLake-v1 rejected its arguments: KeyError: '5x5'"),
         (
             "rltab/GridWorld-v0",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import os
+import sys
 
 import gymnasium as gym
 
@@ -25,7 +27,10 @@ def import_env_modules(modules: list[str], source: str, key: str, what: str = ""
     """Import the user's modules that register envs (``env.import``, or the module of a ``module:Env-v0`` id).
 
     This runs the user's code, like RL Zoo's ``--gym-packages``; every import a config asks for goes through here.
+    Modules are found on ``sys.path`` and, after it, in the working directory (as ``python -m`` would).
     """
+    if modules and os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
     for module in modules:
         try:
             importlib.import_module(module)
@@ -33,8 +38,11 @@ def import_env_modules(modules: list[str], source: str, key: str, what: str = ""
             raise ConfigError(source, key, f"cannot import {module!r}{what}: {_reason(exc)}") from None
 
 
-def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> gym.Env:
-    """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key."""
+def make_env(config: EnvConfig, source: str, render_mode: str | None = None, check: bool = True) -> gym.Env:
+    """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key.
+
+    With ``check``, the env must also be tabular (``Discrete`` spaces).
+    """
     import_env_modules(config.modules, source, "env.import")
     module, _, name = config.id.rpartition(":")
     if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
@@ -54,6 +62,8 @@ def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> 
         raise ConfigError(source, "env.id", f"cannot make {config.id}: {_reason(exc)}") from None
     except Exception as exc:  # an env constructor rejects bad arguments in its own way
         raise ConfigError(source, "env.kwargs", f"{config.id} rejected its arguments: {_reason(exc)}") from None
+    if not check:
+        return env
     try:
         check_tabular(env, config.id)
     except RltabError as exc:
@@ -63,8 +73,8 @@ def make_env(config: EnvConfig, source: str, render_mode: str | None = None) -> 
 
 
 def make_model(config: EnvConfig, source: str) -> tuple[gym.Env, TabularModel]:
-    """Build one env from the config and extract its exact model."""
-    env = make_env(config, source)
+    """Build one env from the config and extract its exact model (an env without one is a ``ConfigError``)."""
+    env = make_env(config, source, check=False)
     try:
         model = from_env(env, config.id)
     except RltabError as exc:

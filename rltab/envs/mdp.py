@@ -3,10 +3,10 @@
 ``P`` has shape (A, S, S), each row ``P[a, s]`` a distribution over next states; ``R`` has shape (S,) (paid in a
 state whatever the action), (S, A) or (A, S, S) (paid per transition). Optional: a start distribution (or one
 start state; default state 0), terminal states (entering one ends the episode), a mask of allowed (state, action)
-pairs and a time limit. The env exposes the ``P`` table gymnasium's toy-text envs have, and its ``step`` samples
-from it, so ``rltab solve``, exact evaluation and both training engines work on it. Registered as
-``rltab/MDP-v0``, whose kwargs take either ``file: path/to/mdp.npz`` (arrays ``P``, ``R``, optional ``start``,
-``terminal``, ``mask``) or the arrays inline as nested lists.
+pairs, a time limit and names for the actions. The env exposes the ``P`` table gymnasium's toy-text envs have,
+and its ``step`` samples from it, so ``rltab solve``, exact evaluation and both training engines work on it.
+Registered as ``rltab/MDP-v0``, whose kwargs take either ``file: path/to/mdp.npz`` (arrays ``P``, ``R``,
+optional ``start``, ``terminal``, ``mask``) or the arrays inline as nested lists.
 
 A masked-out action is a no-op: the state stays, the reward is 0, and the rows of ``P`` for it are ignored
 (they may be all zeros). ``info["action_mask"]`` reports the current state's allowed actions.
@@ -161,6 +161,7 @@ class TabularMDP(gym.Env):
         mask: Any = None,
         time_limit: int | None = None,
         file: str | None = None,
+        action_names: list[str] | None = None,
         render_mode: str | None = None,
     ) -> None:
         if file is not None:
@@ -181,6 +182,11 @@ class TabularMDP(gym.Env):
             P, R, start, terminal, mask
         )
         n_actions, n_states, _ = probs.shape
+        if action_names is not None and (
+            len(action_names) != n_actions or not all(isinstance(n, str) and n for n in action_names)
+        ):
+            raise ValueError(f"action_names must be {n_actions} non-empty strings, got {action_names!r}")
+        self.action_names = tuple(action_names) if action_names is not None else None
         self.observation_space = spaces.Discrete(n_states)
         self.action_space = spaces.Discrete(n_actions)
         self.time_limit = time_limit

@@ -41,6 +41,20 @@ def optimum_summary(model: TabularModel, horizon: int | None) -> dict[str, Any]:
     return result
 
 
+def finite_horizon_summary(model: TabularModel, gamma: float, horizon: int) -> tuple[list[str], dict[str, Any]]:
+    """``solve.horizon``: the discounted finite-horizon solution, printed per step, and its summary entry."""
+    solution = planning.finite_horizon(model, gamma, horizon)
+    lines = ["", f"Finite horizon, {horizon} steps (gamma = {gamma:g}): V_t and the action at step t"]
+    if model.n_states <= LIST_LIMIT:
+        for t in range(horizon):
+            actions = " ".join(model.arrows(solution.policy[t]))
+            lines.append(f"  t = {t:>3}  V = {display.value_list(solution.values[t])}  actions: {actions}")
+    else:
+        lines.append(f"  V from the start distribution at t = 0: {float(model.start @ solution.values[0]):.2f}")
+    entry = {"horizon": horizon, "values": solution.values.tolist(), "policy": solution.policy.tolist()}
+    return lines, entry
+
+
 def solution_lines(model: TabularModel, solution: planning.Solution, name: str, color: bool) -> list[str]:
     """The chapter's output: header, policy arrows, value function, iteration count."""
     lines = [f"=== {name} ===", "Optimal policy:"]
@@ -101,6 +115,9 @@ def run_solve(
                     f"Success within {horizon} steps: this policy {exact.success:.4f}, "
                     f"best possible {summary['optimal_success_rate']:.4f}"
                 )
+        if config.solve.horizon is not None:
+            lines, summary["finite_horizon"] = finite_horizon_summary(model, gamma, config.solve.horizon)
+            print("\n".join(lines))
         if config.solve.sweep:
             summary["sweep"] = gamma_sweep(model, config)
         if recorder is not None:
