@@ -38,7 +38,9 @@ def _finite(name: str, value: Any) -> np.ndarray:
         raise ValueError(f"{name} must be a numeric array (nested lists of equal length), got {value!r:.60}") from None
     bad = np.argwhere(~np.isfinite(array))
     if len(bad):
-        raise ValueError(f"{name} has a non-finite value at {_where(name, tuple(bad[0]))}: {array[tuple(bad[0])]!r}")
+        raise ValueError(
+            f"{name} has a non-finite value at {_where(name, tuple(bad[0]))}: {float(array[tuple(bad[0])])!r}"
+        )
     return array
 
 
@@ -61,7 +63,7 @@ def check_arrays(
         bad = np.argwhere((raw != 0) & (raw != 1))
         if len(bad):
             where = _where("mask", tuple(bad[0]))
-            raise ValueError(f"mask must hold 0/1 or booleans; {where} is {raw[tuple(bad[0])]!r}")
+            raise ValueError(f"mask must hold 0/1 or booleans; {where} is {float(raw[tuple(bad[0])])!r}")
         mask_array = raw.astype(bool)
         empty = np.flatnonzero(~mask_array.any(axis=1))
         if len(empty):
@@ -70,12 +72,12 @@ def check_arrays(
     negative = np.argwhere((P < 0) & checked[:, :, None])
     if len(negative):
         where = _where("P", tuple(negative[0]))
-        raise ValueError(f"P has a negative probability at {where}: {P[tuple(negative[0])]!r}")
+        raise ValueError(f"P has a negative probability at {where}: {float(P[tuple(negative[0])])!r}")
     sums = P.sum(axis=2)
     off = np.argwhere((np.abs(sums - 1.0) > ROW_TOLERANCE) & checked)
     if len(off):
         a, s = off[0]
-        raise ValueError(f"P row {_where('P', (a, s))} sums to {sums[a, s]!r}, not 1")
+        raise ValueError(f"P row {_where('P', (a, s))} sums to {float(sums[a, s])!r}, not 1")
     R = _finite("R", R)
     if R.shape == (n_states,):
         R = np.broadcast_to(R[None, :, None], P.shape)
@@ -103,9 +105,11 @@ def _start(start: Any, n_states: int) -> np.ndarray:
         raise ValueError(f"start has shape {array.shape}; expected a state index or shape (S,) = ({n_states},)")
     negative = np.flatnonzero(array < 0)
     if len(negative):
-        raise ValueError(f"start has a negative probability at start[{int(negative[0])}]: {array[negative[0]]!r}")
+        raise ValueError(
+            f"start has a negative probability at start[{int(negative[0])}]: {float(array[negative[0]])!r}"
+        )
     if abs(array.sum() - 1.0) > ROW_TOLERANCE:
-        raise ValueError(f"start sums to {array.sum()!r}, not 1")
+        raise ValueError(f"start sums to {float(array.sum())!r}, not 1")
     return array
 
 
@@ -122,7 +126,7 @@ def _terminal(terminal: Any, n_states: int) -> np.ndarray:
     if len(bad):
         raise ValueError(
             f"terminal must list states in 0..{n_states - 1} (or be 0/1 flags of shape (S,)); "
-            f"terminal[{int(bad[0])}] is {indices[bad[0]]!r}"
+            f"terminal[{int(bad[0])}] is {float(indices[bad[0]])!r}"
         )
     flags[indices.astype(np.int64)] = True
     return flags

@@ -1,0 +1,143 @@
+"""Envs from user code: ``env.import``, ``module:Env-v0`` ids, an env without a model, and the opt-in of an env
+whose ``step`` follows its own ``P`` table (checked here by sampling)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_cli_solve import run_rltab
+
+import rltab  # noqa: F401
+from rltab.config import EnvConfig
+from rltab.engine.compiled import why_not_simulable
+from rltab.envs.factory import import_env_modules, make_env
+from rltab.errors import ConfigError
+from rltab.model import follows_p_table, from_env
+from rltab.planning import evaluate_policy_exact, finite_horizon_optimum
+from tests.envs import PLAIN_GRID_ID, SLIPPERY_CHAIN_ID
+from tests.envs.chain import SlipperyChain
+
+CHAIN_CONFIG = f"""\
+name: Slippery chain
+env:
+  id: {SLIPPERY_CHAIN_ID}
+  import: [tests.envs]
+algo: {{gamma: 0.95, exploration: {{initial: 1.0, final: 0.05, decay: 0.99}}}}
+train: {{episodes: 400}}
+"""
+
+
+def step_matches_p_table(env: gym.Env, samples: int = 4000, sigmas: float = 5.0) -> bool:
+    """Step every (state, action) ``samples`` times from that state; compare next-state, reward and termination
+    frequencies with the P table, within ``sigmas`` binomial standard deviations."""
+    base = env.unwrapped
+    for s, row in base.P.items():
+        for a, outcomes in row.items():
+            counts: dict[tuple[int, float, bool], int] = {}
+            for _ in range(samples):
+                base.s = s
+                nxt, reward, terminated, _, _ = base.step(a)
+                key = (int(nxt), float(reward), bool(terminated))
+                counts[key] = counts.get(key, 0) + 1
+            expected: dict[tuple[int, float, bool], float] = {}
+            for p, nxt, reward, terminated in outcomes:
+                key = (int(nxt), float(reward), bool(terminated))
+                expected[key] = expected.get(key, 0.0) + p
+            if set(counts) - set(expected):
+                return False
+            for key, p in expected.items():
+                sd = np.sqrt(samples * p * (1 - p)) + 1e-9
+                if abs(counts.get(key, 0) - samples * p) > sigmas * sd + 0.5:
+                    return False
+    return True
+
+
+class WrongSlip(SlipperyChain):
+    """Claims to follow its table, but slips twice as often as the table says."""
+
+    def step(self, action: int):
+        if self.np_random.random() < self.slip:
+            action = 1 - int(action)
+        return super().step(action)
+
+
+def test_the_opt_in_env_steps_as_its_p_table_says():
+    env = SlipperyChain(slip=0.2)
+    env.reset(seed=0)
+    assert follows_p_table(env) and step_matches_p_table(env)
+    wrong = WrongSlip(slip=0.2)
+    wrong.reset(seed=0)
+    assert not step_matches_p_table(wrong)  # the check catches an env whose claim is false
+
+
+def test_the_opt_in_lets_the_compiled_engine_and_exact_evaluation_in():
+    from rltab import QLearning
+
+    env = gym.make(SLIPPERY_CHAIN_ID)
+    assert why_not_simulable([env]) is None
+    model = QLearning("TabularPolicy", env, engine="compiled", gamma=0.95, seed=0)
+    model.learn(20_000)
+    assert model.engine_used == "compiled"
+    policy = model.greedy_policy()
+    assert policy[:-1].tolist() == [1] * 5  # always right
+    exact = evaluate_policy_exact(model.tabular_model, policy)
+    assert exact.success == pytest.approx(finite_horizon_optimum(model.tabular_model).success)
+
+    class Unclaimed(SlipperyChain):
+        follows_p_table = False
+
+    assert why_not_simulable([Unclaimed()]) == "Unclaimed is not known to follow its P table (see follows_p_table)"
+
+
+def test_sweep_runs_on_the_opt_in_env(tmp_path):
+    (tmp_path / "chain.yaml").write_text(CHAIN_CONFIG)
+    result = run_rltab(
+        "sweep", str(tmp_path / "chain.yaml"), "--seeds", "4", "--workers", "1", "--out", str(tmp_path / "s")
+    )
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["env_id"] == SLIPPERY_CHAIN_ID and len(summary["exact_success_rate"]) == 4
+    assert min(summary["exact_success_rate"]) == pytest.approx(summary["optimal_success_rate"])
+    assert summary["optimal_policy_seeds"] == 4
+
+
+def test_solve_on_an_env_without_a_model_is_one_line(tmp_path):
+    (tmp_path / "grid.yaml").write_text(f"env:\n  id: {PLAIN_GRID_ID}\n  import: [tests.envs]\n")
+    result = run_rltab("solve", str(tmp_path / "grid.yaml"), "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert result.stderr == (
+        f"rltab: error: {tmp_path / 'grid.yaml'}: env.id: {PLAIN_GRID_ID} has no transition model "
+        "(no table unwrapped.P)\n"
+    )
+    assert not (tmp_path / "run").exists()
+
+
+def test_import_errors_are_one_line_on_the_key(tmp_path):
+    (tmp_path / "bad.yaml").write_text("env:\n  id: FrozenLake-v1\n  import: [no_such_package.envs]\n")
+    result = run_rltab("solve", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "run"))
+    assert result.returncode == 2 and not (tmp_path / "run").exists()
+    assert result.stderr == (
+        f"rltab: error: {tmp_path / 'bad.yaml'}: env.import: cannot import 'no_such_package.envs': "
+        "No module named 'no_such_package'\n"
+    )
+    with pytest.raises(ConfigError, match=r"^x.yaml: env.import: got \['1x'\]; '1x' is not a module name"):
+        from rltab.config import validate
+
+        validate({"env": {"id": "FrozenLake-v1", "import": ["1x"]}}, "x.yaml")
+
+
+def test_module_ids_and_the_working_directory(tmp_path, monkeypatch):
+    env = make_env(EnvConfig(id=f"tests.envs:{PLAIN_GRID_ID}"), "x.yaml", check=False)
+    assert env.reset(seed=0)[0] == (0, 0)
+    (tmp_path / "my_envs_here.py").write_text(
+        "from gymnasium.envs.registration import register\n"
+        "register(id='MyHere-v0', entry_point='tests.envs.chain:SlipperyChain')\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    import_env_modules(["my_envs_here"], "x.yaml", "env.import")  # found in the working directory
+    assert from_env(gym.make("MyHere-v0")).n_states == 6
