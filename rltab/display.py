@@ -8,6 +8,7 @@ import sys
 import numpy as np
 
 from rltab.model import TabularModel
+from rltab.spaces import RadixIndex, StateIndex
 
 WALL = "■"
 LONG_POLICY = 64  # a policy over more states that are not map cells is summarised, not printed
@@ -42,6 +43,34 @@ def policy_lines(model: TabularModel, policy: np.ndarray, spaced: bool = True, i
     if spaced:
         return [indent + "".join(f" {label} " for label in row).rstrip() for row in labels]
     return [indent + "".join(row) for row in labels]
+
+
+def index_policy_lines(
+    index: StateIndex, policy: np.ndarray, labels: tuple[str, ...], visited: np.ndarray, indent: str = "  "
+) -> list[str]:
+    """A policy over indexed observations. For a ``Tuple`` of two or three parts: a grid over the first two
+    parts (rows, columns) for each value of the third, cut to the rows and columns ever visited; otherwise a
+    count of the states seen and of the actions chosen."""
+    sizes = index.sizes if isinstance(index, RadixIndex) else ()
+    seen = np.asarray(visited, dtype=bool)
+    if len(sizes) in (2, 3) and len(getattr(index.space, "spaces", ())) == len(sizes) and seen.any():
+        shape = (*sizes, 1) if len(sizes) == 2 else sizes
+        grid, mask = np.asarray(policy).reshape(shape), seen.reshape(shape)
+        rows, cols = np.flatnonzero(mask.any(axis=(1, 2))), np.flatnonzero(mask.any(axis=(0, 2)))
+        lows = [int(low) for low in index.lows]
+        lines = []
+        for third in np.flatnonzero(mask.any(axis=(0, 1))):
+            if len(sizes) == 3:
+                lines.append(f"{indent}part 3 = {lows[2] + third}:")
+            width = max(len(str(lows[1] + cols[-1])), max(len(label) for label in labels))
+            lines.append(indent + " " * 4 + " ".join(f"{lows[1] + c:>{width}}" for c in cols))
+            for r in rows:
+                cells = [labels[grid[r, c, third]] if mask[r, c, third] else "·" for c in cols]
+                lines.append(indent + f"{lows[0] + r:>3} " + " ".join(f"{cell:>{width}}" for cell in cells))
+        return lines
+    counts = np.bincount(np.asarray(policy)[seen], minlength=len(labels))
+    tally = ", ".join(f"{labels[a]} {counts[a]}" for a in range(len(labels)))
+    return [indent + f"({int(seen.sum())} states seen, not a map; actions chosen: {tally})"]
 
 
 def value_list(values: np.ndarray) -> str:

@@ -135,7 +135,7 @@ def time_limit_wrapper(env: gym.Env) -> gym.wrappers.TimeLimit | None:
     return None
 
 
-def _time_limit(env: gym.Env) -> int | None:
+def time_limit_of(env: gym.Env) -> int | None:
     """The ``TimeLimit`` in the wrapper chain, or the spec's ``max_episode_steps``."""
     wrapper = time_limit_wrapper(env)
     if wrapper is not None:
@@ -174,9 +174,11 @@ def _space(space: Any) -> str:
     return "missing" if space is None else type(space).__name__
 
 
-def check_tabular(env: gym.Env | Any, what: str = "environment") -> None:
-    """Raise a clear ``RltabError`` unless both spaces are ``Discrete``."""
-    for name in ("observation_space", "action_space"):
+def check_tabular(
+    env: gym.Env | Any, what: str = "environment", names: tuple[str, ...] = ("observation_space", "action_space")
+) -> None:
+    """Raise a clear ``RltabError`` unless the spaces named (both by default) are ``Discrete``."""
+    for name in names:
         space = getattr(env, name, None)
         if not isinstance(space, gym.spaces.Discrete):
             raise RltabError(
@@ -184,6 +186,17 @@ def check_tabular(env: gym.Env | Any, what: str = "environment") -> None:
             )
         if int(space.start) != 0:
             raise RltabError(f"{what}: {name} is Discrete(n={space.n}, start={space.start}); rltab needs start=0")
+
+
+def action_labels(env: gym.Env, n_actions: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Names and arrows of the actions: rltab's table for known envs, else the env's own ``action_names`` and
+    ``action_arrows`` attributes (as rltab/MDP-v0 has), else the action numbers."""
+    base = env.unwrapped
+    own = tuple(getattr(base, "action_names", None) or ())
+    names, arrows = ACTION_LABELS.get(type(base).__name__, (own, tuple(getattr(base, "action_arrows", None) or own)))
+    if len(names) != n_actions:
+        return tuple(str(a) for a in range(n_actions)), ()
+    return names, arrows if len(arrows) == n_actions else ()
 
 
 def no_model_reason(env_id: str) -> str:
@@ -276,10 +289,7 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False)
     else:
         goal = np.zeros(n_states, dtype=bool)
         goal[next_states[terminated]] = True
-    own = tuple(getattr(unwrapped, "action_names", None) or ())  # e.g. rltab/MDP-v0's action_names
-    names, arrows = ACTION_LABELS.get(type(unwrapped).__name__, (own, own))
-    if len(names) != n_actions:
-        names, arrows = tuple(str(a) for a in range(n_actions)), ()
+    names, arrows = action_labels(env, n_actions)
     return TabularModel(
         n_states=n_states,
         n_actions=n_actions,
@@ -290,7 +300,7 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False)
         terminated=terminated,
         start=start,
         goal=goal,
-        time_limit=_time_limit(env),
+        time_limit=time_limit_of(env),
         env_id=name,
         action_names=names,
         action_arrows=arrows,

@@ -69,6 +69,17 @@ def _columns(space: spaces.Space, batch: Any, count: int) -> np.ndarray:
     return np.asarray(batch).astype(np.int64).reshape(count, -1)
 
 
+def _scalars(space: spaces.Space, observation: Any) -> list[int]:
+    """One observation's scalar parts as Python ints, in order (the fast path of a single observation)."""
+    if isinstance(space, spaces.Discrete):
+        return [int(observation)]
+    if isinstance(space, spaces.Tuple):
+        return [v for part, value in zip(space.spaces, observation, strict=True) for v in _scalars(part, value)]
+    if isinstance(space, spaces.Dict):
+        return [v for key, part in space.spaces.items() for v in _scalars(part, observation[key])]
+    return np.asarray(observation).astype(np.int64).ravel().tolist()
+
+
 def _rebuild(space: spaces.Space, digits: list[int]) -> Any:
     """The observation whose scalar parts are ``digits`` (consumed from the front)."""
     if isinstance(space, spaces.Discrete):
@@ -134,6 +145,10 @@ class StateIndex:
         """Like ``indices``, but an observation never seen is -1 instead of a new row (for ``predict``)."""
         return self.indices(batch, count)
 
+    def find(self, observation: Any) -> int:
+        """Like ``index`` for one observation, but one never seen is -1 instead of a new row."""
+        return self.index(observation)
+
     def observation(self, row: int) -> Any:
         """The observation a row stands for."""
         raise NotImplementedError
@@ -168,6 +183,16 @@ class RadixIndex(StateIndex):
         super().__init__(space, int(np.prod(sizes, dtype=object)))
         self.lows = np.asarray(lows, dtype=np.int64)
         self.sizes = tuple(int(s) for s in sizes)  # the radices; also the Q-table's shape per part
+        self._digits = list(zip([int(low) for low in lows], self.sizes, strict=True))
+
+    def index(self, observation: Any) -> int:
+        row = 0
+        for value, (low, size) in zip(_scalars(self.space, observation), self._digits, strict=True):
+            digit = value - low
+            if not 0 <= digit < size:
+                raise RltabError(f"observation {observation!r} is outside the observation space {self.space}")
+            row = row * size + digit
+        return row
 
     def indices(self, batch: Any, count: int) -> np.ndarray:
         digits = _columns(self.space, batch, count) - self.lows
@@ -224,6 +249,9 @@ class GrowingIndex(StateIndex):
     def lookup(self, batch: Any, count: int) -> np.ndarray:
         return self._rows(batch, count, grow=False)
 
+    def find(self, observation: Any) -> int:
+        return self.rows.get(self.key(observation), -1)
+
     def observation(self, row: int) -> Any:
         if row not in self.first_seen:
             raise KeyError(f"row {row} has no observation remembered in this process")
@@ -232,6 +260,11 @@ class GrowingIndex(StateIndex):
     def state(self) -> dict[str, Any]:
         ordered = sorted(self.rows, key=self.rows.__getitem__)
         return {**super().state(), "keys": [key.hex() for key in ordered]}
+
+
+def needs_index(space: spaces.Space) -> bool:
+    """Whether observations must be indexed to be table rows (everything but ``Discrete(n)`` from 0)."""
+    return not (isinstance(space, spaces.Discrete) and int(space.start) == 0)
 
 
 def make_index(space: spaces.Space, max_states: int) -> StateIndex:

@@ -2,6 +2,8 @@
 
 SB3's ``DummyVecEnv`` + ``Monitor`` cost more than a tabular env's own ``step``; this steps the same gymnasium
 envs with preallocated buffers and adds the ``info["episode"]`` records that ``Monitor``/``VecMonitor`` give.
+Given a ``StateIndex`` (``rltab.spaces``), it turns any observation (a tuple, a dict, an image) into its row,
+and its observation space is ``Discrete(rows)``: the learners see integer states whatever the env gives.
 """
 
 from __future__ import annotations
@@ -15,15 +17,20 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from rltab.model import BOOKKEEPING_WRAPPERS
+from rltab.spaces import StateIndex
 
 
 class TabularVecEnv(VecEnv):
     """Steps ``n`` gymnasium envs in turn; auto-resets like ``DummyVecEnv`` (``terminal_observation`` in info)."""
 
-    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]] | Sequence[gym.Env]) -> None:
+    def __init__(
+        self, env_fns: Sequence[Callable[[], gym.Env]] | Sequence[gym.Env], index: StateIndex | None = None
+    ) -> None:
         self.envs = [fn() if callable(fn) and not isinstance(fn, gym.Env) else fn for fn in env_fns]
         first = self.envs[0]
-        super().__init__(len(self.envs), first.observation_space, first.action_space)
+        self.index = index  # observations -> rows; None: the env's states are already rows 0..n-1
+        space = first.observation_space if index is None else gym.spaces.Discrete(index.n_states)
+        super().__init__(len(self.envs), space, first.action_space)
         self.render_mode = first.render_mode
         self._actions: list[int] = [0] * self.num_envs
         self._obs = np.zeros(self.num_envs, dtype=np.int64)
@@ -52,7 +59,8 @@ class TabularVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         for i, env in enumerate(self.envs):
             options = {"options": self._options[i]} if self._options[i] else {}
-            self._obs[i], self.reset_infos[i] = env.reset(seed=self._seeds[i], **options)
+            state, self.reset_infos[i] = env.reset(seed=self._seeds[i], **options)
+            self._obs[i] = state if self.index is None else self.index.index(state)
             self._returns[i], self._lengths[i] = 0.0, 0
         self._reset_seeds()
         self._reset_options()
@@ -70,6 +78,8 @@ class TabularVecEnv(VecEnv):
         for i in range(n):
             step, limit = self._steppers[i]
             state, reward, terminated, truncated, info = step(self._actions[i])
+            if self.index is not None:
+                state = self.index.index(state)
             self._lengths[i] += 1
             if limit is not None and self._lengths[i] >= limit:
                 truncated = True
@@ -87,6 +97,8 @@ class TabularVecEnv(VecEnv):
                 }
                 self._returns[i], self._lengths[i] = 0.0, 0
                 state, self.reset_infos[i] = self.envs[i].reset()
+                if self.index is not None:
+                    state = self.index.index(state)
             infos[i] = info
             obs[i] = state
         return obs.copy(), np.array(rewards, dtype=np.float64), np.array(dones), infos

@@ -12,7 +12,7 @@ import gymnasium as gym
 import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab.config import EnvConfig
 from rltab.errors import ConfigError, RltabError
-from rltab.model import TabularModel, check_tabular, from_env
+from rltab.model import TabularModel, check_tabular, from_env, has_model
 
 
 def _reason(exc: BaseException) -> str:
@@ -41,7 +41,7 @@ def import_env_modules(modules: list[str], source: str, key: str, what: str = ""
 def make_env(config: EnvConfig, source: str, render_mode: str | None = None, check: bool = True) -> gym.Env:
     """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key.
 
-    With ``check``, the env must also be tabular (``Discrete`` spaces).
+    With ``check``, its actions must be ``Discrete``; observations may be anything ``rltab.spaces`` indexes.
     """
     import_env_modules(config.modules, source, "env.import")
     module, _, name = config.id.rpartition(":")
@@ -65,16 +65,21 @@ def make_env(config: EnvConfig, source: str, render_mode: str | None = None, che
     if not check:
         return env
     try:
-        check_tabular(env, config.id)
+        check_tabular(env, config.id, ("action_space",))
     except RltabError as exc:
         env.close()
         raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None
     return env
 
 
-def make_model(config: EnvConfig, source: str) -> tuple[gym.Env, TabularModel]:
-    """Build one env from the config and extract its exact model (an env without one is a ``ConfigError``)."""
-    env = make_env(config, source, check=False)
+def make_model(config: EnvConfig, source: str, required: bool = True) -> tuple[gym.Env, TabularModel | None]:
+    """Build one env from the config and extract its exact model.
+
+    An env without a model (no ``P`` table) is a ``ConfigError``, or with ``required=False`` gives None.
+    """
+    env = make_env(config, source, check=not required)
+    if not required and not has_model(env):
+        return env, None
     try:
         model = from_env(env, config.id)
     except RltabError as exc:

@@ -1,4 +1,8 @@
-"""``rltab train``: train a tabular agent, compare it with value iteration and the exact optimum, save the run."""
+"""``rltab train``: train a tabular agent, compare it with value iteration and the exact optimum, save the run.
+
+An env without a transition model (no ``P`` table) trains the same way, with observations indexed by
+``rltab.spaces``; the exact figures are then "not available" and the summary holds null for them.
+"""
 
 from __future__ import annotations
 
@@ -18,12 +22,14 @@ from rltab.algos import ALGORITHMS, TabularAlgorithm
 from rltab.config import Config, load_config
 from rltab.engine.compiled import UNLIMITED, load_kernel
 from rltab.engine.vec_env import TabularVecEnv
+from rltab.envs import blackjack
 from rltab.envs.factory import make_env, make_model
 from rltab.errors import ConfigError, RltabError
 from rltab.evaluation import report, sample_policy, with_horizon
-from rltab.model import TabularModel
+from rltab.model import TabularModel, action_labels, no_model_reason, time_limit_of
 from rltab.rundir import create_run_dir, write_config, write_summary
 from rltab.runner.solve import solve_model
+from rltab.spaces import StateCapError, StateIndex, make_index, needs_index
 
 
 def build_algorithm(config: Config, env: Any, seed: int) -> TabularAlgorithm:
@@ -44,11 +50,11 @@ def build_algorithm(config: Config, env: Any, seed: int) -> TabularAlgorithm:
     )
 
 
-def training_env(config: Config, source: str) -> gym.Env | TabularVecEnv:
-    """One env, or rltab's lean VecEnv of ``env.n_envs`` copies."""
-    if config.env.n_envs == 1:
+def training_env(config: Config, source: str, index: StateIndex | None = None) -> gym.Env | TabularVecEnv:
+    """One env, or rltab's lean VecEnv of ``env.n_envs`` copies (always, when observations need an index)."""
+    if config.env.n_envs == 1 and index is None:
         return make_env(config.env, source)
-    return TabularVecEnv([make_env(config.env, source) for _ in range(config.env.n_envs)])
+    return TabularVecEnv([make_env(config.env, source) for _ in range(config.env.n_envs)], index)
 
 
 class PeriodicEvaluation(BaseCallback):
@@ -57,10 +63,19 @@ class PeriodicEvaluation(BaseCallback):
     chunk_safe = True
 
     def __init__(
-        self, env: gym.Env, model: TabularModel, every: int, episodes: int, horizon: int, seed: int, recorder: Any
+        self,
+        env: gym.Env,
+        model: TabularModel | None,
+        every: int,
+        episodes: int,
+        horizon: int,
+        seed: int,
+        recorder: Any,
+        index: StateIndex | None = None,
     ) -> None:
         super().__init__()
         self.env, self.tabular, self.every, self.episodes = with_horizon(env, horizon), model, every, episodes
+        self.index = index
         self.seed: int | None = seed  # the first evaluation seeds the env; later ones continue its stream
         self.recorder = recorder
         self.next_at = every
@@ -73,10 +88,13 @@ class PeriodicEvaluation(BaseCallback):
         while self.model._episode_num >= self.next_at:
             episode, self.next_at = self.next_at, self.next_at + self.every
             policy = self.model.greedy_policy()
-            success, mean_return = sample_policy(self.env, policy, self.tabular.goal, self.episodes, self.seed)
+            goal = None if self.tabular is None else self.tabular.goal
+            success, mean_return, _ = sample_policy(self.env, policy, goal, self.episodes, self.seed, self.index)
             self.seed = None
             self.curve.append((episode, success, mean_return))
-            if self.tabular.has_goals:
+            if self.tabular is None:
+                print(f"  Episode {episode:{self.width}d}: success = {success:.2f}, return = {mean_return:.2f}")
+            elif self.tabular.has_goals:
                 print(f"  Episode {episode:{self.width}d}: success = {success:.2f}", flush=True)
                 if self.recorder is not None:
                     self.recorder.log_curves(np.array([episode]), {"eval_success": np.array([success])})
@@ -102,20 +120,30 @@ def run_train(
     config = load_config(config_path, overrides)
     if config.train is None:
         raise ConfigError(config_path, "train", "missing: rltab train needs train.episodes or train.timesteps")
-    eval_env, model = make_model(config.env, config_path)  # the env the model was read from evaluates too
-    horizon = model.time_limit or config.eval.horizon
-    env = training_env(config, config_path)
+    # the env the model was read from evaluates too; without a model, observations are indexed
+    eval_env, model = make_model(config.env, config_path, required=False)
+    space = eval_env.observation_space
+    index = make_index(space, config.algo.max_states) if model is None and needs_index(space) else None
+    horizon = (model.time_limit if model is not None else time_limit_of(eval_env)) or config.eval.horizon
+    if model is None and config.algo.engine == "compiled":
+        eval_env.close()
+        reason = f"{no_model_reason(config.env.id)} to simulate; use python or auto"
+        raise ConfigError(config_path, "algo.engine", f"engine 'compiled' cannot be used: {reason}")
+    env = training_env(config, config_path, index)
 
     # Exact baseline on the same env: value iteration with the run's discount, and the finite-horizon optimum.
-    baseline, _ = solve_model(model, config, config.baseline_gamma)
-    baseline_eval = planning.evaluate_policy_exact(model, baseline.policy, horizon)
-    optimum = planning.finite_horizon_optimum(model, horizon)
+    baseline = baseline_eval = optimum = None
+    if model is not None:
+        baseline, _ = solve_model(model, config, config.baseline_gamma)
+        baseline_eval = planning.evaluate_policy_exact(model, baseline.policy, horizon)
+        optimum = planning.finite_horizon_optimum(model, horizon)
 
     seed = config.train.seed
     try:
         algorithm = build_algorithm(config, env, seed)
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
+    algorithm.state_index = index  # saved in model.zip: which observation each row of the table stands for
     if config.algo.engine != "python" and algorithm.simulable() is None:
         load_kernel()  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
@@ -125,7 +153,7 @@ def run_train(
     logger = configure(str(run_dir), formats)
     recorder = None
     callbacks: list[Any] = []
-    if rerun and config.logging.rerun:
+    if rerun and config.logging.rerun and model is not None:
         from rltab.callbacks import RerunCallback, RerunOutputFormat
         from rltab.recording import RunRecorder
 
@@ -136,17 +164,22 @@ def run_train(
         callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
     algorithm.set_logger(logger)
     evaluation = PeriodicEvaluation(
-        eval_env, model, config.eval.every, config.eval.episodes, horizon, config.train.seed + 10_000, recorder
+        eval_env, model, config.eval.every, config.eval.episodes, horizon, config.train.seed + 10_000, recorder, index
     )
     evaluation.width = max(5, len(str(config.train.episodes or 0)))
     callbacks.insert(0, evaluation)
 
     print(f"=== {config.name} ===")
-    print(f"States: {model.n_states}, Actions: {model.n_actions}")
+    n_states, n_actions = algorithm.q_tables.shape[1:]
+    if index is not None and not index.exact:
+        print(f"States: up to {n_states} (indexed as seen), Actions: {n_actions}")
+    else:
+        print(f"States: {n_states}, Actions: {n_actions}")
     print()
     print("Training:", flush=True)
     show_bar = config.logging.progress_bar and not quiet and sys.stderr.isatty()
     interrupted = False
+    capped: StateCapError | None = None
     started = time.perf_counter()
     try:
         try:
@@ -160,9 +193,13 @@ def run_train(
         except KeyboardInterrupt:
             interrupted = True
             print("\nInterrupted: saving what was learned so far.", file=sys.stderr)
+        except StateCapError as exc:  # the run so far is saved, then the command exits 2 with the message
+            capped = exc
         train_seconds = time.perf_counter() - started - evaluation.seconds
         algorithm.save(run_dir / "model.zip")
-        summary = _finish(config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum, interrupted)
+        summary = _finish(
+            config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum, interrupted, index
+        )
         summary.update(
             seed=seed,
             wall_seconds=time.perf_counter() - started,
@@ -175,6 +212,8 @@ def run_train(
         if recorder is not None:
             summary["recording"] = str(run_dir / "recording.rrd")
             recorder.log_summary(summary)
+        if capped is not None:
+            summary["stopped"] = str(capped)
         write_summary(run_dir, summary)
     finally:
         logger.close()
@@ -187,32 +226,125 @@ def run_train(
         f"({summary['steps_per_second']:,.0f} steps/s, {algorithm.engine_used} engine)"
     )
     print(f"Run saved to {run_dir}")
+    if capped is not None:
+        raise ConfigError(config_path, "algo.max_states", f"{capped} (the run so far is saved in {run_dir})")
     return interrupted
 
 
 def _finish(
     config: Config,
-    model: TabularModel,
+    model: TabularModel | None,
     algorithm: Any,
     eval_env: Any,
+    horizon: int,
+    baseline: planning.Solution | None,
+    baseline_eval: planning.Evaluation | None,
+    optimum: planning.Evaluation | None,
+    interrupted: bool,
+    index: StateIndex | None = None,
+) -> dict[str, Any]:
+    """Final evaluation, the chapter's closing lines and the comparison with the exact solutions."""
+    policy = algorithm.greedy_policy()
+    episodes = config.eval.final_episodes
+    final = report(eval_env, model, policy, episodes, horizon, config.train.seed + 20_000, index)
+    print()
+    print("Learned policy:")
+    for line in _policy_lines(model, algorithm, policy, index, eval_env):
+        print(line)
+    print()
+    if final.success_rate is not None:
+        print(f"Final success rate ({episodes} episodes): {final.success_rate:.2f}")
+    print(f"Final mean return ({episodes} episodes): {final.mean_return:.2f}")
+    extra: dict[str, Any] = {}
+    if model is None:
+        print(f"Final mean episode length ({episodes} episodes): {final.mean_length:.2f}")
+        if blackjack.is_blackjack(index):
+            reference = report(
+                eval_env, None, blackjack.stick_on_20(index), episodes, horizon, config.train.seed + 20_000, index
+            )
+            print(f"Mean return of 'stick on 20 or 21' ({episodes} episodes): {reference.mean_return:.4f}")
+            print(f"Mean return of the learned greedy policy ({episodes} episodes): {final.mean_return:.4f}")
+            extra["stick_on_20_return"] = reference.mean_return
+    print()
+    if model is None or baseline is None or baseline_eval is None or optimum is None:
+        unavailable = f"not available: {no_model_reason(config.env.id)}"
+        print(f"Exact return within {horizon} steps (from the model):")
+        print(f"  learned policy     {unavailable}")
+        print(f"  value iteration    {unavailable}")
+        print(f"  best possible      {unavailable}")
+        print()
+    else:
+        _exact_lines(config, model, policy, final, horizon, baseline, baseline_eval, optimum)
+    recent = algorithm.episode_history.returns[-100:]
+    train_return = float(np.mean(recent)) if len(recent) else None
+    if train_return is not None:
+        print(f"Mean return of the last {len(recent)} training episodes: {train_return:.2f}")
+    has_goals = model is not None and model.has_goals
+    summary = {
+        "command": "train",
+        "name": config.name,
+        "algo": config.algo.name,
+        "engine": algorithm.engine_used,
+        "env_id": config.env.id,
+        "episodes": algorithm._episode_num,
+        "timesteps": algorithm.num_timesteps,
+        "interrupted": interrupted,
+        "horizon": horizon,
+        "gamma": config.algo.gamma,
+        "baseline_gamma": config.baseline_gamma,
+        "success_rate": final.success_rate,
+        "mean_return": final.mean_return,
+        "mean_length": final.mean_length,
+        "train_return_mean": train_return,
+        "exact_success_rate": final.exact_success_rate,
+        "baseline_success_rate": baseline_eval.success if has_goals and baseline_eval else None,
+        "optimal_success_rate": optimum.success if has_goals and optimum else None,
+        "exact_return": final.exact_return,
+        "baseline_return": baseline_eval.expected_return if baseline_eval else None,
+        "optimal_return": optimum.expected_return if optimum else None,
+        "policy": policy.tolist(),
+        "baseline_policy": baseline.policy.tolist() if baseline else None,
+        "policy_agreement": float(np.mean(policy == baseline.policy)) if baseline else None,
+        **extra,
+    }
+    if model is None:
+        summary["exact_unavailable"] = no_model_reason(config.env.id)
+    if index is not None:
+        summary["state_index"] = index.kind
+        summary["states_seen"] = int(_visited(algorithm).sum())
+    return summary
+
+
+def _visited(algorithm: Any) -> np.ndarray:
+    """The rows of the table that learning ever changed (a row never visited stays all zero)."""
+    return (algorithm.q_tables != 0).any(axis=(0, 2))
+
+
+def _policy_lines(
+    model: TabularModel | None, algorithm: Any, policy: np.ndarray, index: StateIndex | None, env: gym.Env
+) -> list[str]:
+    """The learned policy: arrows over the map, Blackjack's two grids, or a grid over the parts of a tuple."""
+    if model is not None:
+        return display.policy_lines(model, policy, spaced=False, indent="  ")
+    if blackjack.is_blackjack(index):
+        return ["  (S stick, H hit; rows: player sum, columns: dealer's card)", *blackjack.policy_grids(index, policy)]
+    names, arrows = action_labels(env, algorithm.q_tables.shape[2])
+    if index is None:
+        return ["  " + " ".join((arrows or names)[int(a)] for a in policy)]
+    return display.index_policy_lines(index, policy, arrows or names, _visited(algorithm))
+
+
+def _exact_lines(
+    config: Config,
+    model: TabularModel,
+    policy: np.ndarray,
+    final: Any,
     horizon: int,
     baseline: planning.Solution,
     baseline_eval: planning.Evaluation,
     optimum: planning.Evaluation,
-    interrupted: bool,
-) -> dict[str, Any]:
-    """Final evaluation, the chapter's closing lines and the comparison with the exact solutions."""
-    policy = algorithm.greedy_policy()
-    final = report(eval_env, model, policy, config.eval.final_episodes, horizon, config.train.seed + 20_000)
-    print()
-    print("Learned policy:")
-    for line in display.policy_lines(model, policy, spaced=False, indent="  "):
-        print(line)
-    print()
-    if final.success_rate is not None:
-        print(f"Final success rate ({config.eval.final_episodes} episodes): {final.success_rate:.2f}")
-    print(f"Final mean return ({config.eval.final_episodes} episodes): {final.mean_return:.2f}")
-    print()
+) -> None:
+    """The exact comparison: the learned policy, value iteration's and the finite-horizon optimum."""
     what = "success" if model.has_goals else "return"
     learned = final.exact_success_rate if model.has_goals else final.exact_return
     base = baseline_eval.success if model.has_goals else baseline_eval.expected_return
@@ -238,33 +370,3 @@ def _finish(
     agree = int((policy == baseline.policy).sum())
     print(f"  ({agree} of {model.n_states} states agree with the value-iteration policy)")
     print()
-    recent = algorithm.episode_history.returns[-100:]
-    train_return = float(np.mean(recent)) if len(recent) else None
-    if train_return is not None:
-        print(f"Mean return of the last {len(recent)} training episodes: {train_return:.2f}")
-    has_goals = model.has_goals
-    return {
-        "command": "train",
-        "name": config.name,
-        "algo": config.algo.name,
-        "engine": algorithm.engine_used,
-        "env_id": config.env.id,
-        "episodes": algorithm._episode_num,
-        "timesteps": algorithm.num_timesteps,
-        "interrupted": interrupted,
-        "horizon": horizon,
-        "gamma": config.algo.gamma,
-        "baseline_gamma": config.baseline_gamma,
-        "success_rate": final.success_rate,
-        "mean_return": final.mean_return,
-        "train_return_mean": train_return,
-        "exact_success_rate": final.exact_success_rate,
-        "baseline_success_rate": baseline_eval.success if has_goals else None,
-        "optimal_success_rate": optimum.success if has_goals else None,
-        "exact_return": final.exact_return,
-        "baseline_return": baseline_eval.expected_return,
-        "optimal_return": optimum.expected_return,
-        "policy": policy.tolist(),
-        "baseline_policy": baseline.policy.tolist(),
-        "policy_agreement": agree / model.n_states,
-    }

@@ -1,8 +1,8 @@
 """PlainGrid: a small grid written as a plain gymnasium env, with no ``P`` table: rltab has no model of it.
 
-The agent starts in the top-left corner of a ``size`` x ``size`` grid and must reach the bottom-right one; each
-step costs 1, and a wind pushes it one cell down with probability ``wind``. Observations are (row, column), a
-``Tuple`` of two ``Discrete`` spaces; actions are UP, RIGHT, DOWN, LEFT.
+The agent starts in the top-left corner of a ``size`` x ``size`` grid and must reach the bottom-right one, which
+pays 1 and ends the episode; a wind pushes it one cell down with probability ``wind``. Observations are
+(row, column), a ``Tuple`` of two ``Discrete`` spaces; actions are UP, RIGHT, DOWN, LEFT.
 """
 
 from __future__ import annotations
@@ -16,6 +16,9 @@ MOVES = ((-1, 0), (0, 1), (1, 0), (0, -1))
 
 
 class PlainGrid(gym.Env):
+    action_names = ("UP", "RIGHT", "DOWN", "LEFT")
+    action_arrows = ("↑", "→", "↓", "←")
+
     def __init__(self, size: int = 4, wind: float = 0.0) -> None:
         self.size, self.wind = int(size), float(wind)
         self.observation_space = spaces.Tuple((spaces.Discrete(self.size), spaces.Discrete(self.size)))
@@ -37,4 +40,4 @@ class PlainGrid(gym.Env):
             row, col = self._clip(row + 1, col)
         self.position = (row, col)
         goal = self.position == (self.size - 1, self.size - 1)
-        return self.position, -1.0, goal, False, {}
+        return self.position, float(goal), goal, False, {}
