@@ -86,17 +86,17 @@ class RerunCallback(BaseCallback):
                 f"RerunCallback needs an rltab tabular algorithm; {type(self.model).__name__} has no "
                 + ", ".join(missing)
             )
-        if self.model.tabular_model is None:
-            raise TypeError("RerunCallback needs an env with a transition table (unwrapped.P) for its map and model")
 
     def _describe_model(self) -> dict[str, Any]:
         """The hyper-parameters shown as the recording's config when the callback opens the recording itself."""
         model = self.model
         tabular = model.tabular_model
+        spec = getattr(model, "env_spec", None) or {}
+        env_id = tabular.env_id if tabular is not None else spec.get("id", "an env without a model")
         description: dict[str, Any] = {
-            "name": f"{type(model).__name__} on {tabular.env_id}",
+            "name": f"{type(model).__name__} on {env_id}",
             "algorithm": type(model).__name__,
-            "env_id": tabular.env_id,
+            "env_id": env_id,
         }
         for key in ("gamma", "learning_rate", "exploration_initial_eps", "exploration_final_eps", "seed", "n_envs"):
             value = getattr(model, key, None)
@@ -148,7 +148,7 @@ class RerunCallback(BaseCallback):
         episodes = np.array([item[0] for item in pending])
         curves: dict[str, np.ndarray] = {}
         tabular = self.model.tabular_model
-        if tabular.has_goals and tabular.time_limit is not None:
+        if tabular is not None and tabular.has_goals and tabular.time_limit is not None:
             policies = np.stack([item[1] for item in pending])
             curves["exact_success"] = planning.exact_success_many(
                 tabular, policies, tabular.time_limit, self._exact_cache
@@ -171,6 +171,8 @@ class RerunCallback(BaseCallback):
                 self._describe_model(),
                 baseline=self.baseline,
                 n_tables=self.model.q_tables.shape[0],
+                shape=self.model.q_tables.shape[1:],
+                index=getattr(self.model, "state_index", None),
             )
         self._read = len(self.model.episode_history)
         self._next_snapshot = (self._read // self.every + 1) * self.every

@@ -11,6 +11,9 @@ Entity paths
     ``solve/policy``, ``solve/q_values``; train: ``optimal/values``, ``optimal/policy``, ``optimal/q_values``
     (static) and, on the ``episode`` timeline, ``learned/q_table`` (``learned/q_table/a``, ``/b`` for Double Q),
     ``learned/values``, ``learned/policy``, ``curves/<name>``; SB3 logger values: ``logs/<key>`` (``step``).
+    An env without a model records no map and no baseline; where its observation is a ``Tuple`` of two or three
+    parts, ``learned/max_q`` (two parts) or ``learned/max_q/<value of the third part>`` are heat maps of max Q
+    over the first two parts (Blackjack: player sum x dealer's card, one per usable-ace value).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import yaml
 
 from rltab import planning
 from rltab.model import TabularModel
+from rltab.spaces import RadixIndex, StateIndex
 
 if TYPE_CHECKING:
     from rltab.config import Config
@@ -83,6 +87,17 @@ CURVE_COLORS = {
     "epsilon": (150, 90, 200),
     "learning_rate": (40, 170, 170),
 }
+
+
+def _part_maps(index: StateIndex | None) -> tuple[int, int, list[int]] | None:
+    """For a ``Tuple`` of two or three parts indexed by mixed radix: the heat maps' rows, columns and the values
+    of the third part (empty for two parts); None for any other observation."""
+    if not isinstance(index, RadixIndex) or len(index.sizes) not in (2, 3):
+        return None
+    if len(getattr(index.space, "spaces", ())) != len(index.sizes):
+        return None
+    thirds = [] if len(index.sizes) == 2 else [int(index.lows[2]) + i for i in range(index.sizes[2])]
+    return index.sizes[0], index.sizes[1], thirds
 
 
 def sweep_stride(iteration: int) -> int:
@@ -214,16 +229,21 @@ class RunRecorder:
         self,
         path: str | Path,
         kind: str,
-        model: TabularModel,
+        model: TabularModel | None,
         config: Config | Mapping[str, Any] | None = None,
         *,
         baseline: planning.Solution | None = None,
         n_tables: int = 1,
         spawn: bool = False,
         flush_seconds: float | None = None,
+        shape: tuple[int, int] | None = None,
+        index: StateIndex | None = None,
     ) -> None:
         if kind not in ("solve", "train"):
             raise ValueError(f"kind must be 'solve' or 'train', got {kind!r}")
+        if model is None and (kind == "solve" or shape is None):
+            raise ValueError("a recording without a model is a training run and needs the table's shape")
+        self.n_states, self.n_actions = (model.n_states, model.n_actions) if model is not None else shape
         self.path = Path(path)
         self.kind = kind
         self.model = model
@@ -233,7 +253,7 @@ class RunRecorder:
         self.closed = False
         self.flush_seconds = float(flush_seconds if flush_seconds is not None else (0.5 if spawn else FLUSH_SECONDS))
         name = getattr(config, "name", "") or (config.get("name", "") if isinstance(config, Mapping) else "")
-        self.name = str(name or model.env_id or kind)
+        self.name = str(name or (model.env_id if model is not None else "") or kind)
         self.method = str(getattr(getattr(config, "solve", None), "method", "value_iteration"))
 
         self._series_styled: set[str] = set()
@@ -250,8 +270,9 @@ class RunRecorder:
         self._sweeps_flushed = False
         self._baseline_success: float | None = None
 
-        self.grid = model.grid_shape is not None and model.cells is not None
-        self._inert = self._inert_states(model)
+        self.grid = model is not None and model.grid_shape is not None and model.cells is not None
+        self._parts = _part_maps(index)  # (rows, columns, third-part values) of the max-Q heat maps, or None
+        self._inert = self._inert_states(model) if model is not None else np.zeros(self.n_states, dtype=bool)
         self._value_range = self._range(baseline.values) if baseline is not None else None
         self._q_range = self._range(baseline.q_values) if baseline is not None else None
         if self.grid:
@@ -291,9 +312,16 @@ class RunRecorder:
         baseline: planning.Solution | None = None,
         n_tables: int = 1,
         spawn: bool = False,
+        shape: tuple[int, int] | None = None,
+        index: StateIndex | None = None,
     ) -> RunRecorder:
-        """A recording of a training run: learned Q-tables and curves next to the exact baseline."""
-        return cls(path, "train", model, config, baseline=baseline, n_tables=n_tables, spawn=spawn)
+        """A recording of a training run: learned Q-tables and curves next to the exact baseline.
+
+        Without a model, give the table's ``shape`` (states, actions) and the ``index`` of the observations.
+        """
+        return cls(
+            path, "train", model, config, baseline=baseline, n_tables=n_tables, spawn=spawn, shape=shape, index=index
+        )
 
     # ----------------------------------------------------------------------------------------------- setup
 
@@ -392,6 +420,11 @@ class RunRecorder:
                 self._baseline_success = planning.evaluate_policy_exact(self.model, base.policy).success
             for index in range(self.n_tables):
                 rec.log(self._q_path(index), rr.Tensor.from_fields(value_range=self._q_range), static=True)
+        for path, (rows, cols) in self._part_paths():
+            image_format = rr.encodings.ImageFormat(
+                width=cols, height=rows, channel_datatype=rr.encodings.ChannelDatatype.F64
+            )
+            rec.log(path, rr.DepthImage.from_fields(format=image_format, colormap=COLORMAP), static=True)
         if self.grid:
             fields: dict[str, Any] = {"format": self._image_format(), "colormap": COLORMAP}
             if self._value_range is not None:
@@ -551,10 +584,9 @@ class RunRecorder:
         q = np.array(q_tables, dtype=np.float64, copy=True)
         if q.ndim == 2:
             q = q[None]
-        if q.shape != (self.n_tables, self.model.n_states, self.model.n_actions):
+        if q.shape != (self.n_tables, self.n_states, self.n_actions):
             raise ValueError(
-                f"q_tables has shape {q.shape}; expected ({self.n_tables}, {self.model.n_states}, "
-                f"{self.model.n_actions})"
+                f"q_tables has shape {q.shape}; expected ({self.n_tables}, {self.n_states}, {self.n_actions})"
             )
         self._pending_snapshots.append((int(episode), q))
         self._pending_bytes += q.nbytes
@@ -628,10 +660,35 @@ class RunRecorder:
                 self._send_tensors(self._q_path(index), "episode", episodes, tables[:, index], "tensor")
             mean = tables[:, 0] if self.n_tables == 1 else tables.mean(axis=1)
             self._send_heat_maps("learned/values", "episode", episodes, mean.max(axis=2), self._value_range is None)
+            self._send_part_maps(episodes, mean.max(axis=2))
             if self.grid:
                 self._send_policies(episodes, planning.greedy(mean))
         for (path, timeline), (times, values) in series.items():
             self._send_series(path, timeline, np.concatenate(times), np.concatenate(values))
+
+    def _part_paths(self) -> list[tuple[str, tuple[int, int]]]:
+        """The max-Q heat maps over a tuple's first two parts: (entity path, (rows, columns)) each."""
+        if self._parts is None:
+            return []
+        rows, cols, thirds = self._parts
+        if not thirds:
+            return [("learned/max_q", (rows, cols))]
+        return [(f"learned/max_q/{value}", (rows, cols)) for value in thirds]
+
+    def _send_part_maps(self, episodes: np.ndarray, values: np.ndarray) -> None:
+        """Max Q (k, S) reshaped to (rows, columns[, thirds]): one heat map per value of the third part."""
+        if self._parts is None:
+            return
+        rows, cols, thirds = self._parts
+        grids = values.reshape(len(values), rows, cols, max(1, len(thirds)))
+        for i, (path, _) in enumerate(self._part_paths()):
+            frames = np.ascontiguousarray(grids[..., i])
+            buffers = frames.view(np.uint8).reshape(len(frames), -1)
+            self.rec.send_columns(
+                path,
+                indexes=[rr.TimeColumn("episode", sequence=np.asarray(episodes, dtype=np.int64))],
+                columns=rr.DepthImage.columns(buffer=buffers, depth_range=[self._range(f) for f in frames]),
+            )
 
     def _send_policies(self, episodes: np.ndarray, policies: np.ndarray) -> None:
         q_star = self.baseline.q_values if self.baseline is not None else None
@@ -694,7 +751,8 @@ class RunRecorder:
                 rrb.TensorView(name=f"Q table {self._q_path(i).rsplit('/', 1)[-1]}", origin=f"/{self._q_path(i)}")
                 for i in range(self.n_tables)
             ]
-        q_views.append(rrb.TensorView(name="Q* (optimal)", origin="/optimal/q_values"))
+        if self.baseline is not None:
+            q_views.append(rrb.TensorView(name="Q* (optimal)", origin="/optimal/q_values"))
 
         def series(name: str, *curves: str) -> rrb.TimeSeriesView:
             return rrb.TimeSeriesView(name=name, origin="/curves", contents=[f"/curves/{c}" for c in curves])
@@ -707,12 +765,16 @@ class RunRecorder:
             series("TD error", "td_error"),
             series("Distance to V*", "distance_to_optimal"),
         )
+        learned = self._value_view("learned", "Learned: max Q, greedy policy" if self.grid else "Learned: max Q")
+        if self.baseline is not None:
+            beside = [self._value_view("optimal", "Optimal: V*, policy" if self.grid else "Optimal: V*")]
+        else:  # no model: the max-Q heat maps over a tuple's parts take the optimum's place
+            beside = [
+                rrb.Spatial2DView(name=f"max Q: {path.removeprefix('learned/')}", origin=f"/{path}")
+                for path, _ in self._part_paths()
+            ]
         main = rrb.Vertical(
-            rrb.Horizontal(
-                self._value_view("learned", "Learned: max Q, greedy policy" if self.grid else "Learned: max Q"),
-                self._value_view("optimal", "Optimal: V*, policy" if self.grid else "Optimal: V*"),
-                rrb.Tabs(*q_views),
-            ),
+            rrb.Horizontal(learned, *beside, rrb.Tabs(*q_views)),
             curves,
             row_shares=[1, 1],
         )

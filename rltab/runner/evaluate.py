@@ -9,6 +9,7 @@ from rltab.config import EnvConfig, EvalConfig, load_config
 from rltab.envs.factory import make_model
 from rltab.errors import RltabError
 from rltab.evaluation import report
+from rltab.model import no_model_reason, time_limit_of
 
 
 def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
@@ -34,30 +35,38 @@ def run_eval(target: str, episodes: int, seed: int = 0) -> dict:
         source, horizon = str(path), EvalConfig().horizon
     else:
         raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
-    env, model = make_model(env_config, source)
-    if (model.n_states, model.n_actions) != algorithm.q_tables.shape[1:]:
+    env, model = make_model(env_config, source, required=False)
+    index = getattr(algorithm, "state_index", None)
+    rows = model.n_states if model is not None else (index.n_states if index is not None else None)
+    if (rows, env.action_space.n) != algorithm.q_tables.shape[1:]:
+        env.close()
         raise RltabError(f"{path}: the model's table does not fit {env_config.id}'s spaces")
-    horizon = model.time_limit or horizon
+    horizon = (model.time_limit if model is not None else time_limit_of(env)) or horizon
     policy = algorithm.greedy_policy()
-    result = report(env, model, policy, episodes, horizon, seed)
-    optimum = planning.finite_horizon_optimum(model, horizon)
+    result = report(env, model, policy, episodes, horizon, seed, index)
+    optimum = planning.finite_horizon_optimum(model, horizon) if model is not None else None
     env.close()
     print(f"=== {algorithm.algorithm} on {env_config.id} ({path}) ===")
-    for line in display.policy_lines(model, policy, spaced=False, indent="  "):
-        print(line)
-    print()
+    if model is not None:
+        for line in display.policy_lines(model, policy, spaced=False, indent="  "):
+            print(line)
+        print()
     if result.success_rate is not None:
         print(f"Sampled success rate ({episodes} episodes): {result.success_rate:.3f}")
     print(f"Sampled mean return ({episodes} episodes): {result.mean_return:.3f}")
-    if result.exact_success_rate is not None:
+    if optimum is None:
+        print(f"Sampled mean episode length ({episodes} episodes): {result.mean_length:.2f}")
+        print(f"Exact success and return: not available: {no_model_reason(env_config.id)}")
+    elif result.exact_success_rate is not None:
         best = optimum.success
         print(f"Exact success within {horizon} steps: {result.exact_success_rate:.4f} (best possible {best:.4f})")
-    best = optimum.expected_return
-    print(f"Exact expected return within {horizon} steps: {result.exact_return:.4f} (best possible {best:.4f})")
+    if optimum is not None:
+        best = optimum.expected_return
+        print(f"Exact expected return within {horizon} steps: {result.exact_return:.4f} (best possible {best:.4f})")
     return {
         "success_rate": result.success_rate,
         "mean_return": result.mean_return,
         "exact_success_rate": result.exact_success_rate,
         "exact_return": result.exact_return,
-        "optimal_success_rate": optimum.success if model.has_goals else None,
+        "optimal_success_rate": optimum.success if model is not None and model.has_goals else None,
     }

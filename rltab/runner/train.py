@@ -153,12 +153,19 @@ def run_train(
     logger = configure(str(run_dir), formats)
     recorder = None
     callbacks: list[Any] = []
-    if rerun and config.logging.rerun and model is not None:
+    if rerun and config.logging.rerun:
         from rltab.callbacks import RerunCallback, RerunOutputFormat
         from rltab.recording import RunRecorder
 
         recorder = RunRecorder.for_train(
-            run_dir / "recording.rrd", model, config, baseline, algorithm.n_tables, spawn=spawn or config.logging.spawn
+            run_dir / "recording.rrd",
+            model,
+            config,
+            baseline,
+            algorithm.n_tables,
+            spawn=spawn or config.logging.spawn,
+            shape=algorithm.q_tables.shape[1:],
+            index=index,
         )
         logger.output_formats.append(RerunOutputFormat(recorder))
         callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
