@@ -1,0 +1,180 @@
+"""Training without a transition model, end to end: a user's plain grid (Tuple observations, no P table),
+Blackjack's reference policy, the state cap, the recording's heat maps and rltab eval on such a run."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_cli_solve import ROOT, run_rltab
+from test_recording import depth_values, entities, rows, tensor, verify
+
+from rltab.algos import load_model
+from rltab.envs import blackjack
+from rltab.evaluation import report
+from rltab.spaces import RadixIndex, make_index
+from tests.envs import PLAIN_GRID_ID
+
+GRID_RUN = ["--set", "train.episodes=300", "--set", "eval.every=150", "--set", "eval.final_episodes=300"]
+UNAVAILABLE = f"not available: {PLAIN_GRID_ID} has no transition model"
+
+
+@pytest.fixture(scope="module")
+def grid_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("model_free") / "run"
+    result = run_rltab("train", "configs/plain_grid.yaml", *GRID_RUN, "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    return result, out
+
+
+def test_the_report_says_what_is_not_available(grid_run):
+    result, out = grid_run
+    lines = result.stdout.splitlines()
+    assert lines[:2] == ["=== Q-Learning on a plain gymnasium grid ===", "States: 25, Actions: 4"]
+    assert "  Episode   150: success = " in result.stdout and ", return = " in result.stdout
+    assert [line for line in lines if UNAVAILABLE in line] == [
+        f"  learned policy     {UNAVAILABLE}",
+        f"  value iteration    {UNAVAILABLE}",
+        f"  best possible      {UNAVAILABLE}",
+    ]
+    grid = lines[lines.index("Learned policy:") + 1 : lines.index("Learned policy:") + 7]
+    assert grid[0].split() == ["0", "1", "2", "3", "4"] and grid[5].split()[0] == "4"
+    assert grid[5].split()[-1] == "·"  # the goal: never acted in
+    assert "python engine" in result.stdout
+
+
+def test_the_summary_holds_nulls_and_the_reason(grid_run):
+    _, out = grid_run
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("exact_success_rate", "baseline_success_rate", "optimal_success_rate", "exact_return"):
+        assert summary[key] is None
+    assert summary["exact_unavailable"] == f"{PLAIN_GRID_ID} has no transition model"
+    assert summary["model"] == str(out / "model.zip") and summary["state_index"] == "radix"
+    assert summary["success_rate"] > 0.9 and 4 <= summary["mean_length"] < 15  # 8 moves, fewer with the wind
+    assert 8 <= summary["states_seen"] <= 24
+
+
+def test_the_saved_model_keeps_its_index_and_its_run_evaluates(grid_run):
+    _, out = grid_run
+    model = load_model(out / "model.zip")
+    assert isinstance(model.state_index, RadixIndex) and model.state_index.sizes == (5, 5)
+    summary = json.loads((out / "summary.json").read_text())
+    assert model.greedy_policy().tolist() == summary["policy"]
+    result = run_rltab("eval", str(out), "--episodes", "200")
+    assert result.returncode == 0, result.stderr
+    assert "Sampled success rate (200 episodes): " in result.stdout
+    assert f"Exact success and return: {UNAVAILABLE}" in result.stdout
+
+
+def test_the_recording_has_the_table_and_a_heat_map_over_the_parts(grid_run):
+    _, out = grid_run
+    path = out / "recording.rrd"
+    verify(path)
+    assert {"/learned/q_table", "/learned/values", "/learned/max_q", "/curves/episode_return"} <= entities(path)
+    assert not any(e.startswith("/optimal/") for e in entities(path))
+    final = load_model(out / "model.zip").q_table
+    last_map = rows(path, "/learned/max_q", "DepthImage:buffer", "episode")[-1][1]
+    assert np.allclose(depth_values(last_map).reshape(5, 5), final.max(axis=1).reshape(5, 5))
+    last_table = rows(path, "/learned/q_table", "Tensor:data", "episode")[-1][1]
+    assert np.allclose(tensor(last_table), final)
+
+
+def test_compiled_engine_is_refused_in_one_line(tmp_path):
+    result = run_rltab(
+        "train", "configs/plain_grid.yaml", "--set", "algo.engine=compiled", "--out", str(tmp_path / "r")
+    )
+    assert result.returncode == 2 and not (tmp_path / "r").exists()
+    assert result.stderr == (
+        "rltab: error: configs/plain_grid.yaml: algo.engine: engine 'compiled' cannot be used: "
+        f"{PLAIN_GRID_ID} has no transition model to simulate; use python or auto\n"
+    )
+
+
+def test_the_state_cap_saves_the_run_and_exits_2(tmp_path):
+    config = tmp_path / "cartpole.yaml"
+    config.write_text("env: {id: CartPole-v1}\nalgo: {max_states: 50}\ntrain: {episodes: 100}\n")
+    result = run_rltab("train", str(config), "--no-rerun", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert result.stderr.startswith(
+        f"rltab: error: {config}: algo.max_states: more than algo.max_states = 50 distinct observations"
+    )
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["stopped"].startswith("more than algo.max_states = 50") and summary["states_seen"] <= 50
+    assert load_model(tmp_path / "run" / "model.zip").state_index.size == 50
+
+
+CARDS = {card: (4 if card == 10 else 1) / 13 for card in range(1, 11)}  # an infinite deck, as Blackjack-v1 draws
+
+
+def total(raw: int, ace: bool) -> int:
+    return raw + 10 if ace and raw + 10 <= 21 else raw
+
+
+@functools.cache
+def dealer(raw: int, ace: bool) -> tuple[tuple[int, float], ...]:
+    """The dealer's final total (22 for a bust) from a hand, hitting below 17."""
+    if raw > 21:
+        return ((22, 1.0),)
+    if total(raw, ace) >= 17:
+        return ((total(raw, ace), 1.0),)
+    result: dict[int, float] = {}
+    for card, p in CARDS.items():
+        for final, q in dealer(raw + card, ace or card == 1):
+            result[final] = result.get(final, 0.0) + p * q
+    return tuple(result.items())
+
+
+@functools.cache
+def player(raw: int, ace: bool) -> tuple[tuple[int, float], ...]:
+    """The player's final total (22 for a bust) under 'stick on 20 or 21'."""
+    if raw > 21:
+        return ((22, 1.0),)
+    if total(raw, ace) >= 20:
+        return ((total(raw, ace), 1.0),)
+    result: dict[int, float] = {}
+    for card, p in CARDS.items():
+        for final, q in player(raw + card, ace or card == 1):
+            result[final] = result.get(final, 0.0) + p * q
+    return tuple(result.items())
+
+
+def stick_on_20_value() -> float:
+    """The exact expected return of 'stick on 20 or 21' under Sutton & Barto's rules (sab: a natural pays 1)."""
+    value = 0.0
+    for (a, pa), (b, pb), (c, pc), (d, pd) in itertools.product(CARDS.items(), repeat=4):
+        p = pa * pb * pc * pd
+        natural, dealer_natural = {a, b} == {1, 10}, {c, d} == {1, 10}
+        for mine, q in player(a + b, 1 in (a, b)):
+            if mine > 21:
+                value -= p * q
+                continue
+            for theirs, r in dealer(c + d, 1 in (c, d)):
+                reward = 1.0 if theirs > 21 else float(np.sign(mine - theirs))
+                if natural and not dealer_natural:
+                    reward = 1.0
+                value += p * q * r * reward
+    return value
+
+
+def test_stick_on_20_is_the_books_reference_policy():
+    env = gym.make("Blackjack-v1", sab=True)
+    index = make_index(env.observation_space, 1000)
+    policy = blackjack.stick_on_20(index)
+    assert policy[index.index((20, 5, 0))] == blackjack.STICK and policy[index.index((19, 5, 1))] == blackjack.HIT
+    result = report(env, None, policy, 20_000, 100, 0, index)
+    exact = stick_on_20_value()
+    assert -0.40 < exact < -0.30
+    assert abs(result.mean_return - exact) < 4 * 0.95 / np.sqrt(20_000)  # 4 standard errors
+    grids = blackjack.policy_grids(index, policy)
+    assert grids[0].split() == ["Usable", "ace", "No", "usable", "ace"]
+    assert grids[2].split() == ["21", *["S"] * 10, "21", *["S"] * 10]
+    assert grids[4].split() == ["19", *["H"] * 10, "19", *["H"] * 10]
+
+
+def test_the_example_config_is_in_configs():
+    assert (ROOT / "configs" / "plain_grid.yaml").is_file() and (ROOT / "configs" / "blackjack.yaml").is_file()
