@@ -275,7 +275,7 @@ def _finish(
     print()
     if model is None or baseline is None or baseline_eval is None or optimum is None:
         unavailable = f"not available: {no_model_reason(config.env.id)}"
-        print(f"Exact return within {horizon} steps (from the model):")
+        print("Exact success and return (from the model):")
         print(f"  learned policy     {unavailable}")
         print(f"  value iteration    {unavailable}")
         print(f"  best possible      {unavailable}")
@@ -318,7 +318,8 @@ def _finish(
         summary["exact_unavailable"] = no_model_reason(config.env.id)
     if index is not None:
         summary["state_index"] = index.kind
-        summary["states_seen"] = int(_visited(algorithm).sum())
+        seen = getattr(index, "size", None)  # a growing index knows; else the rows learning changed
+        summary["states_seen"] = int(seen if seen is not None else _visited(algorithm).sum())
     return summary
 
 
