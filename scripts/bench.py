@@ -207,8 +207,9 @@ def learn_rate(make_env: Callable[[], object], episodes: int, **kwargs: object) 
     return model.num_timesteps / elapsed, model.num_timesteps / cpu
 
 
-def plain_rate(episodes: int) -> tuple[float, float]:
-    steps, elapsed, cpu = plain_q_learning(episodes)
+def plain_rate(episodes: int, loop: Callable[[int], tuple[int, float, float]] | None = None) -> tuple[float, float]:
+    """(steps per wall second, steps per CPU second) of a plain loop (default: the FrozenLake one)."""
+    steps, elapsed, cpu = (loop or plain_q_learning)(episodes)
     return steps / elapsed, steps / cpu
 
 
@@ -317,6 +318,73 @@ def bench_engines(report: Report, repeats: int, quick: bool) -> None:
             "4b", "compiled engine, first learn call with an empty numba cache: compile",
             seconds(imported + first - second), against="import + first call − second call",
         )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------- 9. no model
+BLACKJACK_KWARGS = {"sab": True}
+
+
+def plain_blackjack(episodes: int, seed: int = 0) -> tuple[int, float, float]:
+    """Gymnasium's Blackjack tutorial loop: a dict of Q rows keyed by the tuple observation. (steps, wall, CPU)."""
+    from collections import defaultdict
+
+    import gymnasium as gym
+
+    env = gym.make("Blackjack-v1", **BLACKJACK_KWARGS)
+    q: defaultdict = defaultdict(lambda: np.zeros(2))
+    rng = np.random.default_rng(seed)
+    alpha, gamma, epsilon = 0.01, 1.0, 1.0
+    total = 0
+    gc.collect()
+    start, cpu = time.perf_counter(), time.process_time()
+    state, _ = env.reset(seed=seed)
+    for _ in range(episodes):
+        finished = False
+        while not finished:
+            action = int(rng.integers(2)) if rng.random() < epsilon else int(np.argmax(q[state]))
+            next_state, reward, terminated, truncated, _ = env.step(action)
+            best_next = 0.0 if terminated else np.max(q[next_state])
+            q[state][action] += alpha * (reward + gamma * best_next - q[state][action])
+            state = next_state
+            total += 1
+            finished = terminated or truncated
+        epsilon = max(0.05, epsilon * 0.999)
+        state, _ = env.reset()
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
+    env.close()
+    return total, elapsed, cpu
+
+
+def blackjack_env() -> object:
+    """Blackjack in rltab's VecEnv with the exact (mixed-radix) index of its tuple observations."""
+    import gymnasium as gym
+
+    from rltab.engine.vec_env import TabularVecEnv
+    from rltab.spaces import make_index
+
+    env = gym.make("Blackjack-v1", **BLACKJACK_KWARGS)
+    return TabularVecEnv([env], make_index(env.observation_space, 100_000))
+
+
+def bench_model_free(report: Report, repeats: int, quick: bool) -> None:
+    episodes = 3000 if quick else 30_000
+    log(f"row 9: Blackjack (no model, tuple observations), {episodes} episodes, {repeats} repeats")
+    runs = interleaved(
+        repeats,
+        {
+            "plain": lambda: plain_rate(episodes, plain_blackjack),
+            "rltab": lambda: learn_rate(
+                blackjack_env, episodes, engine="python", gamma=1.0, learning_rate=0.01, exploration_final_eps=0.05
+            ),
+        },
+    )
+    base, figure = (median([r[0] for r in runs[name]]) for name in ("plain", "rltab"))
+    cpu_base, cpu_figure = (median([r[1] for r in runs[name]]) for name in ("plain", "rltab"))
+    report.row("9", f"plain gymnasium Q-learning loop, Blackjack (dict Q-table), {episodes:,} episodes", rate(base))
+    report.row(
+        "9a", "rltab python engine, Blackjack, tuple observations by mixed-radix index", rate(figure),
+        figure / base, "row 9", cpu_ratio=cpu_figure / cpu_base,
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------- 5. many seeds
@@ -598,10 +666,21 @@ def render(report: Report, started: float, repeats: int, quick: bool) -> str:
     return "\n".join(lines)
 
 
+SECTIONS = {
+    "engines": bench_engines,
+    "many": bench_many,
+    "rerun": bench_rerun,
+    "planning": bench_planning,
+    "startup": bench_startup,
+    "model_free": bench_model_free,
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a short smoke run (small workloads, 1 repeat)")
     parser.add_argument("--repeats", type=int, default=None, metavar="N", help="repeats per figure (default 5)")
+    parser.add_argument("--only", choices=sorted(SECTIONS), action="append", help="run only these sections")
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 5)
     if repeats < 1:
@@ -610,8 +689,9 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     report = Report()
     load_before = load_average()
-    for section in (bench_engines, bench_many, bench_rerun, bench_planning, bench_startup):
-        section(report, repeats, args.quick)
+    for name, section in SECTIONS.items():
+        if not args.only or name in args.only:
+            section(report, repeats, args.quick)
     report.notes.append(f"load average (1 min) before the run: {load_before}, after: {load_average()}")
     print(render(report, started, repeats, args.quick))
     return 0
