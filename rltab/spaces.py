@@ -111,6 +111,29 @@ def _one(space: spaces.Space, observation: Any) -> Any:
     return [observation]
 
 
+def is_single(space: spaces.Space, observation: Any) -> bool:
+    """Whether ``observation`` is one observation of the space (by its structure and shape), not a batch."""
+    if isinstance(space, spaces.Tuple):
+        return isinstance(observation, tuple) and all(map(is_single, space.spaces, observation))
+    if isinstance(space, spaces.Dict):
+        return isinstance(observation, dict) and all(is_single(p, observation[k]) for k, p in space.spaces.items())
+    if isinstance(space, spaces.Text):
+        return isinstance(observation, str)
+    if isinstance(space, spaces.Discrete):
+        return np.ndim(observation) == 0
+    return np.shape(observation) == tuple(space.shape or ())
+
+
+def batch_size(space: spaces.Space, batch: Any) -> int:
+    """How many observations a VecEnv batch holds."""
+    if isinstance(space, spaces.Tuple):
+        return batch_size(space.spaces[0], batch[0])
+    if isinstance(space, spaces.Dict):
+        key, part = next(iter(space.spaces.items()))
+        return batch_size(part, batch[key])
+    return len(batch)
+
+
 def _bytes(observation: Any) -> bytes:
     """The bytes that identify an observation: its parts' dtypes, shapes and contents, in order."""
     if isinstance(observation, dict):

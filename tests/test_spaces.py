@@ -134,3 +134,14 @@ def test_a_saved_index_must_fit_the_space():
     grid = list(itertools.product(range(2), range(3)))
     radix = make_index(spaces.MultiDiscrete([2, 3]), 10)
     assert [tuple(radix.observation(r)) for r in range(6)] == grid
+
+
+def test_single_observations_are_told_from_batches_by_shape():
+    from rltab.spaces import batch_size, is_single
+
+    box = spaces.Box(-1.0, 1.0, (4,))
+    assert is_single(box, np.full(4, 9.0)) and not is_single(box, np.zeros((3, 4)))  # outside the bounds: still one
+    blackjack = FINITE["tuple-blackjack"]
+    assert is_single(blackjack, (20, 5, 0)) and not is_single(blackjack, (np.arange(3), np.arange(3), np.zeros(3)))
+    assert batch_size(blackjack, (np.arange(3), np.arange(3), np.zeros(3))) == 3
+    assert batch_size(FINITE["dict"], {"a": np.zeros((2, 2)), "b": np.ones(2)}) == 2

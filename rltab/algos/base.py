@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
@@ -39,10 +40,12 @@ from rltab.engine.compiled import (
 from rltab.engine.compiled import Schedule as Exploration
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.errors import RltabError
-from rltab.model import TabularModel, check_tabular, from_env
+from rltab.model import TabularModel, check_tabular, from_env, no_model_reason
+from rltab.spaces import StateIndex, batch_size, is_single, make_index, needs_index
 
 Engine = Literal["auto", "python", "compiled"]
 EPISODE_STEP_CAP = 10_000  # compiled chunks of envs without a time limit: steps allowed per episode of the chunk
+MAX_STATES = 100_000  # default cap of the growing state index (observations that are not finite)
 
 
 def _constant_value(schedule: Schedule) -> float | None:
@@ -64,6 +67,10 @@ class TabularAlgorithm(BaseAlgorithm):
     :param exploration_fraction: instead, decay linearly over this fraction of training (SB3 DQN's schedule)
     :param engine: ``"auto"``, ``"python"`` or ``"compiled"``
     :param chunk_episodes: compiled engine: episodes between callback calls
+    :param max_states: rows of the table for observations indexed as they are seen (``rltab.spaces``)
+
+    Observations that are not ``Discrete(n)`` states (tuples, dicts, images, ...) are turned into table rows by a
+    ``StateIndex`` (``state_index``), saved with the model; an observation never seen acts as on an all-zero row.
     """
 
     policy_aliases: ClassVar[dict[str, type[TabularPolicy]]] = {"TabularPolicy": TabularPolicy}
@@ -87,6 +94,7 @@ class TabularAlgorithm(BaseAlgorithm):
         exploration_fraction: float | None = None,
         engine: Engine = "auto",
         chunk_episodes: int = 100,
+        max_states: int = MAX_STATES,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -97,6 +105,7 @@ class TabularAlgorithm(BaseAlgorithm):
     ) -> None:
         if isinstance(env, str):
             env = gym.make(env)
+        env = self._indexed(env, max_states)
         if env is not None:
             check_tabular(env, type(self).__name__)
         if engine not in ("auto", "python", "compiled"):
@@ -130,6 +139,8 @@ class TabularAlgorithm(BaseAlgorithm):
         self.exploration_rate = exploration_initial_eps
         self.engine = engine
         self.chunk_episodes = chunk_episodes
+        self.max_states = max_states
+        self.state_index: StateIndex | None = getattr(self.env, "index", None) if self.env is not None else None
         self.engine_used: str | None = None
         self.algorithm = type(self).__name__  # saved with the model, so rltab.algos.load_model finds the class
         self.env_spec = self._spec_of(self.env)
@@ -153,6 +164,27 @@ class TabularAlgorithm(BaseAlgorithm):
         return env if isinstance(env, VecEnv) else TabularVecEnv([env])
 
     @staticmethod
+    def _indexed(env: GymEnv | None, max_states: int, index: StateIndex | None = None) -> GymEnv | None:
+        """An env whose observations are not integer states, in a ``TabularVecEnv`` that indexes them."""
+        if env is None:
+            return None
+        if isinstance(env, VecEnv):
+            if isinstance(env, DummyVecEnv) and needs_index(env.observation_space):
+                return TabularVecEnv(env.envs, index or make_index(env.observation_space, max_states))
+            return env
+        if needs_index(env.observation_space):
+            return TabularVecEnv([env], index or make_index(env.observation_space, max_states))
+        return env
+
+    @classmethod
+    def load(cls, path: Any, env: GymEnv | None = None, **kwargs: Any) -> TabularAlgorithm:  # type: ignore[override]
+        """SB3's ``load``; an env with observations to index is indexed by the saved model's ``state_index``."""
+        if env is not None and needs_index(env.observation_space):
+            data, _, _ = load_from_zip_file(path, device=kwargs.get("device", "auto"))
+            env = cls._indexed(env, data.get("max_states", MAX_STATES), data.get("state_index"))
+        return super().load(path, env=env, **kwargs)
+
+    @staticmethod
     def _spec_of(env: VecEnv | None) -> dict[str, Any] | None:
         """The first env's gymnasium id and kwargs, saved with the model so ``rltab eval`` can rebuild it."""
         if env is None:
@@ -173,6 +205,8 @@ class TabularAlgorithm(BaseAlgorithm):
         self.policy = self.policy_class(
             self.observation_space, self.action_space, self.lr_schedule, n_tables=self.n_tables, **self.policy_kwargs
         ).to(self.device)
+        if getattr(self, "state_index", None) is not None and isinstance(self.env, TabularVecEnv):
+            self.env.index = self.state_index  # after load: the env grows the index the table was saved with
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """Seed SB3's generators, the env and rltab's own generator (behaviour policy and simulation)."""
@@ -186,6 +220,7 @@ class TabularAlgorithm(BaseAlgorithm):
         return [*super()._excluded_save_params(), *transient]
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        env = self._indexed(env, self.max_states, self.state_index)
         check_tabular(env, type(self).__name__)
         super().set_env(env, force_reset)
         self._tabular_model, self._env_state, self._env_state_engine = None, None, None
@@ -252,13 +287,36 @@ class TabularAlgorithm(BaseAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Greedy (``deterministic=True``, ties to the lowest index) or the epsilon-greedy behaviour policy."""
+        """Greedy (``deterministic=True``, ties to the lowest index) or the epsilon-greedy behaviour policy.
+
+        With a ``state_index``, ``observation`` is the env's own (one, or a VecEnv's batch); one never seen acts
+        as on an all-zero row: action 0 when greedy, a uniformly random action otherwise.
+        """
+        if self.state_index is not None:
+            return self._predict_indexed(observation, deterministic), state
         if deterministic:
             return self.policy.predict(observation, state, episode_start, deterministic=True)
         behaviour = self._behaviour_policy()
         states = np.asarray(observation, dtype=np.int64)
         actions = np.array([behaviour(int(s), self.exploration_rate) for s in states.reshape(-1)])
         return (actions.reshape(states.shape) if states.ndim else actions[0:1].reshape(())), state
+
+    def _predict_indexed(self, observation: Any, deterministic: bool) -> np.ndarray:
+        index = self.state_index
+        assert index is not None
+        single = is_single(index.space, observation)
+        if single:
+            rows = np.array([index.find(observation)])
+        else:
+            rows = index.lookup(observation, batch_size(index.space, observation))
+        if deterministic:
+            actions = planning.greedy(self.q_tables.sum(axis=0)[np.maximum(rows, 0)])
+            actions[rows < 0] = 0
+        else:
+            behaviour, n_actions = self._behaviour_policy(), int(self.action_space.n)
+            explore = self._rng.integers
+            actions = np.array([behaviour(r, self.exploration_rate) if r >= 0 else explore(n_actions) for r in rows])
+        return actions.reshape(()) if single else actions
 
     # ----------------------------------------------------------------------------------------------- engines
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
@@ -274,7 +332,8 @@ class TabularAlgorithm(BaseAlgorithm):
     def simulable(self) -> str | None:
         """Why the compiled engine cannot stand in for this env, or None when it can."""
         if self.tabular_model is None:
-            return "the env has no P table"
+            name = self.env_spec["id"] if self.env_spec else "the env"
+            return no_model_reason(name) + " (no P table) to simulate"
         if not isinstance(self.env, TabularVecEnv | DummyVecEnv):
             return f"{type(self.env).__name__} is not a TabularVecEnv or DummyVecEnv"
         return why_not_simulable(self.env.envs)
