@@ -207,15 +207,18 @@ class RadixIndex(StateIndex):
         self.lows = np.asarray(lows, dtype=np.int64)
         self.sizes = tuple(int(s) for s in sizes)  # the radices; also the Q-table's shape per part
         self._digits = list(zip([int(low) for low in lows], self.sizes, strict=True))
+        # a Tuple of Discrete parts (Blackjack's): its parts are the digits, no flattening needed
+        self._flat = isinstance(space, spaces.Tuple) and all(isinstance(p, spaces.Discrete) for p in space.spaces)
 
     def index(self, observation: Any) -> int:
         row = 0
-        for value, (low, size) in zip(_scalars(self.space, observation), self._digits, strict=True):
+        values = observation if self._flat else _scalars(self.space, observation)
+        for value, (low, size) in zip(values, self._digits, strict=True):
             digit = value - low
             if not 0 <= digit < size:
                 raise RltabError(f"observation {observation!r} is outside the observation space {self.space}")
             row = row * size + digit
-        return row
+        return int(row)
 
     def indices(self, batch: Any, count: int) -> np.ndarray:
         digits = _columns(self.space, batch, count) - self.lows

@@ -105,9 +105,9 @@ def test_compiled_engine_refuses_envs_it_cannot_simulate():
     assert auto.engine_used == "python"
 
 
-@pytest.mark.parametrize("space_env", ["CartPole-v1", "Blackjack-v1"])
-def test_non_tabular_envs_are_refused(space_env):
-    with pytest.raises(RltabError, match="Discrete"):
+@pytest.mark.parametrize("space_env", ["Pendulum-v1", "MountainCarContinuous-v0"])
+def test_envs_with_continuous_actions_are_refused(space_env):
+    with pytest.raises(RltabError, match="action_space is Box"):
         QLearning("TabularPolicy", gym.make(space_env))
 
 

@@ -46,6 +46,7 @@ def build_algorithm(config: Config, env: Any, seed: int) -> TabularAlgorithm:
         exploration_fraction=exploration.fraction,
         engine=algo.engine,
         chunk_episodes=math.gcd(config.eval.every, config.logging.every),
+        max_states=algo.max_states,
         seed=seed,
     )
 
@@ -143,7 +144,6 @@ def run_train(
         algorithm = build_algorithm(config, env, seed)
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
-    algorithm.state_index = index  # saved in model.zip: which observation each row of the table stands for
     if config.algo.engine != "python" and algorithm.simulable() is None:
         load_kernel()  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
