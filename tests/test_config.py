@@ -196,6 +196,14 @@ def test_set_errors(tmp_path, override, expected):
             "algo: got 3; allowed: a mapping with keys name, learning_rate, gamma, exploration, engine, max_states",
         ),
         ("logging: {rerun: maybe}\n", "logging.rerun: got 'maybe'; allowed: true or false"),
+        ("algo: {max_states: 0}\n", "algo.max_states: got 0; allowed: an integer >= 1"),
+        ("solve: {horizon: 0}\n", "solve.horizon: got 0; allowed: an integer >= 1"),
+        ("  import: my_envs\n", "env.import: got 'my_envs'; allowed: a list"),
+        (
+            "  import: [my.envs, 'bad name']\n",
+            "env.import: got ['my.envs', 'bad name']; 'bad name' is not a module name; "
+            "allowed: a list of them, e.g. [my_package.envs]",
+        ),
         (
             "logging: {formats: [csv, xml]}\n",
             "logging.formats.1: got 'xml'; allowed: 'stdout', 'csv', 'tensorboard', 'log' or 'json'",
