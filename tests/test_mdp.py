@@ -41,6 +41,9 @@ def test_inline_lists_and_npz_file_make_the_same_model(tmp_path):
     np.savez(tmp_path / "forest.npz", P=P, R=R, start=np.array([0.5, 0.5, 0.0]), terminal=np.array([2]))
     from_file = from_env(gym.make("rltab/MDP-v0", file=str(tmp_path / "forest.npz")))
     inline = from_env(gym.make("rltab/MDP-v0", P=P.tolist(), R=R.tolist(), start=[0.5, 0.5, 0.0], terminal=[2]))
+    flags = from_env(TabularMDP(P, R, terminal=[False, False, True]))
+    assert flags.goal.tolist() == [False, False, True]
+    assert from_env(TabularMDP(P, R, terminal=[0, 1])).goal.tolist() == [True, True, False]  # indices, not flags
     for model in (from_file, inline):
         assert np.array_equal(model.start, [0.5, 0.5, 0.0])
         assert model.goal.tolist() == [False, False, True]  # terminal states are the goals
@@ -86,6 +89,10 @@ BAD_ARRAYS = {
     "start-sum": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], start=[0.5, 0.6]), "start sums to 1.1, not 1"),
     "start-state": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], start=2), "start must be a state in 0..1"),
     "terminal": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[5]), "terminal[0] is 5.0"),
+    "terminal-flags": (
+        dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[True]),
+        "terminal as booleans has shape (1,); expected (S,) = (2,)",
+    ),
     "mask-shape": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], mask=[1, 1]), "mask has shape (2,); expected (S, A) = (2, 1)"),
     "mask-empty": (
         dict(P=[[[1, 0], [0, 1]], [[1, 0], [0, 1]]], R=[0, 1], mask=[[1, 0], [0, 0]]),

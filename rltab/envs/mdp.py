@@ -114,18 +114,19 @@ def _start(start: Any, n_states: int) -> np.ndarray:
 
 
 def _terminal(terminal: Any, n_states: int) -> np.ndarray:
-    """Terminal states from None, a list of state indices, or a boolean (0/1) array of shape (S,)."""
+    """Terminal states from None, a list of state indices, or booleans of shape (S,)."""
     flags = np.zeros(n_states, dtype=bool)
     if terminal is None:
         return flags
-    array = _finite("terminal", terminal)
-    if array.ndim == 1 and array.shape == (n_states,) and np.isin(array, (0, 1)).all() and n_states > 1:
-        return array.astype(bool)
-    indices = array.reshape(-1)
+    if np.asarray(terminal).dtype == bool:
+        if np.shape(terminal) != (n_states,):
+            raise ValueError(f"terminal as booleans has shape {np.shape(terminal)}; expected (S,) = ({n_states},)")
+        return np.asarray(terminal, dtype=bool).copy()
+    indices = _finite("terminal", terminal).reshape(-1)
     bad = np.flatnonzero((indices != np.round(indices)) | (indices < 0) | (indices >= n_states))
     if len(bad):
         raise ValueError(
-            f"terminal must list states in 0..{n_states - 1} (or be 0/1 flags of shape (S,)); "
+            f"terminal must list states in 0..{n_states - 1} (or be booleans of shape (S,)); "
             f"terminal[{int(bad[0])}] is {float(indices[bad[0]])!r}"
         )
     flags[indices.astype(np.int64)] = True
