@@ -117,6 +117,7 @@ def test_grid3_config_is_the_resolved_config(grid3_run):
         "kwargs": {"layout": ["S..", "..T", "..G"], "rewards": {"G": 10, "T": -5}, "step_reward": 0},
         "n_envs": 1,
         "max_episode_steps": None,
+        "import": [],
     }
     assert saved["solve"]["max_iterations"] == 5000
     assert saved["solve"]["gamma"] == 0.9 and saved["solve"]["threshold"] == 1e-6
