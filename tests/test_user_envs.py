@@ -100,9 +100,10 @@ def test_sweep_runs_on_the_opt_in_env(tmp_path):
     )
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
-    assert summary["env_id"] == SLIPPERY_CHAIN_ID and len(summary["exact_success_rate"]) == 4
-    assert min(summary["exact_success_rate"]) == pytest.approx(summary["optimal_success_rate"])
-    assert summary["optimal_policy_seeds"] == 4
+    (point,) = summary["points"]
+    assert summary["env_id"] == SLIPPERY_CHAIN_ID and point["engine"] == "compiled" and len(point["seeds"]) == 4
+    assert point["metrics"]["exact_success"]["mean"] == pytest.approx(point["optimal_success_rate"])
+    assert point["metrics"]["optimal_policy"]["mean"] == 1.0  # every seed optimal in every state it reaches
 
 
 def test_solve_on_an_env_without_a_model_is_one_line(tmp_path):

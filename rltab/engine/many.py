@@ -18,8 +18,8 @@ import numpy as np
 
 from rltab import planning
 from rltab.config import Config
-from rltab.engine import targets
-from rltab.engine.compiled import UNLIMITED, Dynamics, EnvState, Schedule, run_chunk, why_not_simulable
+from rltab.engine import core
+from rltab.engine.compiled import Dynamics, run_chunk, why_not_simulable
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError
 from rltab.model import TabularModel
@@ -41,6 +41,7 @@ class ManyResult:
     seconds: float  # training alone, wall clock
     checkpoints: np.ndarray  # (C,) episode counts at which greedy policies were taken
     checkpoint_success: np.ndarray  # (seeds, C) exact success of the greedy policy at each checkpoint
+    checkpoint_return: np.ndarray  # (seeds, C) its exact expected return
     model: TabularModel  # the env's exact model, which all of the above was judged against
 
     @property
@@ -64,7 +65,7 @@ def train_many(
         raise ConfigError(source, "train", "missing: train_many needs train.episodes or train.timesteps")
     if workers is not None and workers < 1:
         raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
-    target = targets.BY_NAME[config.algo.name]
+    target = core.BY_NAME[config.algo.name]
     env, model = make_model(config.env, source)
     reason = why_not_simulable([env])
     if reason:
@@ -72,29 +73,30 @@ def train_many(
         raise ConfigError(source, "env.id", f"the compiled engine cannot simulate it: {reason}")
     dynamics = Dynamics.from_model(model)
     exploration = config.algo.exploration
-    schedule = Schedule.of(exploration.initial, exploration.final, exploration.decay, exploration.fraction)
+    schedule = core.Exploration.of(exploration.initial, exploration.final, exploration.decay, exploration.fraction)
+    learner = target.learner(config.algo.gamma)
     episodes = config.train.episodes
-    steps = config.train.timesteps or UNLIMITED
+    steps = config.train.timesteps or core.UNLIMITED
     n_envs = config.env.n_envs
-    rates = (0.0, 1.0 / episodes) if episodes else (1.0 / steps, 0.0)
-    starts = [[int(env.reset(seed=seed + i)[0]) for i in range(n_envs)] for seed in seeds]
+    by_episodes = steps >= core.UNLIMITED  # as TabularAlgorithm: by timesteps whenever they are budgeted
+    starts = [[int(env.reset(seed=s)[0]) for s in core.env_seeds(seed, n_envs)] for seed in seeds]  # as a single run
     env.close()
     # One allocation per seed (not slices of one array): threads then never write to a shared cache line.
     tables = [np.zeros((target.n_tables, model.n_states, model.n_actions)) for _ in seeds]
-    budget = episodes or UNLIMITED
+    budget = episodes or core.UNLIMITED
     checkpoints = np.arange(checkpoint_every, episodes + 1, checkpoint_every) if checkpoint_every and episodes else []
     checkpoints = np.asarray(checkpoints, dtype=np.int64)
     stop = threading.Event()  # set on Ctrl-C: every seed stops at its next chunk boundary
 
     def one(index: int) -> tuple[int, np.ndarray, list[np.ndarray]]:
-        state, rng = EnvState(np.array(starts[index])), np.random.default_rng(seeds[index])
+        state, (rng, env_rng, _) = core.EnvState.start(starts[index]), core.generators(seeds[index])
         epsilon, done, total, returns, policies = exploration.initial, 0, 0, [], []
         while done < budget and total < steps and not stop.is_set():
             upcoming = checkpoints[len(policies)] if len(policies) < len(checkpoints) else budget
+            clock = core.Clock(total, done, float(episodes if by_episodes else steps), by_episodes)
             chunk = run_chunk(
-                target.index, target.uses_next_action, tables[index], dynamics, state, schedule, epsilon,
-                config.algo.learning_rate, config.algo.gamma, rng, -(-(steps - total) // n_envs) * n_envs,
-                min(upcoming - done, MAX_CHUNK_EPISODES), (done / episodes if episodes else total / steps, *rates),
+                learner, tables[index], config.algo.learning_rate, epsilon, dynamics, schedule, clock, state, rng,
+                env_rng, steps - total, min(upcoming - done, MAX_CHUNK_EPISODES),
             )  # fmt: skip
             epsilon, done, total = chunk.epsilon, done + chunk.episodes, total + chunk.steps
             returns.append(chunk.returns)
@@ -120,9 +122,8 @@ def train_many(
     horizon = model.time_limit or config.eval.horizon
     cache: dict[bytes, tuple[float, float]] = {}  # learned policies repeat a lot: each is evaluated once
     exact = planning.evaluate_many_exact(model, policies, horizon, cache)
-    taken = [np.array(r[2]).reshape(-1, model.n_states) for r in results]
-    curve = np.array([planning.evaluate_many_exact(model, p, horizon, cache)[:, 0] for p in taken])
-    curve = curve.reshape(len(seeds), len(checkpoints))
+    taken = np.array([r[2] for r in results]).reshape(-1, model.n_states)  # every seed's checkpoints: one batch
+    curve = planning.evaluate_many_exact(model, taken, horizon, cache).reshape(len(seeds), len(checkpoints), 2)
     return ManyResult(
         model=model,
         seeds=list(seeds),
@@ -134,5 +135,6 @@ def train_many(
         exact_return=exact[:, 1],
         seconds=seconds,
         checkpoints=checkpoints,
-        checkpoint_success=curve,
+        checkpoint_success=curve[..., 0],
+        checkpoint_return=curve[..., 1],
     )
