@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 
 from rltab import planning
-from rltab.model import TabularModel, time_limit_wrapper
+from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel, time_limit_wrapper
 from rltab.spaces import StateIndex
 
 
@@ -32,6 +33,13 @@ class Sampled(NamedTuple):
     mean_length: float
 
 
+# gymnasium's toy-text envs whose step() is exactly ``categorical_sample`` over ``P[s][a]`` with ``np_random``
+# (one uniform draw per step) and nothing else; sample_policy replays that draw without the per-step overhead.
+CATEGORICAL_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv"}
+
+Episode = Callable[[Any], tuple[bool, float, int]]  # from the first observation: (succeeded, return, length)
+
+
 def sample_policy(
     env: gym.Env,
     policy: np.ndarray,
@@ -44,32 +52,109 @@ def sample_policy(
 
     Success is reaching a ``goal`` state; without goals (an env without a model), an episode succeeds when it
     ends by termination with a positive last reward (MiniGrid's success, a won Blackjack hand). With an
-    ``index``, observations are turned into the policy's rows; one never seen acts as on an all-zero row of
-    Q (action 0). The env is seeded once with ``rng_seed`` and then continues its own random stream.
+    ``index``, observations are turned into the policy's rows; one never seen acts as on an all-zero row of Q
+    (action 0). The env is seeded once with ``rng_seed`` and then continues its own random stream. For
+    gymnasium's toy-text envs the steps are drawn from their ``P`` table exactly as their ``step`` draws them,
+    from the same generator, so the result (and the env's random stream afterwards) is that of stepping the env,
+    about 8x faster.
     """
     actions = np.asarray(policy).tolist()
-    goal_list = None if goal is None else np.asarray(goal, dtype=bool).tolist()
+    if goal is None or index is not None:
+        step = _indexed_stepper(env, actions, index)
+    else:
+        goal_list = np.asarray(goal, dtype=bool).tolist()
+        step = _table_stepper(env, actions, goal_list) or _env_stepper(env, actions, goal_list)
+    successes, total, steps = 0, 0.0, 0
+    observation, _ = env.reset(seed=rng_seed)
+    for _ in range(episodes):
+        reached, episode_return, length = step(observation)
+        successes += reached
+        total += episode_return
+        steps += length
+        observation, _ = env.reset()
+    return Sampled(successes / episodes, total / episodes, steps / episodes)
 
-    def row(observation: object) -> int:
+
+def _env_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episode:
+    """One greedy episode through ``env.step``: (reached a goal, return, length)."""
+
+    def episode(state: int) -> tuple[bool, float, int]:
+        reached, done, total, length = goal[state], False, 0.0, 0
+        while not done:
+            state, reward, terminated, truncated, _ = env.step(actions[state])
+            total += float(reward)
+            length += 1
+            reached = reached or goal[state]
+            done = terminated or truncated
+        return reached, total, length
+
+    return episode
+
+
+def _indexed_stepper(env: gym.Env, actions: list[int], index: StateIndex | None) -> Episode:
+    """One greedy episode of an env without goals: success is ending by termination with a positive reward."""
+
+    def row(observation: Any) -> int:
         return int(observation) if index is None else index.find(observation)
 
-    def act(state: int) -> int:
-        return actions[state] if state >= 0 else 0
-
-    successes, total, steps = 0, 0.0, 0
-    state = row(env.reset(seed=rng_seed)[0])
-    for _ in range(episodes):
-        reached, done = goal_list is not None and goal_list[state], False
+    def episode(observation: Any) -> tuple[bool, float, int]:
+        done, total, length, reached = False, 0.0, 0, False
         while not done:
-            observation, reward, terminated, truncated, _ = env.step(act(state))
             state = row(observation)
+            observation, reward, terminated, truncated, _ = env.step(actions[state] if state >= 0 else 0)
             total += float(reward)
-            steps += 1
-            reached = (reached or goal_list[state]) if goal_list is not None else (terminated and reward > 0)
+            length += 1
+            reached = bool(terminated and reward > 0)
             done = terminated or truncated
-        successes += reached
-        state = row(env.reset()[0])
-    return Sampled(successes / episodes, total / episodes, steps / episodes)
+        return reached, total, length
+
+    return episode
+
+
+def _table_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episode | None:
+    """The same episode drawn from ``P`` like ``categorical_sample`` does, or None where that is not exact."""
+    base, limit = env.unwrapped, time_limit_wrapper(env)
+    if type(base).__name__ not in CATEGORICAL_ENVS or getattr(base, "fickle_passenger", False) or limit is None:
+        return None
+    if base.render_mode is not None or not _bookkeeping_only(env):
+        return None
+    horizon = int(limit._max_episode_steps)
+    outcomes = []  # per state, for its greedy action: cumulative probabilities as numpy sums them, and outcomes
+    for s, a in enumerate(actions):
+        transitions = base.P[s][a]
+        cumulative = np.cumsum(np.asarray([t[0] for t in transitions])).tolist()
+        outcomes.append((cumulative, [(int(t[1]), float(t[2]), bool(t[3])) for t in transitions]))
+
+    def episode(state: int) -> tuple[bool, float, int]:
+        random = base.np_random.random  # reset(seed=...) replaces the generator
+        reached, total, length = goal[state], 0.0, 0
+        for _ in range(horizon):
+            cumulative, results = outcomes[state]
+            u = random()
+            index = 0  # np.argmax(cumulative > u): the first entry above u, or 0 when none is
+            for i, c in enumerate(cumulative):
+                if c > u:
+                    index = i
+                    break
+            state, reward, terminated = results[index]
+            total += reward
+            length += 1
+            reached = reached or goal[state]
+            if terminated:
+                break
+        base.s = state
+        return reached, total, length
+
+    return episode
+
+
+def _bookkeeping_only(env: gym.Env) -> bool:
+    layer: Any = env
+    while isinstance(layer, gym.Wrapper):
+        if type(layer).__name__ not in BOOKKEEPING_WRAPPERS:
+            return False
+        layer = layer.env
+    return True
 
 
 def with_horizon(env: gym.Env, horizon: int) -> gym.Env:
