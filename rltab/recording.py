@@ -296,7 +296,8 @@ class RunRecorder:
             self._keep = np.flatnonzero(~self._inert)
             self._label_positions = self._centres[self._keep] + np.array([0.0, LABEL_OFFSET], dtype=np.float32)
         self._labels_values = self.grid and model.n_states <= VALUE_LABEL_CELLS
-        actions = model.action_arrows or model.action_names or tuple(str(a) for a in range(model.n_actions))
+        labels = (model.action_arrows or model.action_names) if model is not None else ()
+        actions = labels or tuple(str(a) for a in range(self.n_actions))
         self._q_dims = ("state", "action " + " ".join(actions))
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
