@@ -1,5 +1,5 @@
-"""The ``rltab`` command: train, solve, sweep, plot, eval, view. Heavy imports (torch, SB3, Rerun) happen in
-the commands."""
+"""The ``rltab`` command: train, solve, sweep, plot, tune, eval, view. Heavy imports (torch, SB3, Rerun, Optuna,
+Ray) happen in the commands."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 
-EXIT_BAD_INPUT = 2
-EXIT_INTERRUPTED = 130
+EXIT_BAD_INPUT = 2  # interrupted: 130 after Ctrl-C (SIGINT), 143 after SIGTERM (rltab.signals)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -78,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="the metric that sorts the table and makes study.png (default sweep.metric, else exact success)",
     )
     sweep.add_argument("--no-plots", action="store_true", help="write no PNGs and no recording.rrd")
+    ray_help = "run on Ray: a local instance, or the cluster at ADDRESS (e.g. auto, HOST:6379); needs rltab[ray]"
+    sweep.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help=ray_help)
 
     plot = commands.add_parser("plot", help="compare the learning curves of saved runs and sweeps on one figure")
     plot.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories of rltab train or rltab sweep")
@@ -89,10 +90,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plot.add_argument("--out", metavar="FILE.png", help="where to write the figure (default plot-<time>.png)")
 
+    tune = commands.add_parser("tune", help="search the config's tune: space with Optuna, judging trials exactly")
+    common(tune, records=False)
+    tune.add_argument("--trials", type=int, default=20, metavar="N", help="trials to run here (default 20)")
+    tune.add_argument("--storage", metavar="URL", help="Optuna storage URL (default: SQLite in the run directory)")
+    tune.add_argument("--study-name", metavar="NAME", help="study to create or resume (default: the config's stem)")
+    tune.add_argument("--jobs", type=int, default=1, metavar="N", help="trials at once in this process (default 1)")
+    tune.add_argument("--seeds", type=int, default=10, metavar="N", help="seeds per trial (default 10)")
+    tune.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help=ray_help)
+
     evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
     evaluate.add_argument("--episodes", type=int, default=1000, metavar="N", help="sampled episodes (default 1000)")
     evaluate.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the sampled episodes")
+    evaluate.add_argument(
+        "--allow-import",
+        action="store_true",
+        help="import the module a run or model names in its env id ('module:Env'); only for files you trust",
+    )
 
     view = commands.add_parser(
         "view",
@@ -118,10 +133,30 @@ def _one_line_warning(message: Warning | str, category: type[Warning], *args: ob
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
+    from rltab import signals
+
+    signals.install()
+    try:
+        args = build_parser().parse_args(argv)
+        status = _run(args)
+    except KeyboardInterrupt:  # before a run directory exists (start-up, imports, loading): nothing to save
+        print("rltab: interrupted", file=sys.stderr)
+        return signals.exit_status()
+    except BrokenPipeError:  # output piped into a program that stopped reading (e.g. head)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    if args.command == "view":  # Ctrl-C is how a viewer is stopped: a clean exit
+        return status
+    return signals.exit_status() if signals.received() else status
+
+
+def _run(args: argparse.Namespace) -> int:
+    """One command; bad input is one line and exit status 2."""
+    from rltab import signals
     from rltab.errors import RltabError
 
+    warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
+    signals.pause_for_test("startup")
     try:
         if args.command == "solve":
             from rltab.runner.solve import run_solve
@@ -131,10 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             from rltab.runner.train import run_train
 
             overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
-            interrupted = run_train(
-                args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet
-            )
-            return EXIT_INTERRUPTED if interrupted else 0
+            run_train(args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet)
         elif args.command == "sweep":
             from rltab.runner.sweep import run_sweep
 
@@ -148,11 +180,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.grid,
                 args.metric,
                 plots=not args.no_plots,
+                ray=args.ray,
             )
         elif args.command == "plot":
             from rltab.runner.plot import run_plot
 
             run_plot(args.runs, args.metric, args.out)
+        elif args.command == "tune":
+            from rltab.runner.tune import run_tune
+
+            interrupted = run_tune(
+                args.config, args.overrides, args.trials, args.storage, args.study_name, args.jobs, args.seeds,
+                args.out, args.ray,
+            )  # fmt: skip
+            return signals.exit_status() if interrupted else 0
         elif args.command == "view":
             from rltab.runner.view import run_view
 
@@ -160,16 +201,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             from rltab.runner.evaluate import run_eval
 
-            run_eval(args.run, args.episodes, args.seed)
+            run_eval(args.run, args.episodes, args.seed, allow_import=args.allow_import)
     except RltabError as exc:
         print(f"rltab: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("rltab: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except BrokenPipeError:  # output piped into a program that stopped reading (e.g. head)
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
     return 0
 
 

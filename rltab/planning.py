@@ -16,6 +16,7 @@ from rltab.model import TabularModel
 
 SweepCallback = Callable[[int, np.ndarray, float], None]
 TIE_TOLERANCE = 1e-12  # relative: actions this close to the best are tied (rounding differs with summation order)
+NEGLIGIBLE_MASS = 1e-12  # the exact optimum stops once no policy keeps the episode running with more
 
 
 @dataclass
@@ -44,6 +45,9 @@ class Evaluation:
 
     success: float  # probability of reaching a goal state within the horizon
     expected_return: float  # expected undiscounted return within the horizon
+    # Steps iterated: the optimum stops short of the horizon once no policy keeps the episode running with
+    # probability NEGLIGIBLE_MASS; a policy's evaluation always covers it (it extrapolates once it settles).
+    steps: int = 0
 
 
 def q_from_values(model: TabularModel, values: np.ndarray, gamma: float) -> np.ndarray:
@@ -177,7 +181,7 @@ def evaluate_policy_exact(model: TabularModel, policy: np.ndarray, horizon: int 
         (np.zeros(model.n_states), np.zeros(model.n_states)),
         steps,
     )
-    return Evaluation(float(model.start @ success), float(model.start @ returns))
+    return Evaluation(float(model.start @ success), float(model.start @ returns), steps)
 
 
 def _iterate_affine(
@@ -201,7 +205,8 @@ def _iterate_affine(
 def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> Evaluation:
     """The best achievable success probability and expected return within ``horizon`` steps.
 
-    Each is optimised separately by backward induction over non-stationary policies.
+    Each is optimised separately by backward induction over non-stationary policies. Stops early once no
+    policy keeps the episode running with probability ``NEGLIGIBLE_MASS`` or more.
     """
     steps = _horizon(model, horizon)
     shape = (model.n_states, model.n_actions)
@@ -210,10 +215,16 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
     not_goal = ~model.goal
     success = np.zeros(model.n_states)
     returns = np.zeros(model.n_states)
-    for _ in range(steps):
+    alive = np.ones(model.n_states)  # the largest probability any policy has of still running
+    evaluated = 0
+    while evaluated < steps:
+        evaluated += 1
         success = (goal_entry + (continuing @ (success * not_goal)).reshape(shape)).max(axis=1)
         returns = (reward + (continuing @ returns).reshape(shape)).max(axis=1)
-    return Evaluation(float(model.start @ success), float(model.start @ returns))
+        alive = (continuing @ alive).reshape(shape).max(axis=1)
+        if model.start @ alive < NEGLIGIBLE_MASS:
+            break
+    return Evaluation(float(model.start @ success), float(model.start @ returns), evaluated)
 
 
 def finite_horizon(

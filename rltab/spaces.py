@@ -177,8 +177,8 @@ class StateIndex:
         raise NotImplementedError
 
     def state(self) -> dict[str, Any]:
-        """Plain data to save; ``index_from_state`` rebuilds the index from it and the space."""
-        return {"kind": self.kind, "n_states": self.n_states}
+        """Plain data to save; ``index_from_state`` rebuilds the index from it."""
+        return {"kind": self.kind, "n_states": self.n_states, "space": space_to_data(self.space)}
 
 
 class DiscreteIndex(StateIndex):
@@ -303,8 +303,13 @@ def make_index(space: spaces.Space, max_states: int) -> StateIndex:
     return GrowingIndex(space, max_states)
 
 
-def index_from_state(space: spaces.Space, state: dict[str, Any]) -> StateIndex:
-    """Rebuild a saved index; a ``RltabError`` when it does not belong to this space."""
+def index_from_state(space: spaces.Space | None, state: dict[str, Any]) -> StateIndex:
+    """Rebuild a saved index (on its saved space when ``space`` is None); a ``RltabError`` when it does not
+    belong to this space."""
+    if not isinstance(state, dict):
+        raise RltabError("the saved state index is not a mapping")
+    if space is None:
+        space = space_from_data(state.get("space"))
     kind, n_states = state.get("kind"), int(state.get("n_states", -1))
     if kind == "growing":
         return GrowingIndex(space, n_states, [bytes.fromhex(key) for key in state.get("keys", [])])
@@ -312,3 +317,54 @@ def index_from_state(space: spaces.Space, state: dict[str, Any]) -> StateIndex:
     if index.kind != kind or index.n_states != n_states:
         raise RltabError(f"the saved state index ({kind}, {n_states} states) does not fit the space {space}")
     return index
+
+
+def space_to_data(space: spaces.Space) -> dict[str, Any]:
+    """The space as plain JSON data, so a model file can hold it without a pickle (``space_from_data``)."""
+    if isinstance(space, spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n), "start": int(space.start)}
+    if isinstance(space, spaces.MultiDiscrete):
+        return {"type": "MultiDiscrete", "nvec": space.nvec.tolist(), "start": space.start.tolist()}
+    if isinstance(space, spaces.MultiBinary):
+        return {"type": "MultiBinary", "n": np.asarray(space.n).tolist()}
+    if isinstance(space, spaces.Box):
+        return {"type": "Box", "low": space.low.tolist(), "high": space.high.tolist(), "dtype": space.dtype.str}
+    if isinstance(space, spaces.Text):
+        charset = "".join(sorted(space.character_set))
+        return {"type": "Text", "min_length": space.min_length, "max_length": space.max_length, "charset": charset}
+    if isinstance(space, spaces.Tuple):
+        return {"type": "Tuple", "spaces": [space_to_data(part) for part in space.spaces]}
+    if isinstance(space, spaces.Dict):
+        return {"type": "Dict", "spaces": {key: space_to_data(part) for key, part in space.spaces.items()}}
+    raise RltabError(f"cannot save the observation space {space} with the model")
+
+
+def space_from_data(data: Any, depth: int = 0) -> spaces.Space:
+    """Rebuild a space saved by ``space_to_data``; bad data is a ``RltabError`` (it comes from a file)."""
+    try:
+        kind = data["type"]
+        if depth > 32:
+            raise ValueError("nested too deeply")
+        if kind == "Discrete":
+            return spaces.Discrete(int(data["n"]), start=int(data["start"]))
+        if kind == "MultiDiscrete":
+            return spaces.MultiDiscrete(np.asarray(data["nvec"], dtype=np.int64), start=data["start"])
+        if kind == "MultiBinary":
+            return spaces.MultiBinary(data["n"])
+        if kind == "Box":
+            dtype = np.dtype(str(data["dtype"]))
+            if dtype.kind not in "iuf":
+                raise ValueError(f"dtype {dtype}")
+            return spaces.Box(np.asarray(data["low"], dtype), np.asarray(data["high"], dtype), dtype=dtype)
+        if kind == "Text":
+            charset = str(data["charset"])
+            return spaces.Text(int(data["max_length"]), min_length=int(data["min_length"]), charset=charset)
+        if kind == "Tuple":
+            return spaces.Tuple([space_from_data(part, depth + 1) for part in data["spaces"]])
+        if kind == "Dict":
+            return spaces.Dict({str(k): space_from_data(part, depth + 1) for k, part in data["spaces"].items()})
+        raise ValueError(f"unknown space type {kind!r}")
+    except RltabError:
+        raise
+    except Exception as exc:  # the data is the file's: whatever fails is the file's fault
+        raise RltabError(f"the saved observation space is not one rltab writes ({exc})") from None

@@ -19,6 +19,7 @@ import argparse
 import contextlib
 import gc
 import io
+import json
 import os
 import platform
 import resource
@@ -739,6 +740,48 @@ def bench_study(report: Report, repeats: int, quick: bool) -> None:
                 None if quick else t_plots < 10)  # fmt: skip
 
 
+# ----------------------------------------------------------------------------------------------- 11. tune
+TUNE_SECTION = """
+tune:
+  space:
+    algo.learning_rate: {low: 0.01, high: 0.5, log: true}
+    algo.exploration.decay: {low: 0.99, high: 0.9999, log: true}
+  seed: 0
+"""
+
+
+def bench_tune(report: Report, repeats: int, quick: bool) -> None:
+    from rltab.runner.tune import run_tune
+
+    trials, episodes = (4, 2000) if quick else (20, 10_000)
+    log(f"row 11: rltab tune of the chapter's config, {trials} trials × 10 seeds × {episodes:,} episodes, {repeats}×")
+    with tempfile.TemporaryDirectory(prefix="rltab-bench-") as tmp:
+        config = Path(tmp) / "frozenlake_tune.yaml"
+        config.write_text((ROOT / "configs" / "frozenlake.yaml").read_text() + TUNE_SECTION, encoding="utf-8")
+        counter = iter(range(10**9))
+
+        def tune(pruner: str) -> dict:
+            out = Path(tmp) / f"t{next(counter)}"
+            overrides = [f"train.episodes={episodes}", f"tune.pruner={pruner}"]
+            with contextlib.redirect_stdout(io.StringIO()):
+                run_tune(str(config), overrides, trials, None, None, 1, 10, str(out), None)
+            return json.loads((out / "summary.json").read_text())
+
+        tune("none")  # warm-up (numba load)
+        runs = interleaved(
+            repeats, {"none": lambda: tune("none"), "successive_halving": lambda: tune("successive_halving")}
+        )
+    for key, pruner in (("11", "none"), ("11a", "successive_halving")):
+        rate_, share = (median([r[k] for r in runs[pruner]]) for k in ("trials_per_second", "optuna_share"))
+        train = median([r["training_seconds"] / r["seconds"] for r in runs[pruner]])
+        report.row(
+            key, f"rltab tune, chapter config, {trials} trials × 10 seeds × {episodes:,} episodes, pruner {pruner}",
+            f"{rate_:.2f} trials/s; Optuna {share:.1%} of the time, training and exact judging {train:.1%}",
+            rate_ / median([r["trials_per_second"] for r in runs["none"]]) if key == "11a" else None,
+            "row 11 (no pruning)" if key == "11a" else "",
+        )  # fmt: skip
+
+
 # ----------------------------------------------------------------------------------------------- main
 def render(report: Report, started: float, repeats: int, quick: bool) -> str:
     lines = [
@@ -778,6 +821,7 @@ SECTIONS = {
     "planning": bench_planning,
     "startup": bench_startup,
     "study": bench_study,
+    "tune": bench_tune,
     "train-startup": bench_train_startup,
     "model-free": bench_model_free,
 }

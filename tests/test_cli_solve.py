@@ -118,6 +118,7 @@ def test_grid3_config_is_the_resolved_config(grid3_run):
         "n_envs": 1,
         "max_episode_steps": None,
         "import": [],
+        "max_memory_mb": 4096,
     }
     assert saved["solve"]["max_iterations"] == 5000
     assert saved["solve"]["gamma"] == 0.9 and saved["solve"]["threshold"] == 1e-6
@@ -230,7 +231,7 @@ BAD_INPUT = {
         {"exp.yaml": GRID3 + "bogus: 1\n"},
         ["solve", "exp.yaml"],
         "rltab: error: exp.yaml: bogus: unknown key; allowed: "
-        "name, env, algo, train, eval, solve, logging, sweep, out_dir",
+        "name, env, algo, train, eval, solve, logging, sweep, out_dir, tune",
     ),
     "unknown-nested-key": (
         {"exp.yaml": GRID3.replace("threshold:", "treshold:")},
@@ -394,7 +395,7 @@ def test_bad_input(bad_runs, name, with_out):
     ("args", "expected"),
     [
         (["eval", "nope"], "rltab: error: nope: no such run directory or model file"),
-        (["eval", "nope", "--episodes", "0"], "rltab: error: --episodes: must be at least 1, got 0"),
+        (["eval", "nope", "--episodes", "0"], "rltab: error: --episodes: allowed: an integer in [1, 1_000_000], got 0"),
         (["eval", "configs"], "rltab: error: configs: this run has no model.zip (solve and sweep runs save no model)"),
         (["train", "configs/frozenlake.yaml", "--out", "configs"],
          "rltab: error: --out configs: already exists and is not empty; rltab never overwrites a run"),

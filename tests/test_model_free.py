@@ -64,7 +64,9 @@ def test_the_saved_model_keeps_its_index_and_its_run_evaluates(grid_run):
     assert isinstance(model.state_index, RadixIndex) and model.state_index.sizes == (5, 5)
     summary = json.loads((out / "summary.json").read_text())
     assert model.greedy_policy().tolist() == summary["policy"]
-    result = run_rltab("eval", str(out), "--episodes", "200")
+    refused = run_rltab("eval", str(out), "--episodes", "200")  # its env.import runs code: only when trusted
+    assert refused.returncode == 2 and "env.import: names the module 'tests.envs'" in refused.stderr
+    result = run_rltab("eval", str(out), "--episodes", "200", "--allow-import")
     assert result.returncode == 0, result.stderr
     assert "Sampled success rate (200 episodes): " in result.stdout
     assert f"Exact success and return: {UNAVAILABLE}" in result.stdout

@@ -140,5 +140,5 @@ def test_module_ids_and_the_working_directory(tmp_path, monkeypatch):
     )
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
-    import_env_modules(["my_envs_here"], "x.yaml", "env.import")  # found in the working directory
+    import_env_modules(["my_envs_here"], "x.yaml", "env.import", trusted=True)  # found in the working directory
     assert from_env(gym.make("MyHere-v0")).n_states == 6

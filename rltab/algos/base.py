@@ -32,7 +32,7 @@ from rltab.engine.compiled import why_not_simulable
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.errors import RltabError
 from rltab.model import TabularModel, check_tabular, from_env, no_model_reason
-from rltab.spaces import StateIndex, batch_size, is_single, make_index, needs_index
+from rltab.spaces import StateIndex, batch_size, index_from_state, is_single, make_index, needs_index
 
 Engine = Literal["auto", "python", "compiled"]
 MAX_STATES = 100_000  # default cap of the growing state index (observations that are not finite)
@@ -126,6 +126,7 @@ class TabularAlgorithm(BaseAlgorithm):
         self.chunk_episodes = chunk_episodes
         self.max_states = max_states
         self.state_index: StateIndex | None = getattr(self.env, "index", None) if self.env is not None else None
+        self.index_state: dict[str, Any] | None = None  # the index as saved (``save``)
         self.engine_used: str | None = None
         self.algorithm = type(self).__name__  # saved with the model, so rltab.algos.load_model finds the class
         self.env_spec = self._spec_of(self.env)
@@ -168,8 +169,13 @@ class TabularAlgorithm(BaseAlgorithm):
         """SB3's ``load``; an env with observations to index is indexed by the saved model's ``state_index``."""
         if env is not None and needs_index(env.observation_space):
             data, _, _ = load_from_zip_file(path, device=kwargs.get("device", "auto"))
-            env = cls._indexed(env, data.get("max_states", MAX_STATES), data.get("state_index"))
-        return super().load(path, env=env, **kwargs)
+            saved = data.get("index_state")
+            index = index_from_state(env.observation_space, saved) if saved is not None else None
+            env = cls._indexed(env, data.get("max_states", MAX_STATES), index)
+        model = super().load(path, env=env, **kwargs)
+        if model.state_index is None and getattr(model, "index_state", None) is not None:
+            model.state_index = index_from_state(None, model.index_state)  # no env: on the space saved with it
+        return model
 
     @staticmethod
     def _spec_of(env: VecEnv | None) -> dict[str, Any] | None:
@@ -211,8 +217,14 @@ class TabularAlgorithm(BaseAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # The running episodes belong to the env they ran in, which is not saved.
-        transient = ["_tabular_model", "_env_state", "_env_state_engine", "episode_history"]
+        # The state index is saved as plain JSON (``index_state``), never pickled.
+        transient = ["_tabular_model", "_env_state", "_env_state_engine", "episode_history", "state_index"]
         return [*super()._excluded_save_params(), *transient]
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's ``save``, with the state index as plain data that ``load`` rebuilds."""
+        self.index_state = self.state_index.state() if self.state_index is not None else None
+        super().save(path, exclude, include)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         env = self._indexed(env, self.max_states, self.state_index)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -19,10 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from rltab.config import dotted_key, read_config_data, validate
+from rltab.config import MAX_SEEDS, SEED_LIMIT, dotted_key, read_config_data, validate
 from rltab.errors import ConfigError
 from rltab.grid import merge_grids, point_configs, point_label
-from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.rundir import create_run_dir, remove_run_dir, write_config, write_summary
+from rltab.scaleout import chunked_map, open_executor
 from rltab.study import (
     CI_METHOD,
     CURVES,
@@ -50,8 +50,8 @@ def plan(
     config_path: str, overrides: list[str], grid_options: list[str], seeds: int | None, metric: str | None
 ) -> tuple[dict[str, Any], dict[str, list[Any]], list[Job], str]:
     """Read, expand and check a sweep without training: (resolved config, grid, jobs, primary metric)."""
-    if seeds is not None and seeds < 1:
-        raise ConfigError("--seeds", "", f"must be at least 1, got {seeds}")
+    if seeds is not None and not 1 <= seeds <= MAX_SEEDS:
+        raise ConfigError("--seeds", "", f"allowed: an integer in [1, {MAX_SEEDS:_}], got {seeds}")
     data = read_config_data(config_path, overrides)
     base = validate(data, config_path)
     grid = merge_grids(base.sweep.grid, grid_options, config_path)
@@ -76,6 +76,9 @@ def plan(
                 raise ConfigError(exc.source, exc.key, exc.message + where) from None
         engine = probes[key][0]
         first = config.train.seed
+        if first + n_seeds > SEED_LIMIT:
+            last = first + n_seeds - 1
+            raise ConfigError(config_path, "train.seed", f"the seeds {first}..{last} pass {SEED_LIMIT - 1}{where}")
         every = max(1, config.train.episodes // CURVE_POINTS)
         jobs.append(
             Job(index, values, config.to_dict(), tuple(range(first, first + n_seeds)), engine, every, config_path)
@@ -99,8 +102,11 @@ def run_sweep(
     metric: str | None = None,
     map_fn: MapFn | None = None,
     plots: bool = True,
+    ray: str | None = None,
 ) -> Path:
-    """The whole ``sweep`` command; returns the run directory. ``map_fn`` runs the points (see ``run_jobs``)."""
+    """The whole ``sweep`` command; returns the run directory. ``map_fn`` runs the points (see ``run_jobs``);
+    ``ray`` runs them as Ray tasks instead (``""``: Ray's default instance, else a cluster's address), with the
+    same results."""
     if workers is not None and workers < 1:
         raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
     resolved, grid, jobs, primary = plan(config_path, overrides, grid_options or [], seeds, metric)
@@ -108,35 +114,62 @@ def run_sweep(
     if len(jobs) == 1:  # one point: its seeds share the cores; several points: one point per core
         jobs = [replace(jobs[0], workers=cores)]
     from rltab.engine.compiled import load_kernel
+    from rltab.engine.core import BY_NAME
 
-    load_kernel()  # numba's load (or first compile after install) is not training time
+    for name in dict.fromkeys(job.config["algo"]["name"] for job in jobs if job.engine == "compiled"):
+        load_kernel(BY_NAME[name])  # numba's load (or first compile after install) of each kernel is not training
+    executor = open_executor(ray) if ray is not None else None  # before the run directory: Ray may be unreachable
+    if executor is not None:
+        map_fn = chunked_map(executor, _seed_chunks, _joined)
     run_dir = create_run_dir(out, resolved["out_dir"], f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, resolved)
         started = time.perf_counter()
         results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores))
         train_seconds = time.perf_counter() - started
-    except BaseException:  # refused or interrupted before any result: leave no half-written run behind
-        shutil.rmtree(run_dir, ignore_errors=True)
+        summary = summarize(resolved, grid, results, primary, train_seconds)
+        write_results(run_dir / "results.csv", grid, results)
+        write_curves(run_dir / "curves.csv", grid, results)
+        print_table(summary, grid)
+        steps = sum(int(r.steps.sum()) for r in results)
+        runs = sum(len(r.seeds) for r in results)
+        print(
+            f"Trained {len(results)} point(s) × {len(results[0].seeds)} seeds = {runs} runs ({steps:,} steps) in "
+            f"{train_seconds:.2f} s ({steps / max(train_seconds, 1e-9) / 1e6:.1f}M steps/s)"
+        )
+        if plots:
+            started = time.perf_counter()
+            write_pictures(run_dir, resolved, summary)
+            summary["plot_seconds"] = time.perf_counter() - started
+            print(f"Plots and recording written in {summary['plot_seconds']:.2f} s")
+        write_summary(run_dir, summary)
+    except BaseException:  # refused or interrupted before the summary: leave no half-written run behind
+        remove_run_dir(run_dir)
         raise
-    summary = summarize(resolved, grid, results, primary, train_seconds)
-    write_results(run_dir / "results.csv", grid, results)
-    write_curves(run_dir / "curves.csv", grid, results)
-    print_table(summary, grid)
-    steps = sum(int(r.steps.sum()) for r in results)
-    runs = sum(len(r.seeds) for r in results)
-    print(
-        f"Trained {len(results)} point(s) × {len(results[0].seeds)} seeds = {runs} runs ({steps:,} steps) in "
-        f"{train_seconds:.2f} s ({steps / max(train_seconds, 1e-9) / 1e6:.1f}M steps/s)"
-    )
-    if plots:
-        started = time.perf_counter()
-        write_pictures(run_dir, resolved, summary)
-        summary["plot_seconds"] = time.perf_counter() - started
-        print(f"Plots and recording written in {summary['plot_seconds']:.2f} s")
-    write_summary(run_dir, summary)
+    finally:
+        if executor is not None:
+            executor.close()
     print(f"Run saved to {run_dir}")
     return run_dir
+
+
+def _seed_chunks(job: Job, parts: int) -> list[Job]:
+    """A point as up to ``parts`` jobs on contiguous chunks of its seeds, one thread each (one Ray task each)."""
+    chunks = np.array_split(np.asarray(job.seeds), min(parts, len(job.seeds)))
+    return [replace(job, seeds=tuple(int(s) for s in chunk), workers=1) for chunk in chunks]
+
+
+def _joined(results: list[PointResult]) -> PointResult:
+    """The chunks of one point as one result (seeds train independently: the same as one job over all seeds)."""
+    first = results[0]
+    return replace(
+        first,
+        seeds=[seed for r in results for seed in r.seeds],
+        metrics={name: np.concatenate([r.metrics[name] for r in results]) for name in first.metrics},
+        steps=np.concatenate([r.steps for r in results]),
+        seconds=max(r.seconds for r in results),
+        curves={name: np.concatenate([r.curves[name] for r in results]) for name in first.curves},
+    )
 
 
 def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any]) -> None:
