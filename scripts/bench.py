@@ -385,10 +385,10 @@ def bench_model_free(report: Report, repeats: int, quick: bool) -> None:
     )
     base, figure = (median([r[0] for r in runs[name]]) for name in ("plain", "rltab"))
     cpu_base, cpu_figure = (median([r[1] for r in runs[name]]) for name in ("plain", "rltab"))
-    report.row("11", f"plain gymnasium Q-learning loop, Blackjack (dict Q-table), {episodes:,} episodes", rate(base))
+    report.row("12", f"plain gymnasium Q-learning loop, Blackjack (dict Q-table), {episodes:,} episodes", rate(base))
     report.row(
-        "11a", "rltab python engine, Blackjack, tuple observations by mixed-radix index", rate(figure),
-        figure / base, "row 11", cpu_ratio=cpu_figure / cpu_base,
+        "12a", "rltab python engine, Blackjack, tuple observations by mixed-radix index", rate(figure),
+        figure / base, "row 12", cpu_ratio=cpu_figure / cpu_base,
     )  # fmt: skip
 
 
