@@ -178,7 +178,11 @@ class StateIndex:
 
     def state(self) -> dict[str, Any]:
         """Plain data to save; ``index_from_state`` rebuilds the index from it."""
-        return {"kind": self.kind, "n_states": self.n_states, "space": space_to_data(self.space)}
+        try:
+            space = space_to_data(self.space)
+        except RltabError:  # a space of the env's own (MiniGrid's MissionSpace): only the env can rebuild it
+            space = None
+        return {"kind": self.kind, "n_states": self.n_states, "space": space}
 
 
 class DiscreteIndex(StateIndex):
@@ -309,6 +313,10 @@ def index_from_state(space: spaces.Space | None, state: dict[str, Any]) -> State
     if not isinstance(state, dict):
         raise RltabError("the saved state index is not a mapping")
     if space is None:
+        if state.get("space") is None:
+            raise RltabError(
+                "the model's observation space cannot be rebuilt from the file alone: load it with its env"
+            )
         space = space_from_data(state.get("space"))
     kind, n_states = state.get("kind"), int(state.get("n_states", -1))
     if kind == "growing":

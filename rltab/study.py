@@ -27,7 +27,7 @@ import numpy as np
 from rltab import planning
 from rltab.config import Config, validate
 from rltab.engine.many import ManyResult, train_many
-from rltab.envs.factory import make_model
+from rltab.envs.factory import check_episodes_end, make_model
 from rltab.errors import ConfigError
 
 # Per-seed metrics of a point, in the order of results.csv and the terminal table.
@@ -98,6 +98,7 @@ def probe_point(config: Config, source: str) -> tuple[str, bool]:
     env, model = make_model(config.env, source)
     reason = why_not_simulable([env])
     env.close()
+    check_episodes_end(model, source)
     if reason and config.algo.engine == "compiled":
         raise ConfigError(source, "algo.engine", f"the compiled engine cannot simulate it: {reason}")
     return "python" if reason or config.algo.engine == "python" else "compiled", model.has_goals

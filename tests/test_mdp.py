@@ -273,3 +273,18 @@ def test_rltab_solve_on_bad_inline_arrays_is_one_line(tmp_path):
     assert result.stderr == (
         f"rltab: error: {config}: env.kwargs: rltab/MDP-v0 rejected its arguments: P row P[0, 0] sums to 1.1, not 1\n"
     )
+
+
+def test_training_where_episodes_never_end_is_refused(tmp_path):
+    """The forest MDP has no terminal state and no time limit: a training episode would run for ever."""
+    out = tmp_path / "run"
+    result = run_rltab("train", "configs/forest.yaml", "--set", "train.episodes=5", "--out", str(out), "--no-rerun")
+    assert result.returncode == 2 and not out.exists()
+    (line,) = result.stderr.splitlines()
+    assert "env.max_episode_steps" in line and "would never end" in line
+    limited = run_rltab(
+        "train", "configs/forest.yaml", "--set", "train.episodes=5", "--set", "env.max_episode_steps=20",
+        "--set", "eval.every=5", "--out", str(out), "--no-rerun", "--quiet",
+    )  # fmt: skip
+    assert limited.returncode == 0, limited.stderr
+    assert json.loads((out / "summary.json").read_text())["episodes"] == 5

@@ -145,3 +145,19 @@ def test_single_observations_are_told_from_batches_by_shape():
     assert is_single(blackjack, (20, 5, 0)) and not is_single(blackjack, (np.arange(3), np.arange(3), np.zeros(3)))
     assert batch_size(blackjack, (np.arange(3), np.arange(3), np.zeros(3))) == 3
     assert batch_size(FINITE["dict"], {"a": np.zeros((2, 2)), "b": np.ones(2)}) == 2
+
+
+def test_an_index_on_a_space_only_its_env_can_rebuild_saves_without_it():
+    """A space rltab cannot write as plain data (an env's own class) is saved as None; loading needs the env."""
+
+    class Mission(spaces.Space):
+        def contains(self, x):
+            return isinstance(x, str)
+
+    space = spaces.Dict({"mission": Mission(), "direction": spaces.Discrete(4)})
+    index = make_index(space, 100)
+    state = index.state()
+    assert state["space"] is None and state["kind"] == index.kind
+    with pytest.raises(RltabError, match="load it with its env"):
+        index_from_state(None, state)
+    assert index_from_state(space, state).n_states == index.n_states

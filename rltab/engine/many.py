@@ -20,7 +20,7 @@ from rltab import planning
 from rltab.config import Config
 from rltab.engine import core
 from rltab.engine.compiled import Dynamics, run_chunk, why_not_simulable
-from rltab.envs.factory import make_model
+from rltab.envs.factory import check_episodes_end, make_model
 from rltab.errors import ConfigError
 from rltab.model import TabularModel
 
@@ -68,6 +68,11 @@ def train_many(
     target = core.BY_NAME[config.algo.name]
     env, model = make_model(config.env, source)
     reason = why_not_simulable([env])
+    try:
+        check_episodes_end(model, source)
+    except ConfigError:
+        env.close()
+        raise
     if reason:
         env.close()
         raise ConfigError(source, "env.id", f"the compiled engine cannot simulate it: {reason}")

@@ -145,3 +145,14 @@ def make_model(
         env.close()
         raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None
     return env, model
+
+
+def check_episodes_end(model: TabularModel, source: str) -> None:
+    """Refuse to train on an env whose episodes can never end: no time limit and no terminating transition."""
+    if model.time_limit is None and not model.terminated.any():
+        raise ConfigError(
+            source,
+            "env.max_episode_steps",
+            f"{model.env_id} has no time limit and no terminal states, so a training episode would never end; "
+            "give env.max_episode_steps",
+        )

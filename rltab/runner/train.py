@@ -19,7 +19,7 @@ import numpy as np
 from rltab import display, planning, signals
 from rltab.config import Config, load_config
 from rltab.envs import blackjack
-from rltab.envs.factory import make_env, make_model
+from rltab.envs.factory import check_episodes_end, make_env, make_model
 from rltab.errors import ConfigError, RltabError
 from rltab.evaluation import report
 from rltab.model import TabularModel, action_labels, no_model_reason, time_limit_of
@@ -104,6 +104,12 @@ def run_train(
     check_out(out)
     # the env the model was read from evaluates too; without a model, observations are indexed
     eval_env, model = make_model(config.env, config_path, required=False)
+    if model is not None:
+        try:
+            check_episodes_end(model, config_path)
+        except ConfigError:
+            eval_env.close()
+            raise
     space = eval_env.observation_space
     index = make_index(space, config.algo.max_states) if model is None and needs_index(space) else None
     horizon = (model.time_limit if model is not None else time_limit_of(eval_env)) or config.eval.horizon
