@@ -21,6 +21,7 @@ from stable_baselines3.common.logger import KVWriter
 from rltab import planning
 from rltab.evaluation import sample_policy, with_horizon
 from rltab.model import TabularModel
+from rltab.spaces import StateIndex
 
 if TYPE_CHECKING:
     from rltab.recording import RunRecorder
@@ -97,17 +98,17 @@ class RerunCallback(BaseCallback):
                 f"RerunCallback needs an rltab tabular algorithm; {type(self.model).__name__} has no "
                 + ", ".join(missing)
             )
-        if self.model.tabular_model is None:
-            raise TypeError("RerunCallback needs an env with a transition table (unwrapped.P) for its map and model")
 
     def _describe_model(self) -> dict[str, Any]:
         """The hyper-parameters shown as the recording's config when the callback opens the recording itself."""
         model = self.model
         tabular = model.tabular_model
+        spec = getattr(model, "env_spec", None) or {}
+        env_id = tabular.env_id if tabular is not None else spec.get("id", "an env without a model")
         description: dict[str, Any] = {
-            "name": f"{type(model).__name__} on {tabular.env_id}",
+            "name": f"{type(model).__name__} on {env_id}",
             "algorithm": type(model).__name__,
-            "env_id": tabular.env_id,
+            "env_id": env_id,
         }
         for key in ("gamma", "learning_rate", "exploration_initial_eps", "exploration_final_eps", "seed", "n_envs"):
             value = getattr(model, key, None)
@@ -178,7 +179,7 @@ class RerunCallback(BaseCallback):
         episodes = np.array([item[0] for item in pending])
         curves: dict[str, np.ndarray] = {}
         tabular = self.model.tabular_model
-        if tabular.has_goals and tabular.time_limit is not None:
+        if tabular is not None and tabular.has_goals and tabular.time_limit is not None:
             policies = np.stack([item[1] for item in pending])
             curves["exact_success"] = planning.exact_success_many(
                 tabular, policies, tabular.time_limit, self._exact_cache
@@ -201,6 +202,8 @@ class RerunCallback(BaseCallback):
                 self._describe_model(),
                 baseline=self.baseline,
                 n_tables=self.model.q_tables.shape[0],
+                shape=self.model.q_tables.shape[1:],
+                index=getattr(self.model, "state_index", None),
             )
         self._read = len(self.model.episode_history)
         self._next_snapshot = (self._read // self.every + 1) * self.every
@@ -272,15 +275,27 @@ class RerunOutputFormat(KVWriter):
 
 
 class PeriodicEvaluation(BaseCallback):
-    """Every ``every`` episodes, sample the greedy policy on ``env`` and print its success (chunk-safe)."""
+    """Every ``every`` episodes, sample the greedy policy on ``env`` and print its success (chunk-safe).
+
+    Without a model (``model`` None) it prints the sampled success and return, observations mapped by ``index``.
+    """
 
     chunk_safe = True
 
     def __init__(
-        self, env: gym.Env, model: TabularModel, every: int, episodes: int, horizon: int, seed: int, recorder: Any
+        self,
+        env: gym.Env,
+        model: TabularModel | None,
+        every: int,
+        episodes: int,
+        horizon: int,
+        seed: int,
+        recorder: Any,
+        index: StateIndex | None = None,
     ) -> None:
         super().__init__()
         self.env, self.tabular, self.every, self.episodes = with_horizon(env, horizon), model, every, episodes
+        self.index = index
         self.seed: int | None = seed  # the first evaluation seeds the env; later ones continue its stream
         self.recorder = recorder
         self.next_at = every
@@ -293,10 +308,13 @@ class PeriodicEvaluation(BaseCallback):
         while self.model._episode_num >= self.next_at:
             episode, self.next_at = self.next_at, self.next_at + self.every
             policy = self.model.greedy_policy()
-            success, mean_return = sample_policy(self.env, policy, self.tabular.goal, self.episodes, self.seed)
+            goal = None if self.tabular is None else self.tabular.goal
+            success, mean_return, _ = sample_policy(self.env, policy, goal, self.episodes, self.seed, self.index)
             self.seed = None
             self.curve.append((episode, success, mean_return))
-            if self.tabular.has_goals:
+            if self.tabular is None:
+                print(f"  Episode {episode:{self.width}d}: success = {success:.2f}, return = {mean_return:.2f}")
+            elif self.tabular.has_goals:
                 print(f"  Episode {episode:{self.width}d}: success = {success:.2f}", flush=True)
                 if self.recorder is not None:
                     self.recorder.log_curves(np.array([episode]), {"eval_success": np.array([success])})

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 
 from rltab import planning
 from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel, time_limit_wrapper
+from rltab.spaces import StateIndex
 
 
 @dataclass
@@ -21,54 +22,96 @@ class PolicyReport:
     mean_return: float
     exact_success_rate: float | None
     exact_return: float | None
+    mean_length: float = float("nan")  # sampled
+
+
+class Sampled(NamedTuple):
+    """What sampled episodes of a policy showed."""
+
+    success_rate: float
+    mean_return: float
+    mean_length: float
 
 
 # gymnasium's toy-text envs whose step() is exactly ``categorical_sample`` over ``P[s][a]`` with ``np_random``
 # (one uniform draw per step) and nothing else; sample_policy replays that draw without the per-step overhead.
 CATEGORICAL_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv"}
 
+Episode = Callable[[Any], tuple[bool, float, int]]  # from the first observation: (succeeded, return, length)
+
 
 def sample_policy(
-    env: gym.Env, policy: np.ndarray, goal: np.ndarray, episodes: int, rng_seed: int | None = None
-) -> tuple[float, float]:
-    """Run ``episodes`` greedy episodes; return (fraction that reached a goal state, mean return).
+    env: gym.Env,
+    policy: np.ndarray,
+    goal: np.ndarray | None,
+    episodes: int,
+    rng_seed: int | None = None,
+    index: StateIndex | None = None,
+) -> Sampled:
+    """Run ``episodes`` greedy episodes: the fraction that succeeded, the mean return and the mean length.
 
-    The env is seeded once with ``rng_seed`` and then continues its own random stream. For gymnasium's toy-text
-    envs the steps are drawn from their ``P`` table exactly as their ``step`` draws them, from the same generator,
-    so the result (and the env's random stream afterwards) is that of stepping the env, about 8x faster.
+    Success is reaching a ``goal`` state; without goals (an env without a model), an episode succeeds when it
+    ends by termination with a positive last reward (MiniGrid's success, a won Blackjack hand). With an
+    ``index``, observations are turned into the policy's rows; one never seen acts as on an all-zero row of Q
+    (action 0). The env is seeded once with ``rng_seed`` and then continues its own random stream. For
+    gymnasium's toy-text envs the steps are drawn from their ``P`` table exactly as their ``step`` draws them,
+    from the same generator, so the result (and the env's random stream afterwards) is that of stepping the env,
+    about 8x faster.
     """
     actions = np.asarray(policy).tolist()
-    goal_list = np.asarray(goal, dtype=bool).tolist()
-    step = _table_stepper(env, actions) or _env_stepper(env, actions)
-    successes, total = 0, 0.0
-    state, _ = env.reset(seed=rng_seed)
+    if goal is None or index is not None:
+        step = _indexed_stepper(env, actions, index)
+    else:
+        goal_list = np.asarray(goal, dtype=bool).tolist()
+        step = _table_stepper(env, actions, goal_list) or _env_stepper(env, actions, goal_list)
+    successes, total, steps = 0, 0.0, 0
+    observation, _ = env.reset(seed=rng_seed)
     for _ in range(episodes):
-        reached, episode_return = step(state, goal_list)
+        reached, episode_return, length = step(observation)
         successes += reached
         total += episode_return
-        state, _ = env.reset()
-    return successes / episodes, total / episodes
+        steps += length
+        observation, _ = env.reset()
+    return Sampled(successes / episodes, total / episodes, steps / episodes)
 
 
-Episode = Callable[[int, list[bool]], tuple[bool, float]]
+def _env_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episode:
+    """One greedy episode through ``env.step``: (reached a goal, return, length)."""
 
-
-def _env_stepper(env: gym.Env, actions: list[int]) -> Episode:
-    """One greedy episode through ``env.step``: (reached a goal, return)."""
-
-    def episode(state: int, goal: list[bool]) -> tuple[bool, float]:
-        reached, done, total = goal[state], False, 0.0
+    def episode(state: int) -> tuple[bool, float, int]:
+        reached, done, total, length = goal[state], False, 0.0, 0
         while not done:
             state, reward, terminated, truncated, _ = env.step(actions[state])
             total += float(reward)
+            length += 1
             reached = reached or goal[state]
             done = terminated or truncated
-        return reached, total
+        return reached, total, length
 
     return episode
 
 
-def _table_stepper(env: gym.Env, actions: list[int]) -> Episode | None:
+def _indexed_stepper(env: gym.Env, actions: list[int], index: StateIndex | None) -> Episode:
+    """One greedy episode of an env without goals: success is ending by termination with a positive reward."""
+
+    def row(observation: Any) -> int:
+        return int(observation) if index is None else index.find(observation)
+
+    def episode(observation: Any) -> tuple[bool, float, int]:
+        done, total, length, reached = False, 0.0, 0, False
+        while not done:
+            state = row(observation)
+            observation, reward, terminated, truncated, _ = env.step(actions[state] if state >= 0 else 0)
+            total += float(reward)
+            length += 1
+            reached = bool(terminated and reward > 0)
+            done = terminated or truncated
+        return reached, total, length
+
+    return episode
+
+
+def _table_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episode | None:
     """The same episode drawn from ``P`` like ``categorical_sample`` does, or None where that is not exact."""
     base, limit = env.unwrapped, time_limit_wrapper(env)
     if type(base).__name__ not in CATEGORICAL_ENVS or getattr(base, "fickle_passenger", False) or limit is None:
@@ -82,9 +125,9 @@ def _table_stepper(env: gym.Env, actions: list[int]) -> Episode | None:
         cumulative = np.cumsum(np.asarray([t[0] for t in transitions])).tolist()
         outcomes.append((cumulative, [(int(t[1]), float(t[2]), bool(t[3])) for t in transitions]))
 
-    def episode(state: int, goal: list[bool]) -> tuple[bool, float]:
+    def episode(state: int) -> tuple[bool, float, int]:
         random = base.np_random.random  # reset(seed=...) replaces the generator
-        reached, total = goal[state], 0.0
+        reached, total, length = goal[state], 0.0, 0
         for _ in range(horizon):
             cumulative, results = outcomes[state]
             u = random()
@@ -95,11 +138,12 @@ def _table_stepper(env: gym.Env, actions: list[int]) -> Episode | None:
                     break
             state, reward, terminated = results[index]
             total += reward
+            length += 1
             reached = reached or goal[state]
             if terminated:
                 break
         base.s = state
-        return reached, total
+        return reached, total, length
 
     return episode
 
@@ -119,12 +163,26 @@ def with_horizon(env: gym.Env, horizon: int) -> gym.Env:
 
 
 def report(
-    env: gym.Env, model: TabularModel, policy: np.ndarray, episodes: int, horizon: int, seed: int | None
+    env: gym.Env,
+    model: TabularModel | None,
+    policy: np.ndarray,
+    episodes: int,
+    horizon: int,
+    seed: int | None,
+    index: StateIndex | None = None,
 ) -> PolicyReport:
-    """Sampled success/return over ``episodes`` and the exact figures within ``horizon`` steps."""
-    success, mean_return = sample_policy(with_horizon(env, horizon), policy, model.goal, episodes, seed)
+    """Sampled success/return over ``episodes`` and, where there is a model, the exact figures within ``horizon``
+    steps (None without one)."""
+    goal = model.goal if model is not None else None
+    sampled = sample_policy(with_horizon(env, horizon), policy, goal, episodes, seed, index)
+    if model is None:
+        return PolicyReport(sampled.success_rate, sampled.mean_return, None, None, sampled.mean_length)
     exact = planning.evaluate_policy_exact(model, policy, horizon)
     has_goals = model.has_goals
     return PolicyReport(
-        success if has_goals else None, mean_return, exact.success if has_goals else None, exact.expected_return
+        sampled.success_rate if has_goals else None,
+        sampled.mean_return,
+        exact.success if has_goals else None,
+        exact.expected_return,
+        sampled.mean_length,
     )

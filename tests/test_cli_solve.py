@@ -117,6 +117,7 @@ def test_grid3_config_is_the_resolved_config(grid3_run):
         "kwargs": {"layout": ["S..", "..T", "..G"], "rewards": {"G": 10, "T": -5}, "step_reward": 0},
         "n_envs": 1,
         "max_episode_steps": None,
+        "import": [],
         "max_memory_mb": 4096,
     }
     assert saved["solve"]["max_iterations"] == 5000
@@ -235,7 +236,8 @@ BAD_INPUT = {
     "unknown-nested-key": (
         {"exp.yaml": GRID3.replace("threshold:", "treshold:")},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: solve.treshold: unknown key; allowed: method, gamma, threshold, max_iterations, sweep",
+        "rltab: error: exp.yaml: solve.treshold: unknown key; allowed: method, gamma, threshold, max_iterations, "
+        "sweep, horizon",
     ),
     "wrong-type": (
         {"exp.yaml": GRID3.replace("gamma: 0.9", "gamma: high")},
@@ -258,11 +260,10 @@ BAD_INPUT = {
         "rltab: error: exp.yaml: env.id: unknown environment 'FrozenLak-v1'; did you mean FrozenLake-v1, "
         "FrozenLake8x8-v1?",
     ),
-    "not-tabular": (
+    "no-model": (
         {"exp.yaml": CARTPOLE},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: env.id: observation_space is Box(shape=(4,), float32); rltab needs Discrete "
-        "observation and action spaces (a tabular env)",
+        "rltab: error: exp.yaml: env.id: CartPole-v1 has no transition model (no table unwrapped.P)",
     ),
     "kwarg-rejected": (
         {"exp.yaml": GRID3},
@@ -296,7 +297,7 @@ BAD_INPUT = {
         {"exp.yaml": GRID3},
         ["solve", "exp.yaml", "--set", "solve.gama=0.5"],
         "rltab: error: exp.yaml: solve.gama: unknown key 'gama'; allowed: method, gamma, threshold, max_iterations, "
-        "sweep (--set solve.gama=0.5)",
+        "sweep, horizon (--set solve.gama=0.5)",
     ),
     "set-out-of-range": (
         {"exp.yaml": GRID3},

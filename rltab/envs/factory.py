@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import os
+import sys
 import warnings
 
 import gymnasium as gym
@@ -11,7 +13,7 @@ import gymnasium as gym
 import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab.config import EnvConfig
 from rltab.errors import ConfigError, RltabError
-from rltab.model import DENSE_LIMIT, TabularModel, check_tabular, from_env
+from rltab.model import DENSE_LIMIT, TabularModel, check_tabular, from_env, has_model
 
 
 def _reason(exc: BaseException) -> str:
@@ -26,8 +28,14 @@ TRAINING_RENDER_MODES = (None, "ansi")  # any other mode draws every step (a win
 
 
 def import_env_modules(modules: list[str], source: str, key: str, trusted: bool, purpose: str = "") -> None:
-    """Import the modules that register user envs. Every import a config asks for goes through here, so a
-    file from someone else (a run directory, a model) imports nothing unless the user says they trust it."""
+    """Import the modules that register user envs (``env.import``, or the module of a ``module:Env-v0`` id).
+
+    This runs their code, like RL Zoo's ``--gym-packages``. Every import a config asks for goes through here, so
+    a file from someone else (a run directory, a model) imports nothing unless the user says they trust it.
+    Modules are found on ``sys.path`` and, after it, in the working directory (as ``python -m`` would).
+    """
+    if modules and trusted and os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
     for module in modules:
         if not trusted:
             raise ConfigError(
@@ -42,11 +50,16 @@ def import_env_modules(modules: list[str], source: str, key: str, trusted: bool,
             raise ConfigError(source, key, f"cannot import {module!r}{purpose}: {_reason(exc)}") from None
 
 
-def make_env(config: EnvConfig, source: str, render_mode: str | None = None, trusted: bool = True) -> gym.Env:
+def make_env(
+    config: EnvConfig, source: str, render_mode: str | None = None, check: bool = True, trusted: bool = True
+) -> gym.Env:
     """``gymnasium.make(config.id, **config.kwargs)``, turning failures into ``ConfigError`` on the right key.
 
-    ``trusted=False`` (a file from someone else) refuses to import the module of a ``module:Env`` id.
+    With ``check``, its actions must be ``Discrete``; observations may be anything ``rltab.spaces`` indexes.
+    ``trusted=False`` (a file from someone else) refuses to import ``env.import`` or the module of a
+    ``module:Env`` id.
     """
+    import_env_modules(config.modules, source, "env.import", trusted)
     module, _, name = config.id.rpartition(":")
     if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
         import_env_modules([module], source, "env.id", trusted, purpose=f" for {name!r}")
@@ -71,8 +84,10 @@ def make_env(config: EnvConfig, source: str, render_mode: str | None = None, tru
         raise ConfigError(source, "env.id", f"cannot make {config.id}: {_reason(exc)}") from None
     except Exception as exc:  # an env constructor rejects bad arguments in its own way
         raise ConfigError(source, "env.kwargs", f"{config.id} rejected its arguments: {_reason(exc)}") from None
+    if not check:
+        return env
     try:
-        check_tabular(env, config.id)
+        check_tabular(env, config.id, ("action_space",))
     except RltabError as exc:
         env.close()
         raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None
@@ -107,11 +122,20 @@ def _check_memory(env: gym.Env, config: EnvConfig, source: str) -> None:
         )
 
 
-def make_model(config: EnvConfig, source: str, trusted: bool = True) -> tuple[gym.Env, TabularModel]:
-    """Build one env from the config and extract its exact model (after checking it fits in memory)."""
-    env = make_env(config, source, trusted=trusted)
+def make_model(
+    config: EnvConfig, source: str, required: bool = True, trusted: bool = True
+) -> tuple[gym.Env, TabularModel | None]:
+    """Build one env from the config and extract its exact model (after checking it fits in memory).
+
+    An env without a model (no ``P`` table) is a ``ConfigError``, or with ``required=False`` gives None.
+    """
+    env = make_env(config, source, check=not required, trusted=trusted)
+    if not required and not has_model(env):
+        return env, None
     try:
-        _check_memory(env, config, source)
+        # the estimate reads observation_space.n, which a Tuple observation (Blackjack's) doesn't have
+        if has_model(env) and isinstance(env.observation_space, gym.spaces.Discrete):
+            _check_memory(env, config, source)
     except ConfigError:
         env.close()
         raise
@@ -121,3 +145,14 @@ def make_model(config: EnvConfig, source: str, trusted: bool = True) -> tuple[gy
         env.close()
         raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None
     return env, model
+
+
+def check_episodes_end(model: TabularModel, source: str) -> None:
+    """Refuse to train on an env whose episodes can never end: no time limit and no terminating transition."""
+    if model.time_limit is None and not model.terminated.any():
+        raise ConfigError(
+            source,
+            "env.max_episode_steps",
+            f"{model.env_id} has no time limit and no terminal states, so a training episode would never end; "
+            "give env.max_episode_steps",
+        )
