@@ -26,7 +26,7 @@ import numpy as np
 
 from rltab import planning
 from rltab.config import Config, validate
-from rltab.engine.many import ManyResult, train_many
+from rltab.engine.many import ManyResult, judge, train_many
 from rltab.envs.factory import check_episodes_end, make_model
 from rltab.errors import ConfigError
 
@@ -144,27 +144,7 @@ def _train_python(config: Config, seeds: Sequence[int], source: str, checkpoint_
         returns.append(np.asarray(algorithm.episode_history.returns, dtype=float))
         taken.append(np.array(callback.policies[: len(checkpoints)]).reshape(len(checkpoints), model.n_states))
     seconds = time.perf_counter() - begin
-    stacked = np.stack(tables)
-    policies = planning.greedy(stacked.sum(axis=1))
-    horizon = model.time_limit or config.eval.horizon
-    cache: dict[bytes, tuple[float, float]] = {}
-    exact = planning.evaluate_many_exact(model, policies, horizon, cache)
-    curve = planning.evaluate_many_exact(model, np.concatenate(taken), horizon, cache)
-    curve = curve.reshape(len(seeds), len(checkpoints), 2)
-    return ManyResult(
-        model=model,
-        seeds=list(seeds),
-        q_tables=stacked,
-        policies=policies,
-        timesteps=np.array(steps),
-        episode_returns=returns,
-        exact_success=exact[:, 0] if model.has_goals else np.full(len(seeds), np.nan),
-        exact_return=exact[:, 1],
-        seconds=seconds,
-        checkpoints=checkpoints,
-        checkpoint_success=curve[..., 0],
-        checkpoint_return=curve[..., 1],
-    )
+    return judge(model, config, seeds, tables, steps, returns, seconds, checkpoints, np.stack(taken))
 
 
 def _window_means(returns: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:

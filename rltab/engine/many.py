@@ -122,20 +122,39 @@ def train_many(
     pool.shutdown()
     seconds = time.perf_counter() - begin
 
+    taken = np.array([r[2] for r in results]).reshape(len(seeds), len(checkpoints), model.n_states)
+    return judge(
+        model, config, seeds, tables, [r[0] for r in results], [r[1] for r in results], seconds, checkpoints, taken
+    )
+
+
+def judge(
+    model: TabularModel,
+    config: Config,
+    seeds: Sequence[int],
+    tables: Sequence[np.ndarray],
+    steps: Sequence[int],
+    returns: list[np.ndarray],
+    seconds: float,
+    checkpoints: np.ndarray,
+    taken: np.ndarray,
+) -> ManyResult:
+    """Judge trained seeds exactly: the final greedy policies and those ``taken`` (seeds, checkpoints, S) at each
+    checkpoint, in one batch (learned policies repeat a lot: each distinct one is evaluated once)."""
     stacked = np.stack(tables)
     policies = planning.greedy(stacked.sum(axis=1))
     horizon = model.time_limit or config.eval.horizon
-    cache: dict[bytes, tuple[float, float]] = {}  # learned policies repeat a lot: each is evaluated once
+    cache: dict[bytes, tuple[float, float]] = {}
     exact = planning.evaluate_many_exact(model, policies, horizon, cache)
-    taken = np.array([r[2] for r in results]).reshape(-1, model.n_states)  # every seed's checkpoints: one batch
-    curve = planning.evaluate_many_exact(model, taken, horizon, cache).reshape(len(seeds), len(checkpoints), 2)
+    curve = planning.evaluate_many_exact(model, taken.reshape(-1, model.n_states), horizon, cache)
+    curve = curve.reshape(len(seeds), len(checkpoints), 2)
     return ManyResult(
         model=model,
         seeds=list(seeds),
         q_tables=stacked,
         policies=policies,
-        timesteps=np.array([r[0] for r in results]),
-        episode_returns=[r[1] for r in results],
+        timesteps=np.array(steps),
+        episode_returns=returns,
         exact_success=exact[:, 0] if model.has_goals else np.full(len(seeds), np.nan),
         exact_return=exact[:, 1],
         seconds=seconds,
