@@ -2,7 +2,7 @@
 
 ``install`` is called once by the command line. Inside ``deferred()`` a signal is remembered instead of raised,
 so the files being written are written whole; the command then exits with ``exit_status()`` (130 after SIGINT,
-143 after SIGTERM).
+143 after SIGTERM). ``held()`` keeps any Python-level handler of these signals out of a block of compiled code.
 """
 
 from __future__ import annotations
@@ -10,12 +10,14 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import FrameType
 
 TEST_PAUSE_VARIABLE = "RLTAB_TEST_PAUSE"
+HELD = (signal.SIGINT, signal.SIGTERM)
 _received: int | None = None
 _deferring = False
 
@@ -52,6 +54,32 @@ def deferred() -> Iterator[None]:
         yield
     finally:
         _deferring = outer
+
+
+@contextmanager
+def held() -> Iterator[None]:
+    """The Python handlers of SIGINT and SIGTERM (rltab's, or Python's own raising ``KeyboardInterrupt``) run when
+    the block ends, not inside it.
+
+    Calling a numba function with a ``np.random.Generator`` runs Python code (numba unboxes the generator through
+    ``ctypes.cast`` and does not check the result): a ``KeyboardInterrupt`` raised there crashes the process with
+    SIGSEGV. Handlers run in the main thread only, so in any other thread there is nothing to hold.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    handlers = {signum: signal.getsignal(signum) for signum in HELD}
+    handlers = {signum: handler for signum, handler in handlers.items() if callable(handler)}
+    arrived: list[tuple[int, FrameType | None]] = []
+    for signum in handlers:
+        signal.signal(signum, lambda signum, frame: arrived.append((signum, frame)))
+    try:
+        yield
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        for signum, frame in arrived:
+            handlers[signum](signum, frame)
 
 
 def pause_for_test(stage: str) -> None:

@@ -23,6 +23,7 @@ from numba import njit
 from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
 
+from rltab import signals
 from rltab.engine.core import (
     Q_LEARNING,
     Clock,
@@ -293,7 +294,8 @@ def run_chunk(
 ) -> ChunkResult:
     """Run the kernel once, with room for ``max_episodes`` finished episodes.
 
-    Raises ``ChunkInterrupted`` (a KeyboardInterrupt) carrying the result when Ctrl-C lands after the kernel ran.
+    Raises ``ChunkInterrupted`` (a KeyboardInterrupt) carrying the result when Ctrl-C arrived during the call: the
+    signal's handler runs once the kernel has returned (``signals.held``).
     """
     out = Outputs.allocate(max_episodes)
 
@@ -304,11 +306,11 @@ def run_chunk(
             out.epsilons[:episodes], out.td_errors[:episodes], out.successes[:episodes],
         )  # fmt: skip
 
+    run = kernel(learner.target_id, learner.n_tables, learner.uses_next_action)
     try:
-        kernel(learner.target_id, learner.n_tables, learner.uses_next_action)(
-            learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, env_rng, max_steps,
-            max_episodes,
-        )  # fmt: skip
+        with signals.held():  # a KeyboardInterrupt while numba unboxes the generators would crash the process
+            run(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, env_rng, max_steps,
+                max_episodes)  # fmt: skip
     except KeyboardInterrupt:
         if out.counts[3]:
             raise ChunkInterrupted(result()) from None
