@@ -137,6 +137,7 @@ class TabularAlgorithm(BaseAlgorithm):
         self._tabular_model: TabularModel | None = None
         self._env_state: core.EnvState | None = None  # the running episodes, carried across learn calls
         self._env_state_engine: str | None = None
+        self._open_step: Any = None  # the python engine's VecEnv step when a call stopped partway through it
         self._episode_budget = 0  # episodes to reach in this learn call (0: no episode budget)
         if engine == "compiled" and self.env is not None:
             reason = self.simulable()
@@ -218,8 +219,8 @@ class TabularAlgorithm(BaseAlgorithm):
     def _excluded_save_params(self) -> list[str]:
         # The running episodes belong to the env they ran in, which is not saved.
         # The state index is saved as plain JSON (``index_state``), never pickled.
-        transient = ["_tabular_model", "_env_state", "_env_state_engine", "episode_history", "state_index"]
-        return [*super()._excluded_save_params(), *transient]
+        transient = ["_tabular_model", "_env_state", "_env_state_engine", "_open_step", "episode_history"]
+        return [*super()._excluded_save_params(), *transient, "state_index"]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         """SB3's ``save``, with the state index as plain data that ``load`` rebuilds."""

@@ -7,7 +7,7 @@ episodes per call, with callbacks between chunks. Each has one method, ``run``.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
@@ -23,11 +23,26 @@ if TYPE_CHECKING:
 EPISODE_STEP_CAP = 10_000  # compiled chunks of envs without a time limit: steps allowed per episode of the chunk
 
 
+class VecStep(NamedTuple):
+    """One ``env.step`` of the VecEnv: the actions taken and what SB3's ``step`` returned."""
+
+    actions: list[int]
+    new_obs: np.ndarray
+    rewards: np.ndarray
+    dones: np.ndarray
+    infos: list[dict[str, Any]]
+
+
 class PythonEngine:
     """SB3's standard loop over a VecEnv: one ``env.step`` of all envs, the core's update per env, one callback call.
 
     The core runs on nested lists (plain Python indexes them fastest): a copy of the tables taken when ``run``
     starts, each update written through to the live tables the callbacks see.
+
+    Budgets are exact, as in the compiled engine: a step's transitions are learned env by env, in order, and where
+    the step or episode budget is reached partway through a VecEnv step (or, with ``n_envs > 1``, the episode count
+    reaches a multiple of ``chunk_episodes``, where the compiled engine ends its chunks) the callbacks are called
+    there; the rest of that step is learned first thing next, in this call or the next ``learn`` call.
     """
 
     name = "python"
@@ -38,7 +53,7 @@ class PythonEngine:
         if model._env_state is None or model._env_state_engine != "python":
             if model._env_state is not None:  # the compiled engine ran last: the real envs must start afresh
                 model._last_obs = env.reset()
-            model._env_state = EnvState.start(model._last_obs)
+            model._env_state, model._open_step = EnvState.start(model._last_obs), None
         arrays, model._env_state_engine = model._env_state, "python"
         state = EnvState(*(field.tolist() for field in arrays))
         n_envs = env.num_envs
@@ -54,26 +69,31 @@ class PythonEngine:
         )
         record_step, finish_episode = core.record_step, core.finish_episode
         goal = model.goal_states()
-        obs, pending = state.obs, state.next_actions
+        obs, pending, cursor = state.obs, state.next_actions, state.cursor
+        step = model._open_step  # the VecEnv step being learned when the last call stopped partway through it
         epsilon = model.exploration_rate
         constant_rate = model.constant_learning_rate()
-        alpha = constant_rate
+        alpha = constant_rate if constant_rate is not None else model.lr_schedule(model._current_progress_remaining)
+        episode_limit = model._episode_limit
+        cut_every = model.chunk_episodes if n_envs > 1 else 0
         silent = is_empty(callback)  # no callback at all: nobody to call after each step
         steps = episodes = 0
         try:
-            while model.num_timesteps < total_timesteps and model._episode_num < model._episode_limit:
-                actions = list(pending)
-                for i, a in enumerate(actions):
-                    if a < 0:
-                        acting_row(lists, obs[i], scratch)
-                        actions[i] = behaviour(scratch, epsilon, rng)
-                new_obs, rewards, dones, infos = env.step(actions)
-                model.num_timesteps += n_envs
-                if constant_rate is None:
-                    alpha = model.lr_schedule(model._current_progress_remaining)
-                any_done = False
+            while model.num_timesteps < total_timesteps and model._episode_num < episode_limit:
+                first = cursor[0]
+                if first == 0:
+                    actions = list(pending)
+                    for i, a in enumerate(actions):
+                        if a < 0:
+                            acting_row(lists, obs[i], scratch)
+                            actions[i] = behaviour(scratch, epsilon, rng)
+                    step = VecStep(actions, *env.step(actions))
+                    if constant_rate is None:
+                        alpha = model.lr_schedule(model._current_progress_remaining)
+                actions, new_obs, rewards, dones, infos = step
+                any_done, end = False, n_envs
                 next_states, reward_list, done_list = new_obs.tolist(), rewards.tolist(), dones.tolist()
-                for i in range(n_envs):
+                for i in range(first, n_envs):
                     s, a, r = obs[i], actions[i], reward_list[i]
                     if done_list[i]:
                         any_done = True
@@ -85,6 +105,8 @@ class PythonEngine:
                     k, td = td_update(learner, lists, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                     tables[k, s, a] = lists[k][s][a]
                     record_step(state, i, r, td, goal is not None and goal[s2])
+                    model.num_timesteps += 1
+                    stop = model.num_timesteps >= total_timesteps
                     if done_list[i]:
                         model._episode_num += 1
                         episodes += 1
@@ -94,12 +116,22 @@ class PythonEngine:
                             model.ep_success_buffer.append(success)
                         epsilon = core.epsilon_after_episode(exploration, epsilon)
                         obs[i] = next_states[i]
+                        stop |= model._episode_num >= episode_limit or (
+                            cut_every > 0 and model._episode_num % cut_every == 0
+                        )
                     else:
                         obs[i], pending[i] = s2, a2
-                steps += n_envs
+                    if stop:
+                        end = i + 1
+                        break
+                steps += end - first
+                cursor[0] = end % n_envs
                 done = core.progress(clock, steps, episodes)
+                if cursor[0]:  # the rest of the step comes next: its actions are taken (the compiled engine reads them)
+                    pending[end:] = actions[end:]
+                else:
+                    epsilon = core.epsilon_at(exploration, epsilon, done)
                 model._current_progress_remaining = 1.0 - done
-                epsilon = core.epsilon_at(exploration, epsilon, done)
                 model.exploration_rate = epsilon
                 model._last_obs = new_obs
                 if not silent:
@@ -112,13 +144,14 @@ class PythonEngine:
                     if not callback.on_step():
                         break
                 if any_done:
-                    model._update_info_buffer(infos, dones)
+                    model._update_info_buffer(infos[first:end], dones[first:end])
                     model._maybe_dump(log_interval)
         except BaseException:
             # Interrupted mid-step (Ctrl-C), the envs may be a step ahead of what was learned: start afresh next time.
-            model._env_state, model._last_obs = None, None
+            model._env_state, model._last_obs, model._open_step = None, None, None
             raise
-        # Keep the running episodes so the next learn call continues them.
+        # Keep the running episodes (and a step learned partway) so the next learn call continues them.
+        model._open_step = step if cursor[0] else None
         for field, values in zip(arrays, state):
             field[:] = values
 
@@ -141,7 +174,9 @@ class CompiledEngine:
         n_envs = len(state.obs)
         steps_per_episode = tabular.time_limit or EPISODE_STEP_CAP
         while model.num_timesteps < total_timesteps and model._episode_num < model._episode_limit:
-            episodes = min(model.chunk_episodes, model._episode_limit - model._episode_num)
+            # Chunks end at multiples of chunk_episodes (episode callbacks count from 0, also after a resume).
+            to_boundary = model.chunk_episodes - model._episode_num % model.chunk_episodes
+            episodes = min(to_boundary, model._episode_limit - model._episode_num)
             steps = min(total_timesteps - model.num_timesteps, episodes * steps_per_episode * n_envs)
             alpha = model.lr_schedule(model._current_progress_remaining)
             try:
