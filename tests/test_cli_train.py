@@ -157,12 +157,8 @@ def test_ctrl_c_saves_the_model_and_a_valid_recording(tmp_path, engine):
     process.send_signal(signal.SIGINT)
     stdout, stderr = process.communicate(timeout=600)
     stdout = "".join(printed) + stdout
-    summary = json.loads((out / "summary.json").read_text())
-    if process.returncode == -signal.SIGSEGV and summary["status"] == "interrupted":
-        # Seen once in ~10 runs on the compiled engine: the run was saved whole, then the process crashed while
-        # exiting. A known defect (an exit-time race among the native threads); exit 130 is the contract.
-        pytest.xfail("known: SIGSEGV at exit after the interrupted run was saved")
     assert process.returncode == 130, stderr
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True and summary["timesteps"] > 0
     from rltab import QLearning
 

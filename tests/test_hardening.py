@@ -258,6 +258,57 @@ def test_signals_while_saving_wait_until_the_files_are_whole(tmp_path):
     assert not (out / "INCOMPLETE").exists()
 
 
+CTRL_C_STORM = """
+import os, signal, sys, threading, time
+import gymnasium as gym
+import numpy as np
+from rltab.engine import core
+from rltab.engine.compiled import Dynamics, run_chunk
+from rltab.model import from_env
+
+args = (core.Q_LEARNING.learner(0.9), np.zeros((1, 16, 4)), 0.1, 0.5,
+        Dynamics.from_model(from_env(gym.make("FrozenLake-v1"))), core.Exploration.of(1.0, 0.1, 0.99, None),
+        core.Clock(0, 0, 1e9, False), core.EnvState.start([0]), *core.generators(0)[:2], 1, 1)
+armed, interrupts, stop = False, 0, threading.Event()
+
+def handler(signum, frame):  # a KeyboardInterrupt inside the call only, once per call
+    global armed
+    if armed:
+        armed = False
+        raise KeyboardInterrupt
+
+def storm():
+    while not stop.is_set():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.0001)
+
+run_chunk(*args)
+sys.setswitchinterval(1e-6)  # the storm thread gets the GIL between any two bytecodes of the call
+signal.signal(signal.SIGINT, handler)
+threading.Thread(target=storm, daemon=True).start()
+while interrupts < 1000:
+    try:
+        armed = True
+        run_chunk(*args)  # one step: little but the call and its arguments
+        armed = False
+    except KeyboardInterrupt:
+        interrupts += 1
+stop.set()
+print("interrupted", interrupts, "times")
+"""
+
+
+def test_ctrl_c_at_any_moment_of_a_compiled_call_never_crashes():
+    """Ctrl-C while numba unboxes the kernel's random generators (Python code: ``ctypes.cast``) used to end the
+    process with SIGSEGV, here within a few dozen interrupts: now every one is a KeyboardInterrupt."""
+    result = subprocess.run(
+        [sys.executable, "-X", "faulthandler", "-c", CTRL_C_STORM],
+        cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("interrupted 1000 times")
+
+
 def test_a_killed_run_is_visibly_incomplete(tmp_path):
     out = tmp_path / "run"
     status, _ = interrupt([*TRAIN, "--out", str(out)], "  Episode ", signal.SIGKILL)
