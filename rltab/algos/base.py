@@ -51,7 +51,8 @@ class TabularAlgorithm(BaseAlgorithm):
     :param exploration_decay: multiply epsilon by this (in (0, 1]) after every episode (the chapter's schedule)
     :param exploration_fraction: instead, decay linearly over this fraction of training (SB3 DQN's schedule)
     :param engine: ``"auto"``, ``"python"`` or ``"compiled"``
-    :param chunk_episodes: compiled engine: episodes between callback calls
+    :param chunk_episodes: episodes between the compiled engine's callback calls; with n_envs > 1 the python engine
+        also calls callbacks where the episode count reaches a multiple of it partway through a VecEnv step
     :param max_states: rows of the table for observations indexed as they are seen (``rltab.spaces``)
 
     Observations that are not ``Discrete(n)`` states (tuples, dicts, images, ...) are turned into table rows by a

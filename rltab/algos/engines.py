@@ -70,7 +70,6 @@ class PythonEngine:
         record_step, finish_episode = core.record_step, core.finish_episode
         goal = model.goal_states()
         obs, pending, cursor = state.obs, state.next_actions, state.cursor
-        step = model._open_step  # the VecEnv step being learned when the last call stopped partway through it
         epsilon = model.exploration_rate
         constant_rate = model.constant_learning_rate()
         alpha = constant_rate if constant_rate is not None else model.lr_schedule(model._current_progress_remaining)
@@ -87,13 +86,16 @@ class PythonEngine:
                         if a < 0:
                             acting_row(lists, obs[i], scratch)
                             actions[i] = behaviour(scratch, epsilon, rng)
-                    step = VecStep(actions, *env.step(actions))
+                    new_obs, rewards, dones, infos = env.step(actions)
                     if constant_rate is None:
                         alpha = model.lr_schedule(model._current_progress_remaining)
-                actions, new_obs, rewards, dones, infos = step
-                any_done, end = False, n_envs
+                else:  # the step the last call stopped in, partway through
+                    actions, new_obs, rewards, dones, infos = model._open_step
+                    model._open_step = None
+                any_done = False
                 next_states, reward_list, done_list = new_obs.tolist(), rewards.tolist(), dones.tolist()
-                for i in range(first, n_envs):
+                end = last = min(n_envs, first + total_timesteps - model.num_timesteps)  # the step budget
+                for i in range(first, last):
                     s, a, r = obs[i], actions[i], reward_list[i]
                     if done_list[i]:
                         any_done = True
@@ -105,8 +107,6 @@ class PythonEngine:
                     k, td = td_update(learner, lists, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                     tables[k, s, a] = lists[k][s][a]
                     record_step(state, i, r, td, goal is not None and goal[s2])
-                    model.num_timesteps += 1
-                    stop = model.num_timesteps >= total_timesteps
                     if done_list[i]:
                         model._episode_num += 1
                         episodes += 1
@@ -116,19 +116,18 @@ class PythonEngine:
                             model.ep_success_buffer.append(success)
                         epsilon = core.epsilon_after_episode(exploration, epsilon)
                         obs[i] = next_states[i]
-                        stop |= model._episode_num >= episode_limit or (
-                            cut_every > 0 and model._episode_num % cut_every == 0
-                        )
+                        if model._episode_num >= episode_limit or (cut_every and model._episode_num % cut_every == 0):
+                            end = i + 1  # the episode budget, or where the compiled engine would end a chunk
+                            break
                     else:
                         obs[i], pending[i] = s2, a2
-                    if stop:
-                        end = i + 1
-                        break
+                model.num_timesteps += end - first
                 steps += end - first
                 cursor[0] = end % n_envs
                 done = core.progress(clock, steps, episodes)
-                if cursor[0]:  # the rest of the step comes next: its actions are taken (the compiled engine reads them)
+                if cursor[0]:  # the rest of the step is learned next; the compiled engine would take these actions
                     pending[end:] = actions[end:]
+                    model._open_step = VecStep(actions, new_obs, rewards, dones, infos)
                 else:
                     epsilon = core.epsilon_at(exploration, epsilon, done)
                 model._current_progress_remaining = 1.0 - done
@@ -150,8 +149,7 @@ class PythonEngine:
             # Interrupted mid-step (Ctrl-C), the envs may be a step ahead of what was learned: start afresh next time.
             model._env_state, model._last_obs, model._open_step = None, None, None
             raise
-        # Keep the running episodes (and a step learned partway) so the next learn call continues them.
-        model._open_step = step if cursor[0] else None
+        # Keep the running episodes (and the rest of a step) so the next learn call continues them.
         for field, values in zip(arrays, state):
             field[:] = values
 
