@@ -3,9 +3,25 @@
 The algorithms (which import torch) load on first use, so ``import rltab`` and the CLI stay fast.
 """
 
+import sys
+from pathlib import Path
 from typing import Any
 
-import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
+
+def _launched_as_command() -> bool:
+    """Whether this process is the ``rltab`` command (its console script, or ``python -m rltab``)."""
+    argv = sys.orig_argv
+    as_module = "-m" in argv[:-1] and argv[argv.index("-m") + 1] == "rltab"
+    return as_module or Path(sys.argv[0]).stem == "rltab"
+
+
+if _launched_as_command():  # a Ctrl-C while gymnasium and the command import exits quietly
+    from rltab import signals as _signals
+
+    _signals.guard_start_up()
+    _signals.pause_for_test("import")
+
+import rltab.envs  # noqa: E402, F401  (registers rltab/GridWorld-v0)
 
 __version__ = "0.1.0"
 _LAZY = {

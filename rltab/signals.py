@@ -27,6 +27,18 @@ def _handler(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt
 
 
+def _exit_at_once(signum: int, frame: FrameType | None) -> None:
+    print("rltab: interrupted", file=sys.stderr, flush=True)
+    os._exit(128 + signum)
+
+
+def guard_start_up() -> None:
+    """While the command's own modules import, a signal ends the process at once (130 or 143): nothing has
+    been started that needs saving, and Python's traceback from inside an import would only be noise."""
+    signal.signal(signal.SIGINT, _exit_at_once)
+    signal.signal(signal.SIGTERM, _exit_at_once)
+
+
 def install() -> None:
     """Make SIGTERM (``kill``, a container stop, a scheduler's pre-emption) behave like Ctrl-C."""
     signal.signal(signal.SIGINT, _handler)

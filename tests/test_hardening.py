@@ -210,9 +210,10 @@ TRAIN = ["train", "configs/frozenlake.yaml", "--set", "train.episodes=100000000"
 STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 
+@pytest.mark.parametrize("stage", ["import", "startup"])  # while rltab and gymnasium import; before the command
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_at_start_up_exits_quietly(tmp_path, sig):
-    status, printed = interrupt([*TRAIN, "--out", str(tmp_path / "run")], "rltab-test: at startup", sig, "startup")
+def test_a_signal_at_start_up_exits_quietly(tmp_path, sig, stage):
+    status, printed = interrupt([*TRAIN, "--out", str(tmp_path / "run")], f"rltab-test: at {stage}", sig, stage)
     assert status == STATUS[sig] and "Traceback" not in printed
     assert printed.splitlines()[-1] == "rltab: interrupted"
     assert not (tmp_path / "run").exists()
