@@ -16,8 +16,9 @@ LONG_POLICY = 64  # a policy over more states that are not map cells is summaris
 RAMP = (17, 18, 19, 20, 26, 32, 38, 44, 78, 114, 150, 186, 220, 214)
 
 
-def use_color(stream: object = sys.stdout) -> bool:
-    """Colour only on a terminal, and never with NO_COLOR set."""
+def use_color(stream: object | None = None) -> bool:
+    """Colour only on a terminal (``stream``, default the current ``sys.stdout``), and never with NO_COLOR set."""
+    stream = sys.stdout if stream is None else stream
     return "NO_COLOR" not in os.environ and bool(getattr(stream, "isatty", lambda: False)())
 
 
