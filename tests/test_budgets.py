@@ -6,7 +6,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.env_util import make_vec_env
 
 from rltab import SARSA, DoubleQLearning, ExpectedSARSA, QLearning
@@ -124,3 +124,32 @@ def test_periodic_evaluation_judges_the_policy_of_exactly_its_episodes(engine, c
         seed = None  # the evaluation seeds its env once, then continues the stream
     assert evaluation.curve == expected
     assert len({point[2] for point in expected}) > 1  # the policies differ: the test can tell them apart
+
+
+class Calls(BaseCallback):
+    """An SB3 callback (not chunk-safe): counts its calls and the episode ends its ``dones`` report."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ends = 0
+
+    def _on_step(self) -> bool:
+        self.ends += int(np.sum(self.locals["dones"]))
+        return True
+
+
+def test_sb3_callbacks_get_one_call_per_step_and_every_episode_end_once():
+    """With a callback that is not chunk-safe, the python engine calls it once per VecEnv step (a step split
+    between learn calls: once in each, each showing its own part), never where a chunk would end."""
+    model = QLearning("TabularPolicy", vec(3), seed=0, engine="python", chunk_episodes=1)
+    first, second = Calls(), Calls()
+    model.learn(UNLIMITED, max_episodes=37, callback=first)
+    steps = model.num_timesteps
+    assert steps % 3  # this seed's 37th episode ends partway through a step
+    model.learn(UNLIMITED, max_episodes=40, callback=second, reset_num_timesteps=False)
+    assert (first.ends, second.ends) == (37, 40)
+    assert first.n_calls == -(-steps // 3)  # ceil: the last step may be learned in part
+    assert first.n_calls + second.n_calls == -(-model.num_timesteps // 3) + (steps % 3 != 0)
+    stop = StopTrainingOnMaxEpisodes(max_episodes=25)
+    model.learn(UNLIMITED, callback=stop, reset_num_timesteps=False)
+    assert stop.n_episodes == model._episode_num - 77 >= 25  # SB3's callback stops after the step reaching 25

@@ -52,7 +52,7 @@ class TabularAlgorithm(BaseAlgorithm):
     :param exploration_fraction: instead, decay linearly over this fraction of training (SB3 DQN's schedule)
     :param engine: ``"auto"``, ``"python"`` or ``"compiled"``
     :param chunk_episodes: episodes between the compiled engine's callback calls; with n_envs > 1 the python engine
-        also calls callbacks where the episode count reaches a multiple of it partway through a VecEnv step
+        also calls chunk-safe callbacks where the episode count reaches a multiple of it partway through a step
     :param max_states: rows of the table for observations indexed as they are seen (``rltab.spaces``)
 
     Observations that are not ``Discrete(n)`` states (tuples, dicts, images, ...) are turned into table rows by a

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from rltab.algos.progress import is_empty
+from rltab.algos.progress import is_chunk_safe, is_empty
 from rltab.engine.compiled import ChunkInterrupted, ChunkResult, Dynamics, run_chunk
 from rltab.engine.core import PYTHON as core
 from rltab.engine.core import EnvState
@@ -33,6 +33,14 @@ class VecStep(NamedTuple):
     infos: list[dict[str, Any]]
 
 
+def _part(first: int, end: int, rewards: np.ndarray, dones: np.ndarray, infos: list[dict]) -> tuple:
+    """What callbacks see of a VecEnv step learned only in part (envs ``first`` to ``end - 1``): the others show
+    no reward, no episode end and no info, so each transition and episode end is reported once."""
+    learned = np.zeros(len(dones), dtype=bool)
+    learned[first:end] = True
+    return np.where(learned, rewards, 0.0), dones & learned, [info if k else {} for info, k in zip(infos, learned)]
+
+
 class PythonEngine:
     """SB3's standard loop over a VecEnv: one ``env.step`` of all envs, the core's update per env, one callback call.
 
@@ -40,9 +48,10 @@ class PythonEngine:
     starts, each update written through to the live tables the callbacks see.
 
     Budgets are exact, as in the compiled engine: a step's transitions are learned env by env, in order, and where
-    the step or episode budget is reached partway through a VecEnv step (or, with ``n_envs > 1``, the episode count
-    reaches a multiple of ``chunk_episodes``, where the compiled engine ends its chunks) the callbacks are called
-    there; the rest of that step is learned first thing next, in this call or the next ``learn`` call.
+    the step or episode budget is reached partway through a VecEnv step (or, with ``n_envs > 1`` and chunk-safe
+    callbacks only, the episode count reaches a multiple of ``chunk_episodes``, where the compiled engine ends its
+    chunks) the callbacks are called there; the rest of that step is learned first thing next, in this call or the
+    next ``learn`` call. A call for part of a step shows callbacks only that part's rewards, dones and infos.
     """
 
     name = "python"
@@ -74,7 +83,8 @@ class PythonEngine:
         constant_rate = model.constant_learning_rate()
         alpha = constant_rate if constant_rate is not None else model.lr_schedule(model._current_progress_remaining)
         episode_limit = model._episode_limit
-        cut_every = model.chunk_episodes if n_envs > 1 else 0
+        # Callbacks content with chunks (rltab's) are also called where the compiled engine would end a chunk.
+        cut_every = model.chunk_episodes if n_envs > 1 and is_chunk_safe(callback) else 0
         silent = is_empty(callback)  # no callback at all: nobody to call after each step
         steps = episodes = 0
         try:
@@ -134,10 +144,12 @@ class PythonEngine:
                 model.exploration_rate = epsilon
                 model._last_obs = new_obs
                 if not silent:
+                    whole = end - first == n_envs
+                    shown = (rewards, dones, infos) if whole else _part(first, end, rewards, dones, infos)
                     # The names SB3's own loops expose to callbacks (``self.locals``), without copying every local.
                     callback.update_locals(
-                        {"self": model, "actions": actions, "new_obs": new_obs, "rewards": rewards, "dones": dones,
-                         "infos": infos, "callback": callback, "total_timesteps": total_timesteps,
+                        {"self": model, "actions": actions, "new_obs": new_obs, "rewards": shown[0], "dones": shown[1],
+                         "infos": shown[2], "callback": callback, "total_timesteps": total_timesteps,
                          "log_interval": log_interval}
                     )  # fmt: skip
                     if not callback.on_step():
