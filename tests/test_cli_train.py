@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -99,6 +100,20 @@ def test_eval_reports_the_same_exact_success(chapter_run, rltab_here):
         result = rltab_here("eval", str(target), "--episodes", "200")
         assert result.returncode == 0, result.stderr
         assert f"Exact success within 100 steps: {summary['exact_success_rate']:.4f}" in result.stdout
+
+
+@pytest.mark.parametrize("engine", ["python", "compiled"])
+def test_several_envs_train_exactly_the_episodes_asked_for(tmp_path, rltab_here, engine):
+    out = tmp_path / engine
+    args = ("--set", "env.n_envs=8", "--set", f"algo.engine={engine}", "--set", "train.episodes=1001",
+            "--set", "eval.every=250", "--set", "logging.every=50")  # fmt: skip
+    result = rltab_here("train", "configs/frozenlake.yaml", "--no-rerun", "--out", str(out), *args)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 1001 and summary["engine"] == engine
+    assert [row["episode"] for row in summary["eval_curve"]] == [250, 500, 750, 1000]
+    logged = [row["time/episodes"] for row in csv.DictReader((out / "progress.csv").open())]
+    assert logged == ["250", "500", "750", "1000"]  # the logger dumps at exactly the evaluation points
 
 
 def test_same_seed_same_results_and_seed_flag(tmp_path, rltab_here):
