@@ -7,12 +7,13 @@ so the files being written are written whole; the command then exits with ``exit
 
 from __future__ import annotations
 
+import _signal
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
 
@@ -68,8 +69,34 @@ def deferred() -> Iterator[None]:
         _deferring = outer
 
 
-@contextmanager
-def held() -> Iterator[None]:
+class _Held:
+    """``held()``: while inside, the signals go to ``_arrive``; on leaving, their own handlers get them."""
+
+    __slots__ = ("arrived", "handlers")
+
+    def __enter__(self) -> None:
+        self.handlers: list[tuple[int, Callable]] = []
+        self.arrived: list[tuple[int, FrameType | None]] = []
+        if threading.current_thread() is threading.main_thread():
+            # ``_signal``: the C functions behind ``signal.signal`` and ``getsignal``, which add an enum conversion
+            # costing ~5 µs a call (a ValueError for every function handler); this runs once per compiled chunk.
+            for signum in HELD:
+                handler = _signal.getsignal(signum)
+                if callable(handler):
+                    self.handlers.append((signum, handler))
+                    _signal.signal(signum, self._arrive)
+
+    def _arrive(self, signum: int, frame: FrameType | None) -> None:
+        self.arrived.append((signum, frame))
+
+    def __exit__(self, *exc_info: object) -> None:
+        for signum, handler in self.handlers:
+            _signal.signal(signum, handler)
+        for signum, frame in self.arrived:
+            dict(self.handlers)[signum](signum, frame)
+
+
+def held() -> _Held:
     """The Python handlers of SIGINT and SIGTERM (rltab's, or Python's own raising ``KeyboardInterrupt``) run when
     the block ends, not inside it.
 
@@ -77,21 +104,7 @@ def held() -> Iterator[None]:
     ``ctypes.cast`` and does not check the result): a ``KeyboardInterrupt`` raised there crashes the process with
     SIGSEGV. Handlers run in the main thread only, so in any other thread there is nothing to hold.
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    handlers = {signum: signal.getsignal(signum) for signum in HELD}
-    handlers = {signum: handler for signum, handler in handlers.items() if callable(handler)}
-    arrived: list[tuple[int, FrameType | None]] = []
-    for signum in handlers:
-        signal.signal(signum, lambda signum, frame: arrived.append((signum, frame)))
-    try:
-        yield
-    finally:
-        for signum, handler in handlers.items():
-            signal.signal(signum, handler)
-        for signum, frame in arrived:
-            handlers[signum](signum, frame)
+    return _Held()
 
 
 def pause_for_test(stage: str) -> None:
