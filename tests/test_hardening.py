@@ -22,6 +22,7 @@ import gymnasium as gym
 import pytest
 from rerun.chunk import RrdReader
 
+from rltab import signals
 from rltab.algos import ALGORITHMS, QLearning, TabularAlgorithm, load_model, model_file
 from rltab.cli import main
 from rltab.errors import RltabError
@@ -308,6 +309,22 @@ def test_ctrl_c_at_any_moment_of_a_compiled_call_never_crashes():
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.startswith("interrupted 1000 times")
+
+
+def test_held_signals_reach_their_own_handler_when_the_block_ends():
+    seen: list[int] = []
+
+    def handler(signum, frame):
+        seen.append(signum)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        with signals.held():
+            signal.raise_signal(signal.SIGINT)
+            assert seen == []  # inside, the signal only waits
+        assert seen == [signal.SIGINT] and signal.getsignal(signal.SIGINT) is handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_a_killed_run_is_visibly_incomplete(tmp_path):
