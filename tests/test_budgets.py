@@ -43,20 +43,20 @@ def test_budgets_are_exact_whatever_the_number_of_envs(engine, n_envs):
 def test_learn_calls_continue_the_vec_env_step_they_stopped_in(engine, n_envs):
     """Cutting a run into learn calls changes nothing, on a slippery env too: the rest of a step is learned next."""
     whole = SARSA("TabularPolicy", vec(n_envs), seed=4, engine=engine)
-    whole.learn(UNLIMITED, max_episodes=77)
+    whole.learn(UNLIMITED, max_episodes=300)
     parts = SARSA("TabularPolicy", vec(n_envs), seed=4, engine=engine)
-    parts.learn(UNLIMITED, max_episodes=37)
-    parts.learn(UNLIMITED, max_episodes=40, reset_num_timesteps=False)
-    assert parts._episode_num == 77 and parts.num_timesteps == whole.num_timesteps == counted(parts)
-    assert np.array_equal(parts.q_tables, whole.q_tables)
-    assert parts.episode_history.returns.tolist() == whole.episode_history.returns.tolist()
+    parts.learn(UNLIMITED, max_episodes=137)
+    parts.learn(UNLIMITED, max_episodes=163, reset_num_timesteps=False)
+    assert parts._episode_num == 300 and parts.num_timesteps == whole.num_timesteps == counted(parts)
+    assert whole.q_tables.any() and np.array_equal(parts.q_tables, whole.q_tables)
+    assert parts.episode_history.lengths.tolist() == whole.episode_history.lengths.tolist()
     steps = SARSA("TabularPolicy", vec(n_envs), seed=4, engine=engine)
-    steps.learn(500)
-    steps.learn(501, reset_num_timesteps=False)
+    steps.learn(1500)
+    steps.learn(1501, reset_num_timesteps=False)
     once = SARSA("TabularPolicy", vec(n_envs), seed=4, engine=engine)
-    once.learn(1001)
-    assert steps.num_timesteps == once.num_timesteps == 1001
-    assert np.array_equal(steps.q_tables, once.q_tables)
+    once.learn(3001)
+    assert steps.num_timesteps == once.num_timesteps == 3001
+    assert once.q_tables.any() and np.array_equal(steps.q_tables, once.q_tables)
 
 
 @pytest.mark.parametrize("cls", [QLearning, SARSA, DoubleQLearning, ExpectedSARSA])
@@ -95,12 +95,13 @@ class TablesSeen(BaseCallback):
 
 @pytest.mark.parametrize("engine", ENGINES)
 def test_callbacks_see_the_tables_at_every_multiple_of_chunk_episodes(engine):
-    model = QLearning("TabularPolicy", vec(8), seed=0, engine=engine, chunk_episodes=10)
+    """Taxi with 8 envs: every step changes the table, and the envs' episodes end together (at the time limit)."""
+    model = QLearning("TabularPolicy", vec(8, "Taxi-v4"), seed=0, engine=engine, chunk_episodes=10)
     model.learn(UNLIMITED, max_episodes=7)  # a resumed run: the multiples still count from episode 0
     seen = TablesSeen()
-    model.learn(UNLIMITED, max_episodes=88, callback=seen, reset_num_timesteps=False)
-    for episodes in range(10, 100, 10):
-        reference = QLearning("TabularPolicy", vec(8), seed=0, engine=engine)
+    model.learn(UNLIMITED, max_episodes=43, callback=seen, reset_num_timesteps=False)
+    for episodes in range(10, 60, 10):
+        reference = QLearning("TabularPolicy", vec(8, "Taxi-v4"), seed=0, engine=engine)
         reference.learn(UNLIMITED, max_episodes=episodes)
         assert np.array_equal(seen.at[episodes], reference.q_tables), episodes
 
