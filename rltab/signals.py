@@ -7,8 +7,10 @@ so the files being written are written whole; the command then exits with ``exit
 
 from __future__ import annotations
 
+import _imp
 import _signal
 import os
+import queue
 import signal
 import sys
 import threading
@@ -19,15 +21,38 @@ from types import FrameType
 
 TEST_PAUSE_VARIABLE = "RLTAB_TEST_PAUSE"
 HELD = (signal.SIGINT, signal.SIGTERM)
+IMPORT_RETRY_SECONDS = 0.001  # a signal that arrives during an import is raised again after this
+IMPORTLIB = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>")
 _received: int | None = None
 _deferring = False
+_again: queue.SimpleQueue[int] = queue.SimpleQueue()  # signals put back (``put`` may be called in a handler)
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
     global _received
     _received = _received or signum
-    if not _deferring:
-        raise KeyboardInterrupt
+    if _deferring:
+        return
+    if _imp.lock_held() or _in_import(frame):
+        # A KeyboardInterrupt inside importlib can leave its locks held, and the next import of another thread (the
+        # recorder's writer) then waits for ever: the signal comes back a moment later, once the import is done.
+        # (A signal on the heels of one being put back lands in this handler: it is put back too.)
+        _again.put(signum)
+        return
+    raise KeyboardInterrupt
+
+
+def _in_import(frame: FrameType | None) -> bool:
+    """Whether ``frame`` is importlib's, or this handler's with a signal on the heels of one it puts back."""
+    return frame is not None and (frame.f_code.co_filename in IMPORTLIB or frame.f_code is _handler.__code__)
+
+
+def _send_again() -> None:
+    """The thread that sends the signals ``_handler`` puts back, each a moment later."""
+    while True:
+        signum = _again.get()
+        time.sleep(IMPORT_RETRY_SECONDS)
+        os.kill(os.getpid(), signum)
 
 
 def _exit_at_once(signum: int, frame: FrameType | None) -> None:
@@ -44,6 +69,7 @@ def guard_start_up() -> None:
 
 def install() -> None:
     """Make SIGTERM (``kill``, a container stop, a scheduler's pre-emption) behave like Ctrl-C."""
+    threading.Thread(target=_send_again, name="rltab-signals", daemon=True).start()
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
 

@@ -311,6 +311,55 @@ def test_ctrl_c_at_any_moment_of_a_compiled_call_never_crashes():
     assert result.stdout.startswith("interrupted 1000 times")
 
 
+IMPORT_STORM = """
+import importlib, os, random, signal, sys, threading, time
+from rltab import signals
+
+NAMES = ["csv", "difflib", "fractions", "statistics", "wave", "calendar", "colorsys", "fnmatch"]
+go = threading.Event()
+
+def import_all():
+    for name in NAMES:
+        sys.modules.pop(name, None)
+        importlib.import_module(name)
+
+def one_signal_per_round():
+    rng = random.Random(0)
+    while True:
+        go.wait()
+        go.clear()
+        time.sleep(rng.uniform(0.00005, 0.002))  # somewhere in the imports
+        os.kill(os.getpid(), signal.SIGINT)
+
+signals.install()
+sys.setswitchinterval(1e-6)  # the signal lands between any two bytecodes of importlib
+threading.Thread(target=one_signal_per_round, daemon=True).start()
+for _ in range(1000):
+    go.set()
+    try:
+        while True:
+            import_all()
+    except KeyboardInterrupt:  # one per round, raised where rltab's handler finds it safe
+        pass
+sys.setswitchinterval(0.005)
+other = threading.Thread(target=import_all, daemon=True)
+other.start()
+other.join(120)  # only a hang waits this long
+print("another thread's imports:", "hung" if other.is_alive() else "done", flush=True)
+os._exit(0)
+"""
+
+
+def test_ctrl_c_during_an_import_never_leaves_imports_locked():
+    """A KeyboardInterrupt inside importlib can leave its locks held: the recorder's writer thread then waited for
+    ever on its next import and Ctrl-C hung ``rltab train`` while saving (seen once in ~75 runs). The handler raises
+    only once the import is done."""
+    result = subprocess.run([sys.executable, "-c", IMPORT_STORM], cwd=ROOT, capture_output=True, text=True,
+                            timeout=TIMEOUT)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout == "another thread's imports: done\n"
+
+
 def test_held_signals_reach_their_own_handler_when_the_block_ends():
     seen: list[int] = []
 
