@@ -160,11 +160,12 @@ class RerunCallback(BaseCallback):
         if q_tables is not None:
             self.recorder.log_snapshot(episode, q_tables)
             mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
-            # The algorithm's greedy_policy() at this snapshot: greedy in the sum of the tables.
-            distance, policy = float("nan"), planning.greedy(q_tables.sum(axis=0))
+            # The algorithm's greedy_policy() at this snapshot: greedy in the sum of the tables, over allowed actions.
+            mask = self.model.allowed_actions()
+            distance, policy = float("nan"), planning.greedy(q_tables.sum(axis=0), mask)
             if self.baseline is not None:  # over the states the greedy policy acts in: the others are never learned
                 acted = planning.reachable(self.model.tabular_model, policy)
-                distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)[acted]))
+                distance = float(np.max(np.abs(planning.best_values(mean, mask) - self.baseline.values)[acted]))
             self._pending.append((episode, policy, distance))
         waited = time.monotonic() - self._last_exact
         if final or len(self._pending) >= EXACT_BATCH or waited >= self.recorder.flush_seconds:

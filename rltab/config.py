@@ -58,6 +58,8 @@ class EnvConfig(_Section):
     max_episode_steps: int | None = Field(default=None, ge=1, le=MAX_HORIZON)
     modules: list[str] = Field(default_factory=list, alias="import", max_length=100)  # imported before gymnasium.make
     max_memory_mb: int = Field(default=4096, ge=1, le=10**7)
+    # which actions each state allows (rltab.model.MASK_SOURCES): the env's own mask, also info["action_mask"], none
+    action_mask: Literal["auto", "info", "none"] = "auto"
 
     @field_validator("modules")
     @classmethod

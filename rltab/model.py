@@ -225,27 +225,53 @@ def follows_p_table(env: gym.Env) -> bool:
     return type(base).__name__ in P_TABLE_ENVS and not getattr(base, "fickle_passenger", False)
 
 
-def env_action_mask(env: gym.Env, n_states: int, n_actions: int) -> np.ndarray | None:
-    """The allowed actions per state, shape (S, A), from ``unwrapped.state_action_mask`` (rltab/MDP-v0) or, for
-    envs that report ``info["action_mask"]`` and compute it with ``unwrapped.action_mask(state)`` (Taxi), from
-    that method; None when the env has neither."""
+MASK_SOURCES = ("auto", "info", "none")
+"""Where a model's action mask comes from: ``auto``, the env's own table of allowed (state, action) pairs
+(``unwrapped.state_action_mask``, as rltab/MDP-v0 has); ``info``, also the mask of envs that report
+``info["action_mask"]`` and compute it with ``unwrapped.action_mask(state)`` (Taxi); ``none``, no mask."""
+
+
+def env_action_mask(env: gym.Env, n_states: int, n_actions: int, source: str = "info") -> np.ndarray | None:
+    """The allowed actions per state, shape (S, A), from ``unwrapped.state_action_mask`` (rltab/MDP-v0) or, with
+    ``source="info"``, for envs that compute ``info["action_mask"]`` with ``unwrapped.action_mask(state)`` (Taxi),
+    from that method; None when the env has neither, or with ``source="none"``."""
+    if source not in MASK_SOURCES:
+        raise ValueError(f"action_mask must be one of {', '.join(MASK_SOURCES)}, got {source!r}")
     base = env.unwrapped
-    table = getattr(base, "state_action_mask", None)
-    if table is None and callable(getattr(base, "action_mask", None)):
+    table = getattr(base, "state_action_mask", None) if source != "none" else None
+    if table is None and source == "info" and callable(getattr(base, "action_mask", None)):
         table = np.stack([np.asarray(base.action_mask(s)) for s in range(n_states)])
     if table is None:
         return None
     mask = np.asarray(table).astype(bool)
-    if mask.shape != (n_states, n_actions) or not mask.any(axis=1).all():
-        raise RltabError(f"the action mask has shape {mask.shape} or a state without allowed actions")
+    if mask.shape != (n_states, n_actions):
+        raise RltabError(f"the action mask has shape {mask.shape}; expected (S, A) = ({n_states}, {n_actions})")
     return mask
 
 
-def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False) -> TabularModel:
+def _check_mask(mask: np.ndarray, model: TabularModel) -> None:
+    """A state without an allowed action is never acted in: refuse one that an episode can be running in (a start
+    state, or one entered by an allowed transition that does not end the episode)."""
+    empty = ~mask.any(axis=1)
+    if not empty.any():
+        return
+    rows = np.repeat(np.arange(model.n_states * model.n_actions), np.diff(model.offsets))
+    entered = model.next_states[mask.ravel()[rows] & ~model.terminated & (model.probs > 0)]
+    live = model.start > 0
+    live[entered] = True
+    bad = np.flatnonzero(empty & live)
+    if len(bad):
+        raise RltabError(
+            f"the action mask allows no action in state {int(bad[0])}, where an episode can be running "
+            "(only a state that episodes end in may have none)"
+        )
+
+
+def from_env(env: gym.Env, env_id: str | None = None, action_mask: str = "auto") -> TabularModel:
     """Extract the TabularModel of a gymnasium env that exposes ``unwrapped.P``.
 
-    The model carries the env's own state-action mask (``rltab/MDP-v0``'s ``mask``); with ``action_mask`` it
-    also takes the mask of envs that only report ``info["action_mask"]``, such as Taxi.
+    The model carries the env's own state-action mask (``rltab/MDP-v0``'s ``mask``); with ``action_mask="info"``
+    it also takes the mask of envs that only report ``info["action_mask"]``, such as Taxi (``MASK_SOURCES``).
     """
     name = env_id or (env.spec.id if getattr(env, "spec", None) else type(env.unwrapped).__name__)
     unwrapped = env.unwrapped
@@ -294,7 +320,7 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False)
         goal = np.zeros(n_states, dtype=bool)
         goal[next_states[terminated]] = True
     names, arrows = action_labels(env, n_actions)
-    return TabularModel(
+    model = TabularModel(
         n_states=n_states,
         n_actions=n_actions,
         offsets=offsets,
@@ -310,14 +336,11 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: bool = False)
         action_arrows=arrows,
         grid_shape=tuple(cells.shape) if cells is not None else None,
         cells=cells,
-        mask=_model_mask(env, n_states, n_actions, action_mask, name),
     )
-
-
-def _model_mask(env: gym.Env, n_states: int, n_actions: int, requested: bool, name: str) -> np.ndarray | None:
-    if not requested and getattr(env.unwrapped, "state_action_mask", None) is None:
-        return None
     try:
-        return env_action_mask(env, n_states, n_actions)
+        model.mask = env_action_mask(env, n_states, n_actions, action_mask)
+        if model.mask is not None:
+            _check_mask(model.mask, model)
     except RltabError as exc:
         raise RltabError(f"{name}: {exc}") from None
+    return model

@@ -2,7 +2,8 @@
 
 These are the ground truth the learning algorithms are judged against. Everything is vectorised over the
 model's (states x actions, states) matrix, which is dense for small models and scipy.sparse for large ones.
-Where the model has an action mask, every max and every greedy choice is over the allowed actions only.
+Where the model has an action mask, every max and every greedy choice is over the allowed actions only; a state
+with no allowed action (one that episodes end in) is worth 0.
 """
 
 from __future__ import annotations
@@ -60,6 +61,13 @@ def masked(q_values: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     return q_values if mask is None else np.where(mask, q_values, -np.inf)
 
 
+def best_values(q_values: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """max_a Q(s, a) over the allowed actions; 0 in a state with none (never acted in, like a terminal state)."""
+    if mask is None:
+        return q_values.max(axis=-1)
+    return np.where(mask.any(axis=-1), masked(q_values, mask).max(axis=-1), 0.0)
+
+
 def greedy(q_values: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """The greedy action per state over the allowed actions; ties go to the lowest action index.
 
@@ -81,12 +89,12 @@ def value_iteration(
 ) -> Solution:
     """Synchronous value iteration; stops after the first sweep whose largest change is below ``threshold``."""
     values = np.zeros(model.n_states)
-    reward, continuing = masked(model.expected_reward, model.mask), model.continuing
+    reward, continuing = model.expected_reward, model.continuing
     shape = (model.n_states, model.n_actions)
     deltas = []
     converged = False
     for sweep in range(1, max_iterations + 1):
-        new_values = (reward + gamma * (continuing @ values).reshape(shape)).max(axis=1)
+        new_values = best_values(reward + gamma * (continuing @ values).reshape(shape), model.mask)
         delta = float(np.max(np.abs(new_values - values)))
         values = new_values
         deltas.append(delta)
@@ -211,7 +219,7 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
     steps = _horizon(model, horizon)
     shape = (model.n_states, model.n_actions)
     continuing = model.continuing
-    goal_entry, reward = masked(model.goal_entry, model.mask), masked(model.expected_reward, model.mask)
+    goal_entry, reward, mask = model.goal_entry, model.expected_reward, model.mask
     not_goal = ~model.goal
     success = np.zeros(model.n_states)
     returns = np.zeros(model.n_states)
@@ -219,9 +227,9 @@ def finite_horizon_optimum(model: TabularModel, horizon: int | None = None) -> E
     evaluated = 0
     while evaluated < steps:
         evaluated += 1
-        success = (goal_entry + (continuing @ (success * not_goal)).reshape(shape)).max(axis=1)
-        returns = (reward + (continuing @ returns).reshape(shape)).max(axis=1)
-        alive = (continuing @ alive).reshape(shape).max(axis=1)
+        success = best_values(goal_entry + (continuing @ (success * not_goal)).reshape(shape), mask)
+        returns = best_values(reward + (continuing @ returns).reshape(shape), mask)
+        alive = best_values((continuing @ alive).reshape(shape), mask)
         if model.start @ alive < NEGLIGIBLE_MASS:
             break
     return Evaluation(float(model.start @ success), float(model.start @ returns), evaluated)
@@ -247,7 +255,7 @@ def finite_horizon(
     for t in range(steps - 1, -1, -1):
         q_values = model.expected_reward + gamma * (model.continuing @ values[t + 1]).reshape(shape)
         policy[t] = greedy(q_values, model.mask)
-        values[t] = q_values[np.arange(model.n_states), policy[t]]
+        values[t] = best_values(q_values, model.mask)
     return FiniteHorizonSolution(values, policy)
 
 

@@ -24,6 +24,7 @@ def functions(request):
 
 # ----------------------------------------------------------------------------------------------- targets
 ROW, OTHER, EPSILON = np.array([1.0, 0.0, 0.0, 0.0]), np.array([3.0, 5.0, 0.0, 0.0]), 0.2
+ALL = np.ones(4, dtype=bool)  # no mask: every action allowed
 
 
 @pytest.mark.parametrize(
@@ -33,69 +34,72 @@ ROW, OTHER, EPSILON = np.array([1.0, 0.0, 0.0, 0.0]), np.array([3.0, 5.0, 0.0, 0
 def test_each_target_on_a_row_where_they_differ(functions, name, expected):
     # Next action 2 (value 0): SARSA takes it; Q-learning the max (1); Expected SARSA 0.8 * 1 + 0.2 * 1/4;
     # Double Q the other table's value (3) of this table's argmax (0), not the other's max (5).
-    assert getattr(functions, name)(ROW, OTHER, 2, EPSILON) == pytest.approx(expected, abs=1e-15)
+    assert getattr(functions, name)(ROW, OTHER, ALL, 2, EPSILON) == pytest.approx(expected, abs=1e-15)
 
 
 def test_bootstrap_dispatches_in_the_order_of_targets(functions):
     for target in core.TARGETS:
-        assert functions.bootstrap(target.index, ROW, OTHER, 2, EPSILON) == target.function.py_func(
-            ROW, OTHER, 2, EPSILON
+        assert functions.bootstrap(target.index, ROW, OTHER, ALL, 2, EPSILON) == target.function.py_func(
+            ROW, OTHER, ALL, 2, EPSILON
         )
 
 
 def test_one_tie_definition_for_every_greedy_choice(functions):
     big = 1e6
     almost = np.array([big, big * (1 + 1e-14), 0.0])  # equal up to rounding: tied, the lowest index wins
-    assert functions.greedy_action(almost) == 0
-    assert functions.double_q(almost, np.array([7.0, 8.0, 9.0]), 0, 0.0) == 7.0
-    assert functions.greedy_action(np.array([1e-14, 1e-13])) == 1  # relative, not absolute: small values differ
-    assert functions.greedy_action(np.array([0.0, -0.0, 0.0])) == 0
+    every = ALL[:3]
+    assert functions.greedy_action(almost, every) == 0
+    assert functions.double_q(almost, np.array([7.0, 8.0, 9.0]), every, 0, 0.0) == 7.0
+    assert functions.greedy_action(np.array([1e-14, 1e-13]), ALL[:2]) == 1  # relative, not absolute
+    assert functions.greedy_action(np.array([0.0, -0.0, 0.0]), every) == 0
     rng = np.random.default_rng(0)
-    picks = {functions.behaviour(almost, 0.0, rng) for _ in range(200)}
+    picks = {functions.behaviour(almost, every, 0.0, rng) for _ in range(200)}
     assert picks == {0, 1}
 
 
 def test_behaviour_draws_once_for_a_tie_and_not_at_all_without_one(functions):
     row = np.array([0.0, 2.0, 1.0, 2.0])
     rng, copy = np.random.default_rng(5), np.random.default_rng(5)
-    action = functions.behaviour(row, 0.1, rng)
+    action = functions.behaviour(row, ALL, 0.1, rng)
     u = copy.random()
     assert u >= 0.1 and action == (1 if copy.random() < 0.5 else 3)
     assert rng.random() == copy.random()  # the same number of draws
     single = np.array([0.0, 2.0, 1.0, 1.0])
     rng, copy = np.random.default_rng(6), np.random.default_rng(6)
     if copy.random() >= 0.1:
-        assert functions.behaviour(single, 0.1, rng) == 1
+        assert functions.behaviour(single, ALL, 0.1, rng) == 1
         assert rng.random() == copy.random()
 
 
 @pytest.mark.parametrize("terminated", [True, False])
 def test_td_update_bootstraps_unless_terminated(functions, terminated):
     learner = core.Q_LEARNING.learner(0.5)
-    tables = np.array([[[1.0, 0.0], [4.0, 2.0]]])
-    k, td = functions.td_update(learner, tables, 0, 1, 1.0, 1, terminated, -1, 0.0, 0.5, np.random.default_rng(0))
+    tables, mask = np.array([[[1.0, 0.0], [4.0, 2.0]]]), np.ones((2, 2), dtype=bool)
+    rng = np.random.default_rng(0)
+    k, td = functions.td_update(learner, tables, mask, 0, 1, 1.0, 1, terminated, -1, 0.0, 0.5, rng)
     target = 1.0 if terminated else 1.0 + 0.5 * 4.0
     assert k == 0 and td == target and tables[0, 0, 1] == 0.5 * target
 
 
 def test_double_q_updates_the_coin_s_table_from_the_other(functions):
-    learner = core.DOUBLE_Q.learner(1.0)
+    learner, mask, rng = core.DOUBLE_Q.learner(1.0), np.ones((2, 2), dtype=bool), np.random.default_rng
     for seed in range(8):
         tables = np.array([[[0.0, 0.0], [1.0, 0.0]], [[0.0, 0.0], [0.0, 3.0]]])
         coin = np.random.default_rng(seed).random() >= 0.5
-        k, _ = functions.td_update(learner, tables, 0, 0, 0.0, 1, False, -1, 0.0, 1.0, np.random.default_rng(seed))
+        k, _ = functions.td_update(learner, tables, mask, 0, 0, 0.0, 1, False, -1, 0.0, 1.0, rng(seed))
         assert k == int(coin)
         # Table 0 picks action 0 in state 1 and table 1 values it at 0; table 1 picks 1, table 0 values it at 0.
         assert tables[k, 0, 0] == 0.0 and tables[1 - k, 0, 0] == 0.0
         tables[:, 1] = [[1.0, 0.0], [2.0, 3.0]]
-        k, _ = functions.td_update(learner, tables, 0, 0, 0.0, 1, False, -1, 0.0, 1.0, np.random.default_rng(seed))
+        k, _ = functions.td_update(learner, tables, mask, 0, 0, 0.0, 1, False, -1, 0.0, 1.0, rng(seed))
         assert tables[k, 0, 0] == (2.0 if k == 0 else 0.0)
 
 
 def test_sarsa_draws_its_next_action_before_the_update_and_the_others_do_not(functions):
     tables = np.zeros((1, 2, 3))
     for target in core.TARGETS:
-        action = functions.next_action(target.learner(0.9), tables, 1, 1.0, np.random.default_rng(0), np.zeros(3))
+        mask, rng = np.ones((2, 3), dtype=bool), np.random.default_rng(0)
+        action = functions.next_action(target.learner(0.9), tables, mask, 1, 1.0, rng, np.zeros(3))
         assert (action >= 0) == target.uses_next_action
 
 
@@ -111,30 +115,40 @@ def test_schedules(functions):
 
 
 # ----------------------------------------------------------------------------------------------- reference loop
-def reference(name, world, steps, seed, alpha=0.5, gamma=0.9, eps=(1.0, 0.05, 0.97)):
+def reference(name, world, steps, seed, alpha=0.5, gamma=0.9, eps=(1.0, 0.05, 0.97), mask=None):
     """Tabular TD control in plain NumPy, independent of rltab's code but for the seeding of its streams: the
-    tables after every transition."""
+    tables after every transition. With ``mask`` (S, A), every choice and target is over the allowed actions; a
+    state with none is worth 0 and never acted in."""
     rng = core.generators(seed)[0]
     initial, final, decay = eps
     q = np.zeros((2 if name == "double_q" else 1, world.n_states, world.n_actions))
+    allowed = np.ones((world.n_states, world.n_actions), dtype=bool) if mask is None else np.asarray(mask)
 
-    def greedy_ties(row):
-        return np.flatnonzero(row >= row.max() - TIE * abs(row.max()))
+    def greedy_ties(row, s):
+        ok = np.flatnonzero(allowed[s])
+        best = row[ok].max()
+        return ok[row[ok] >= best - TIE * abs(best)]
 
     def act(s, epsilon):
+        ok = np.flatnonzero(allowed[s])
+        if not len(ok):
+            return -1
         if rng.random() < epsilon:
-            return min(int(rng.random() * world.n_actions), world.n_actions - 1)
-        ties = greedy_ties(q[:, s].sum(axis=0))
+            return ok[min(int(rng.random() * len(ok)), len(ok) - 1)]
+        ties = greedy_ties(q[:, s].sum(axis=0), s)
         return ties[0] if len(ties) == 1 else ties[min(int(rng.random() * len(ties)), len(ties) - 1)]
 
-    def value(q_next, q_other, a2, epsilon):
+    def value(q_next, q_other, a2, epsilon, s2):
+        ok = np.flatnonzero(allowed[s2])
+        if not len(ok):
+            return 0.0
         if name == "q_learning":
-            return q_next.max()
+            return q_next[ok].max()
         if name == "sarsa":
             return q_next[a2]
         if name == "expected_sarsa":
-            return (1 - epsilon) * q_next.max() + epsilon * q_next.sum() / len(q_next)
-        return q_other[greedy_ties(q_next)[0]]
+            return (1 - epsilon) * q_next[ok].max() + epsilon * q_next[ok].sum() / len(ok)
+        return q_other[greedy_ties(q_next, s2)[0]]
 
     epsilon, s, a, snapshots = initial, world.reset(), -1, []
     for _ in range(steps):
@@ -142,7 +156,8 @@ def reference(name, world, steps, seed, alpha=0.5, gamma=0.9, eps=(1.0, 0.05, 0.
         s2, r, terminated, truncated = world.step(s, a)
         a2 = act(s2, epsilon) if name == "sarsa" else -1
         k = int(rng.random() >= 0.5) if name == "double_q" else 0
-        target = r if terminated else r + gamma * value(q[k, s2], q[1 - k if len(q) == 2 else 0, s2], a2, epsilon)
+        other = q[1 - k if len(q) == 2 else 0, s2]
+        target = r if terminated else r + gamma * value(q[k, s2], other, a2, epsilon, s2)
         q[k, s, a] += alpha * (target - q[k, s, a])
         snapshots.append(q.copy())
         if terminated or truncated:
@@ -209,9 +224,22 @@ def slippery():
     return gym.make("FrozenLake-v1", max_episode_steps=12, reward_schedule=(1.0, -1.0, -0.05))
 
 
-def make(cls, engine, seed=3):
+def masked_mdp():
+    """A random MDP whose states allow different actions (masked ones are no-ops in rltab/MDP-v0, which would
+    change nothing if taken: the tables show whether they are); state 5 is terminal and allows none."""
+    rng = np.random.default_rng(7)
+    P = rng.random((4, 6, 6)) * (rng.random((4, 6, 6)) < 0.6) + 0.05 * (np.arange(6) == 5)
+    P /= P.sum(axis=2, keepdims=True)
+    mask = rng.random((6, 4)) < 0.5
+    mask[np.arange(6), rng.integers(0, 4, 6)] = True
+    mask[5] = False
+    env = gym.make("rltab/MDP-v0", P=P, R=rng.normal(size=(4, 6, 6)), terminal=[5], mask=mask, time_limit=12)
+    return env, mask
+
+
+def make(cls, engine, seed=3, env=None):
     return cls(
-        "TabularPolicy", slippery(), seed=seed, engine=engine, learning_rate=0.5, gamma=0.9,
+        "TabularPolicy", env or slippery(), seed=seed, engine=engine, learning_rate=0.5, gamma=0.9,
         exploration_initial_eps=1.0, exploration_final_eps=0.05, exploration_decay=0.97,
     )  # fmt: skip
 
@@ -239,6 +267,26 @@ def test_compiled_engine_follows_the_reference_transition_by_transition(cls):
     whole = make(cls, "compiled")
     whole.learn(2000)
     assert np.array_equal(whole.q_tables, expected[-1])
+
+
+@pytest.mark.parametrize("cls", ALGOS)
+@pytest.mark.parametrize("engine", ["python", "compiled"])
+def test_both_engines_follow_the_reference_on_a_masked_mdp(cls, engine):
+    env, mask = masked_mdp()
+    world = EnvWorld(masked_mdp()[0], seed=3) if engine == "python" else ModelWorld(masked_mdp()[0], seed=3)
+    expected = reference(cls.target.name, world, 600, seed=3, mask=mask)
+    assert len({snapshot.tobytes() for snapshot in expected}) > 400  # nearly every step changes a table
+    assert not np.concatenate(expected)[:, ~mask].any() and expected[-1].any(axis=0)[mask].all()  # allowed pairs learn
+    model = make(cls, engine, env=env)
+    snapshots = Snapshots()
+    if engine == "python":
+        model.learn(600, callback=snapshots)
+    else:  # one transition per learn call, as above
+        for _ in range(600):
+            model.learn(1, reset_num_timesteps=False, callback=snapshots)
+    for step, (got, want) in enumerate(zip(snapshots.tables, expected, strict=True)):
+        assert np.array_equal(got, want), f"diverged at transition {step + 1}"
+    assert mask[np.arange(5), model.greedy_policy()[:5]].all()
 
 
 @pytest.mark.parametrize("cls", ALGOS)
@@ -316,7 +364,7 @@ def test_planning_greedy_uses_the_same_ties():
     rows = np.array(
         [[1e6, 1e6 * (1 + 1e-14), 0.0], [1e-14, 1e-13, 0.0], [0.0, -0.0, 0.0], [-5.0, -5.0 * (1 - 1e-14), -6]]
     )
-    assert greedy(rows).tolist() == [core.greedy_action(row) for row in rows] == [0, 1, 0, 0]
+    assert greedy(rows).tolist() == [core.greedy_action(row, ALL[:3]) for row in rows] == [0, 1, 0, 0]
 
 
 @pytest.mark.parametrize("engine", ["python", "compiled"])

@@ -180,7 +180,7 @@ def test_planning_respects_the_mask():
 
 def test_taxi_mask_on_request_leaves_taxis_optimum_unchanged():
     env = gym.make("Taxi-v4")
-    plain, masked = from_env(env), from_env(env, action_mask=True)
+    plain, masked = from_env(env), from_env(env, action_mask="info")
     assert plain.mask is None and masked.mask.shape == (500, 6)
     state, info = env.reset(seed=3)
     assert masked.mask[state].tolist() == info["action_mask"].astype(bool).tolist()

@@ -31,7 +31,7 @@ from rltab.engine import core
 from rltab.engine.compiled import why_not_simulable
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.errors import RltabError
-from rltab.model import TabularModel, check_tabular, from_env, no_model_reason
+from rltab.model import MASK_SOURCES, TabularModel, check_tabular, from_env, no_model_reason
 from rltab.spaces import StateIndex, batch_size, index_from_state, is_single, make_index, needs_index
 
 Engine = Literal["auto", "python", "compiled"]
@@ -53,6 +53,10 @@ class TabularAlgorithm(BaseAlgorithm):
     :param engine: ``"auto"``, ``"python"`` or ``"compiled"``
     :param chunk_episodes: compiled engine: episodes between callback calls
     :param max_states: rows of the table for observations indexed as they are seen (``rltab.spaces``)
+    :param action_mask: which actions each state allows (``rltab.model.MASK_SOURCES``): ``"auto"``, the env's
+        own mask (``rltab/MDP-v0``'s); ``"info"``, also that of envs reporting ``info["action_mask"]`` (read per
+        state from ``unwrapped.action_mask`` where there is a ``P`` table, else from each step's info, which
+        only the python engine sees); ``"none"``, every action. Acting, the TD targets and ``predict`` use it.
 
     Observations that are not ``Discrete(n)`` states (tuples, dicts, images, ...) are turned into table rows by a
     ``StateIndex`` (``state_index``), saved with the model; an observation never seen acts as on an all-zero row.
@@ -80,6 +84,7 @@ class TabularAlgorithm(BaseAlgorithm):
         engine: Engine = "auto",
         chunk_episodes: int = 100,
         max_states: int = MAX_STATES,
+        action_mask: str = "auto",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -103,6 +108,8 @@ class TabularAlgorithm(BaseAlgorithm):
             raise ValueError(f"exploration_decay must be in (0, 1], got {exploration_decay}")
         if chunk_episodes < 1:
             raise ValueError(f"chunk_episodes must be at least 1, got {chunk_episodes}")
+        if action_mask not in MASK_SOURCES:
+            raise ValueError(f"action_mask must be one of {', '.join(map(repr, MASK_SOURCES))}, got {action_mask!r}")
         super().__init__(
             policy,
             env,
@@ -125,6 +132,9 @@ class TabularAlgorithm(BaseAlgorithm):
         self.engine = engine
         self.chunk_episodes = chunk_episodes
         self.max_states = max_states
+        self.action_mask = action_mask
+        self.reported_masks: list[list[int]] | None = None  # the masks of ``info["action_mask"]`` as saved
+        self._reported_mask: np.ndarray | None = None
         self.state_index: StateIndex | None = getattr(self.env, "index", None) if self.env is not None else None
         self.index_state: dict[str, Any] | None = None  # the index as saved (``save``)
         self.engine_used: str | None = None
@@ -203,6 +213,11 @@ class TabularAlgorithm(BaseAlgorithm):
         ).to(self.device)
         if getattr(self, "state_index", None) is not None and isinstance(self.env, TabularVecEnv):
             self.env.index = self.state_index  # after load: the env grows the index the table was saved with
+        if self.action_mask == "info":
+            self._reported_mask = np.ones(self.q_tables.shape[1:], dtype=bool)
+            for row, *allowed in self.reported_masks or ():  # after load: [row, allowed actions...] per entry
+                self._reported_mask[row] = False
+                self._reported_mask[row, allowed] = True
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """Seed SB3's generators, the env and rltab's own generator (behaviour policy and simulation)."""
@@ -218,12 +233,18 @@ class TabularAlgorithm(BaseAlgorithm):
     def _excluded_save_params(self) -> list[str]:
         # The running episodes belong to the env they ran in, which is not saved.
         # The state index is saved as plain JSON (``index_state``), never pickled.
-        transient = ["_tabular_model", "_env_state", "_env_state_engine", "episode_history", "state_index"]
+        transient = [
+            "_tabular_model", "_env_state", "_env_state_engine", "episode_history", "state_index", "_reported_mask"
+        ]  # fmt: skip
         return [*super()._excluded_save_params(), *transient]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         """SB3's ``save``, with the state index as plain data that ``load`` rebuilds."""
         self.index_state = self.state_index.state() if self.state_index is not None else None
+        reported = self._reported_mask
+        if reported is not None:  # plain JSON: each row some action is masked in, with its allowed actions
+            rows = np.flatnonzero(~reported.all(axis=1))
+            self.reported_masks = [[int(row), *np.flatnonzero(reported[row]).tolist()] for row in rows]
         super().save(path, exclude, include)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
@@ -245,8 +266,18 @@ class TabularAlgorithm(BaseAlgorithm):
         return self.q_tables.mean(axis=0)
 
     def greedy_policy(self) -> np.ndarray:
-        """The greedy action per state, ties to the lowest index."""
-        return planning.greedy(self.q_tables.sum(axis=0))
+        """The greedy action per state over its allowed actions, ties to the lowest index."""
+        return planning.greedy(self.q_tables.sum(axis=0), self.allowed_actions())
+
+    def allowed_actions(self) -> np.ndarray | None:
+        """The actions each state allows, shape (S, A), as ``action_mask`` says: the model's mask or, for an env
+        without a model, the masks it reported in ``info["action_mask"]`` so far; None: every action."""
+        if self.action_mask == "none":
+            return None
+        model = self.tabular_model
+        if model is not None:
+            return model.mask
+        return self._reported_mask
 
     @property
     def tabular_model(self) -> TabularModel | None:
@@ -257,12 +288,12 @@ class TabularAlgorithm(BaseAlgorithm):
         if self._tabular_model is None and self.env is not None:
             first = self.env.envs[0] if hasattr(self.env, "envs") else None
             if first is not None and isinstance(getattr(first.unwrapped, "P", None), dict):
-                self._tabular_model = from_env(first)
+                self._tabular_model = from_env(first, action_mask=self.action_mask)
         elif self._tabular_model is None and self.env_spec is not None:
             spec = self.env_spec
             env = gym.make(spec["id"], max_episode_steps=spec["max_episode_steps"], **spec["kwargs"])
             if isinstance(getattr(env.unwrapped, "P", None), dict):
-                self._tabular_model = from_env(env)
+                self._tabular_model = from_env(env, action_mask=self.action_mask)
             env.close()
         return self._tabular_model
 
@@ -283,6 +314,7 @@ class TabularAlgorithm(BaseAlgorithm):
         if self.state_index is not None:
             return self._predict_indexed(observation, deterministic), state
         if deterministic:
+            self.policy.action_mask = self.allowed_actions()
             return self.policy.predict(observation, state, episode_start, deterministic=True)
         states = np.asarray(observation, dtype=np.int64)
         actions = self._behaviour_actions(states.reshape(-1))
@@ -290,15 +322,16 @@ class TabularAlgorithm(BaseAlgorithm):
 
     def _behaviour_actions(self, states: np.ndarray) -> np.ndarray:
         """The behaviour policy's actions in these rows (-1: a state never seen, an all-zero row)."""
-        tables, epsilon, rng = self.q_tables, self.exploration_rate, self._predict_rng
+        tables, epsilon, rng, mask = self.q_tables, self.exploration_rate, self._predict_rng, self.allowed_actions()
         n_actions = tables.shape[2]
-        row, actions = [0.0] * n_actions, []
+        row, actions, every = [0.0] * n_actions, [], [True] * n_actions
         for s in states.tolist():
             if s >= 0:
                 core.PYTHON.acting_row(tables, s, row)
             else:
                 row = [0.0] * n_actions
-            actions.append(core.PYTHON.behaviour(row, epsilon, rng))
+            allowed = mask[s] if mask is not None and s >= 0 else every
+            actions.append(core.PYTHON.behaviour(row, allowed, epsilon, rng))
         return np.array(actions)
 
     def _predict_indexed(self, observation: Any, deterministic: bool) -> np.ndarray:
@@ -310,7 +343,8 @@ class TabularAlgorithm(BaseAlgorithm):
         else:
             rows = index.lookup(observation, batch_size(index.space, observation))
         if deterministic:
-            actions = planning.greedy(self.q_tables.sum(axis=0)[np.maximum(rows, 0)])
+            mask, known = self.allowed_actions(), np.maximum(rows, 0)
+            actions = planning.greedy(self.q_tables.sum(axis=0)[known], mask[known] if mask is not None else None)
             actions[rows < 0] = 0
         else:
             actions = self._behaviour_actions(rows)

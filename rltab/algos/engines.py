@@ -16,6 +16,7 @@ from rltab.algos.progress import is_empty
 from rltab.engine.compiled import ChunkInterrupted, ChunkResult, Dynamics, run_chunk
 from rltab.engine.core import PYTHON as core
 from rltab.engine.core import EnvState
+from rltab.errors import RltabError
 
 if TYPE_CHECKING:
     from rltab.algos.base import TabularAlgorithm
@@ -44,6 +45,10 @@ class PythonEngine:
         n_envs = env.num_envs
         tables = model.q_tables
         lists, scratch = tables.tolist(), [0.0] * tables.shape[2]
+        allowed = model.allowed_actions()
+        mask = allowed.tolist() if allowed is not None else [[True] * tables.shape[2]] * tables.shape[1]
+        # Without a model, the masks an env reports in info["action_mask"] are taken in as its states are seen.
+        reported = model._reported_mask if allowed is model._reported_mask else None
         learner, exploration, clock = model.target.learner(model.gamma), model.exploration_schedule, model._clock()
         rng, history = model._rng, model.episode_history
         behaviour, acting_row, next_action, td_update = (
@@ -55,6 +60,9 @@ class PythonEngine:
         record_step, finish_episode = core.record_step, core.finish_episode
         goal = model.goal_states()
         obs, pending = state.obs, state.next_actions
+        if reported is not None:
+            for i in range(n_envs):
+                self._report(reported, mask, obs[i], env.reset_infos[i])
         epsilon = model.exploration_rate
         constant_rate = model.constant_learning_rate()
         alpha = constant_rate
@@ -66,7 +74,9 @@ class PythonEngine:
                 for i, a in enumerate(actions):
                     if a < 0:
                         acting_row(lists, obs[i], scratch)
-                        actions[i] = behaviour(scratch, epsilon, rng)
+                        actions[i] = behaviour(scratch, mask[obs[i]], epsilon, rng)
+                        if actions[i] < 0:
+                            raise RltabError(f"no action is allowed in state {obs[i]}, where an episode is running")
                 new_obs, rewards, dones, infos = env.step(actions)
                 model.num_timesteps += n_envs
                 if constant_rate is None:
@@ -81,8 +91,12 @@ class PythonEngine:
                         terminated = not infos[i].get("TimeLimit.truncated", False)
                     else:
                         s2, terminated = next_states[i], False
-                    a2 = next_action(learner, lists, s2, epsilon, rng, scratch)
-                    k, td = td_update(learner, lists, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
+                    if reported is not None:
+                        self._report(reported, mask, s2, infos[i])
+                        if done_list[i]:
+                            self._report(reported, mask, next_states[i], env.reset_infos[i])
+                    a2 = next_action(learner, lists, mask, s2, epsilon, rng, scratch)
+                    k, td = td_update(learner, lists, mask, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                     tables[k, s, a] = lists[k][s][a]
                     record_step(state, i, r, td, goal is not None and goal[s2])
                     if done_list[i]:
@@ -121,6 +135,14 @@ class PythonEngine:
         # Keep the running episodes so the next learn call continues them.
         for field, values in zip(arrays, state):
             field[:] = values
+
+    @staticmethod
+    def _report(reported: np.ndarray, mask: list, state: int, info: dict) -> None:
+        """Take in the allowed actions ``info["action_mask"]`` reports for ``state``, if it reports any."""
+        row = info.get("action_mask")
+        if row is not None:
+            reported[state] = np.asarray(row, dtype=bool)
+            mask[state] = reported[state].tolist()
 
 
 class CompiledEngine:

@@ -34,6 +34,7 @@ class TabularPolicy(BasePolicy):
         self.initial_value = initial_value
         shape = (n_tables, int(observation_space.n), int(action_space.n))
         self.q_table = nn.Parameter(th.full(shape, float(initial_value), dtype=th.float64), requires_grad=False)
+        self.action_mask: np.ndarray | None = None  # (S, A) allowed actions, set by the algorithm; None: all
 
     @property
     def numpy_tables(self) -> np.ndarray:
@@ -49,6 +50,8 @@ class TabularPolicy(BasePolicy):
         return self._predict(obs, deterministic)
 
     def _predict(self, observation: th.Tensor, deterministic: bool = True) -> th.Tensor:
-        """Greedy actions for a batch of integer states; ties to the lowest index, as ``planning.greedy``."""
+        """Greedy actions for a batch of integer states over their allowed actions; ties to the lowest index, as
+        ``planning.greedy``."""
         states = observation.long().reshape(-1).cpu().numpy()
-        return th.as_tensor(planning.greedy(self.numpy_tables.sum(axis=0)[states]), device=observation.device)
+        mask = self.action_mask[states] if self.action_mask is not None else None
+        return th.as_tensor(planning.greedy(self.numpy_tables.sum(axis=0)[states], mask), device=observation.device)

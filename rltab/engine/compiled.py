@@ -100,6 +100,7 @@ class Dynamics(NamedTuple):
     terminated: np.ndarray
     start_cdf: np.ndarray
     goal: np.ndarray  # (S,) bool
+    allowed: np.ndarray  # (S, A) bool: the actions the agent may take (all True where the model has no mask)
     n_actions: int
     time_limit: int  # 0: none
 
@@ -116,6 +117,7 @@ class Dynamics(NamedTuple):
             model.terminated.astype(np.bool_),
             start_cdf,
             model.goal.astype(np.bool_),
+            np.ascontiguousarray(model.allowed, dtype=np.bool_),
             model.n_actions,
             int(model.time_limit or 0),
         )
@@ -221,12 +223,12 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
                 for i in range(n_envs):
                     if local.next_actions[i] < 0:
                         acting_row(tables, local.obs[i], scratch)
-                        local.next_actions[i] = behaviour(scratch, epsilon, rng)
+                        local.next_actions[i] = behaviour(scratch, dynamics.allowed[local.obs[i]], epsilon, rng)
             for i in range(local.cursor[0], n_envs):
                 s, a = local.obs[i], local.next_actions[i]
                 s2, r, terminated = sample_transition(dynamics, s, a, env_rng)
-                a2 = next_action(learner, tables, s2, epsilon, rng, scratch)
-                _, td = td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
+                a2 = next_action(learner, tables, dynamics.allowed, s2, epsilon, rng, scratch)
+                _, td = td_update(learner, tables, dynamics.allowed, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                 record_step(local, i, r, td, dynamics.goal[s2])
                 steps += 1
                 if terminated or (dynamics.time_limit > 0 and local.steps[i] >= dynamics.time_limit):
@@ -320,7 +322,7 @@ def load_kernel(target: TDTarget = Q_LEARNING) -> None:
     """Load (or, on first use after installing, compile) ``target``'s kernel now, so later timings measure
     training only."""
     one, offsets, zero, no = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_)
-    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, 1, 0)
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, np.ones((1, 1), bool), 1, 0)
     run_chunk(target.learner(0.0), np.zeros((target.n_tables, 1, 1)), 0.0, 0.0, dynamics,
               Exploration.of(1.0, 0.0, 1.0, None),
               Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), *generators(0)[:2], 0, 0)  # fmt: skip

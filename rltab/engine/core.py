@@ -9,6 +9,10 @@ indexed ``tables[t][s][a]`` so the python engine can hand in nested lists, which
 One definition of a greedy tie serves every greedy choice (``tie_floor``): the behaviour policy breaks ties
 uniformly at random, ``greedy_action`` (Double Q-learning's argmax, and ``planning.greedy`` behind ``predict``)
 takes the lowest tied index.
+
+Every choice and every target is over the allowed actions of a state: ``allowed`` is that state's row of a
+boolean (S, A) mask (all True where the env has none, which gives exactly the unmasked arithmetic and draws). A
+state with no allowed action is never acted in (the behaviour policy returns -1 there) and is worth 0.
 """
 
 from __future__ import annotations
@@ -110,117 +114,137 @@ def acting_row(tables, s, row):
 
 
 @njit(cache=True, inline="always")
-def greedy_action(row):
-    """The greedy action of one row of values, ties to the lowest index."""
-    best = row[0]
-    for a in range(1, len(row)):
-        if row[a] > best:
-            best = row[a]
-    floor = tie_floor(best)
+def allowed_max(row, allowed):
+    """The largest value of ``row`` over the allowed actions, and how many actions are allowed (-inf, 0: none)."""
+    best, count = -np.inf, 0
     for a in range(len(row)):
-        if row[a] >= floor:
-            return a
-    return 0
+        if allowed[a]:
+            count += 1
+            if row[a] > best:
+                best = row[a]
+    return best, count
 
 
 @njit(cache=True, inline="always")
-def behaviour(row, epsilon, rng):
-    """Epsilon-greedy on one row of action values (see ``acting_row``): a uniform action with probability epsilon,
-    else a greedy action, ties broken uniformly at random (one draw, only when there is a tie)."""
-    n_actions = len(row)
+def greedy_action(row, allowed):
+    """The greedy action of one row of values over the allowed actions, ties to the lowest index; -1: none allowed."""
+    best, count = allowed_max(row, allowed)
+    if count == 0:
+        return -1
+    floor = tie_floor(best)
+    for a in range(len(row)):
+        if allowed[a] and row[a] >= floor:
+            return a
+    return -1
+
+
+@njit(cache=True, inline="always")
+def nth_allowed(allowed, pick, floor, row):
+    """The ``pick``-th (from 0) allowed action whose value is at least ``floor`` (-inf: any allowed action)."""
+    for a in range(len(row)):
+        if allowed[a] and row[a] >= floor:
+            if pick == 0:
+                return a
+            pick -= 1
+    return len(row) - 1
+
+
+@njit(cache=True, inline="always")
+def behaviour(row, allowed, epsilon, rng):
+    """Epsilon-greedy on one row of action values (see ``acting_row``) over the allowed actions: a uniform allowed
+    action with probability epsilon, else a greedy one, ties broken uniformly at random (one draw, only when there
+    is a tie). -1, without a draw, where no action is allowed."""
+    best, count = allowed_max(row, allowed)
+    if count == 0:
+        return -1
     if rng.random() < epsilon:
-        return min(int(rng.random() * n_actions), n_actions - 1)
-    best = row[0]
-    for a in range(1, n_actions):
-        if row[a] > best:
-            best = row[a]
+        return nth_allowed(allowed, min(int(rng.random() * count), count - 1), -np.inf, row)
     floor = tie_floor(best)
     ties, first = 0, 0
-    for a in range(n_actions):
-        if row[a] >= floor:
+    for a in range(len(row)):
+        if allowed[a] and row[a] >= floor:
             if ties == 0:
                 first = a
             ties += 1
     if ties == 1:
         return first
-    pick = min(int(rng.random() * ties), ties - 1)
-    for a in range(n_actions):
-        if row[a] >= floor:
-            if pick == 0:
-                return a
-            pick -= 1
-    return n_actions - 1
+    return nth_allowed(allowed, min(int(rng.random() * ties), ties - 1), floor, row)
 
 
 # ----------------------------------------------------------------------------------------------- TD targets
 # Each returns the value bootstrapped from the next state: ``q_next`` is the next state's row of the table being
 # updated, ``q_other`` the same row of the other table (Double Q-learning; the same row for the others),
-# ``next_action`` the behaviour policy's action in the next state, ``epsilon`` the exploration rate.
+# ``allowed`` the next state's allowed actions, ``next_action`` the behaviour policy's action in the next state
+# (-1: none allowed), ``epsilon`` the exploration rate. A next state with no allowed action is worth 0.
 
 
 @njit(cache=True, inline="always")
-def q_learning(q_next, q_other, next_action, epsilon):
-    """Off-policy control: the greedy value max_a Q(s', a)."""
-    best = q_next[0]
-    for a in range(1, len(q_next)):
-        if q_next[a] > best:
-            best = q_next[a]
-    return best
+def q_learning(q_next, q_other, allowed, next_action, epsilon):
+    """Off-policy control: the greedy value max_a Q(s', a) over the allowed actions."""
+    best, count = allowed_max(q_next, allowed)
+    return best if count else 0.0
 
 
 @njit(cache=True, inline="always")
-def sarsa(q_next, q_other, next_action, epsilon):
+def sarsa(q_next, q_other, allowed, next_action, epsilon):
     """On-policy control: the value of the action the behaviour policy takes next, Q(s', a')."""
-    return q_next[next_action]
+    return q_next[next_action] if next_action >= 0 else 0.0
 
 
 @njit(cache=True, inline="always")
-def expected_sarsa(q_next, q_other, next_action, epsilon):
-    """The expectation of Q(s', .) under the epsilon-greedy behaviour policy."""
-    best = q_next[0]
-    total = 0.0
+def expected_sarsa(q_next, q_other, allowed, next_action, epsilon):
+    """The expectation of Q(s', .) under the epsilon-greedy behaviour policy, epsilon spread over the allowed
+    actions."""
+    best, count, total = -np.inf, 0, 0.0
     for a in range(len(q_next)):
-        total += q_next[a]
-        if q_next[a] > best:
-            best = q_next[a]
-    return (1.0 - epsilon) * best + epsilon * total / len(q_next)
+        if allowed[a]:
+            count += 1
+            total += q_next[a]
+            if q_next[a] > best:
+                best = q_next[a]
+    if count == 0:
+        return 0.0
+    return (1.0 - epsilon) * best + epsilon * total / count
 
 
 @njit(cache=True, inline="always")
-def double_q(q_next, q_other, next_action, epsilon):
-    """Double Q-learning: the updated table picks argmax_a Q_A(s', a), the other table evaluates it."""
-    return q_other[greedy_action(q_next)]
+def double_q(q_next, q_other, allowed, next_action, epsilon):
+    """Double Q-learning: the updated table picks argmax_a Q_A(s', a) over the allowed actions, the other table
+    evaluates it."""
+    best = greedy_action(q_next, allowed)
+    return q_other[best] if best >= 0 else 0.0
 
 
 @njit(cache=True, inline="always")
-def bootstrap(target_id, q_next, q_other, next_action, epsilon):
+def bootstrap(target_id, q_next, q_other, allowed, next_action, epsilon):
     """``TARGETS[target_id].function``, dispatched on a literal so compiled code can call it."""
     if target_id == 0:
-        return q_learning(q_next, q_other, next_action, epsilon)
+        return q_learning(q_next, q_other, allowed, next_action, epsilon)
     if target_id == 1:
-        return sarsa(q_next, q_other, next_action, epsilon)
+        return sarsa(q_next, q_other, allowed, next_action, epsilon)
     if target_id == 2:
-        return expected_sarsa(q_next, q_other, next_action, epsilon)
-    return double_q(q_next, q_other, next_action, epsilon)
+        return expected_sarsa(q_next, q_other, allowed, next_action, epsilon)
+    return double_q(q_next, q_other, allowed, next_action, epsilon)
 
 
 # ----------------------------------------------------------------------------------------------- the update
 @njit(cache=True, inline="always")
-def next_action(learner, tables, s2, epsilon, rng, scratch):
+def next_action(learner, tables, mask, s2, epsilon, rng, scratch):
     """The action to take in ``s2``, when the target needs it before the update (SARSA); else -1: the next step
     draws it from the updated table."""
     if learner.uses_next_action:
         acting_row(tables, s2, scratch)
-        return behaviour(scratch, epsilon, rng)
+        return behaviour(scratch, mask[s2], epsilon, rng)
     return -1
 
 
 @njit(cache=True, inline="always")
-def td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng):
+def td_update(learner, tables, mask, s, a, r, s2, terminated, a2, epsilon, alpha, rng):
     """One TD update of Q(s, a) after the transition (s, a, r, s2); returns the updated table's index and |delta|.
 
     No bootstrap when the episode terminated; on truncation the caller passes the true last state as ``s2`` with
-    ``terminated`` false. Double Q-learning updates one table, chosen by a fair coin, from the other's value.
+    ``terminated`` false. ``mask`` holds the allowed actions per state (the target is over ``mask[s2]``). Double
+    Q-learning updates one table, chosen by a fair coin, from the other's value.
     """
     updated, other = 0, 0
     if learner.n_tables == 2:
@@ -229,7 +253,9 @@ def td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
         other = 1 - updated
     target = r
     if not terminated:
-        target += learner.gamma * bootstrap(learner.target_id, tables[updated][s2], tables[other][s2], a2, epsilon)
+        target += learner.gamma * bootstrap(
+            learner.target_id, tables[updated][s2], tables[other][s2], mask[s2], a2, epsilon
+        )
     row = tables[updated][s]
     delta = target - row[a]
     row[a] += alpha * delta

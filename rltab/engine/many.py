@@ -106,9 +106,9 @@ def train_many(
             epsilon, done, total = chunk.epsilon, done + chunk.episodes, total + chunk.steps
             returns.append(chunk.returns)
             while len(policies) < len(checkpoints) and done >= checkpoints[len(policies)]:
-                policies.append(planning.greedy(tables[index].sum(axis=0)))
+                policies.append(planning.greedy(tables[index].sum(axis=0), model.mask))
         # A step budget can end training before the last checkpoints: they show the final policy.
-        policies += [planning.greedy(tables[index].sum(axis=0))] * (len(checkpoints) - len(policies))
+        policies += [planning.greedy(tables[index].sum(axis=0), model.mask)] * (len(checkpoints) - len(policies))
         return total, np.concatenate(returns) if returns else np.zeros(0), policies
 
     begin = time.perf_counter()
@@ -142,7 +142,7 @@ def judge(
     """Judge trained seeds exactly: the final greedy policies and those ``taken`` (seeds, checkpoints, S) at each
     checkpoint, in one batch (learned policies repeat a lot: each distinct one is evaluated once)."""
     stacked = np.stack(tables)
-    policies = planning.greedy(stacked.sum(axis=1))
+    policies = planning.greedy(stacked.sum(axis=1), model.mask)
     horizon = model.time_limit or config.eval.horizon
     cache: dict[bytes, tuple[float, float]] = {}
     exact = planning.evaluate_many_exact(model, policies, horizon, cache)

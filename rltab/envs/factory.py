@@ -140,7 +140,7 @@ def make_model(
         env.close()
         raise
     try:
-        model = from_env(env, config.id)
+        model = from_env(env, config.id, config.action_mask)
     except RltabError as exc:
         env.close()
         raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None

@@ -9,7 +9,8 @@ Registered as ``rltab/MDP-v0``, whose kwargs take either ``file: path/to/mdp.npz
 optional ``start``, ``terminal``, ``mask``) or the arrays inline as nested lists.
 
 A masked-out action is a no-op: the state stays, the reward is 0, and the rows of ``P`` for it are ignored
-(they may be all zeros). ``info["action_mask"]`` reports the current state's allowed actions.
+(they may be all zeros). A terminal state may allow no action at all. ``info["action_mask"]`` reports the
+current state's allowed actions.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def check_arrays(
     if P.ndim != 3 or P.shape[1] != P.shape[2] or 0 in P.shape:
         raise ValueError(f"P has shape {P.shape}; expected (A, S, S) with A, S >= 1")
     n_actions, n_states, _ = P.shape
+    ends = _terminal(terminal, n_states)
     mask_array = None
     if mask is not None:
         raw = _finite("mask", mask)
@@ -65,9 +67,10 @@ def check_arrays(
             where = _where("mask", tuple(bad[0]))
             raise ValueError(f"mask must hold 0/1 or booleans; {where} is {float(raw[tuple(bad[0])])!r}")
         mask_array = raw.astype(bool)
-        empty = np.flatnonzero(~mask_array.any(axis=1))
+        empty = np.flatnonzero(~mask_array.any(axis=1) & ~ends)
         if len(empty):
-            raise ValueError(f"mask allows no action in state {int(empty[0])} (mask[{int(empty[0])}] is all 0)")
+            state = int(empty[0])
+            raise ValueError(f"mask allows no action in state {state} (mask[{state}] is all 0), which is not terminal")
     checked = np.ones((n_actions, n_states), dtype=bool) if mask_array is None else mask_array.T
     negative = np.argwhere((P < 0) & checked[:, :, None])
     if len(negative):
@@ -86,7 +89,7 @@ def check_arrays(
     elif R.shape != P.shape:
         expected = f"(S,) = ({n_states},), (S, A) = ({n_states}, {n_actions}) or (A, S, S) = {P.shape}"
         raise ValueError(f"R has shape {R.shape}; expected {expected}")
-    return P, R, _start(start, n_states), _terminal(terminal, n_states), mask_array
+    return P, R, _start(start, n_states), ends, mask_array
 
 
 def _start(start: Any, n_states: int) -> np.ndarray:

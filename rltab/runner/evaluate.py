@@ -14,13 +14,15 @@ from rltab.errors import RltabError
 from rltab.evaluation import report
 from rltab.model import no_model_reason, time_limit_of
 from rltab.rundir import is_incomplete
+from rltab.spaces import needs_index
 
 
-def _env_config(spec: object, source: str) -> EnvConfig:
+def _env_config(spec: object, source: str, action_mask: object) -> EnvConfig:
     """The env a model file names, checked like a config's ``env`` section (a tampered spec is one line)."""
     if not isinstance(spec, dict):
         raise RltabError(f"{source}: the model's env spec is not a mapping")
     fields = {key: spec.get(key) for key in ("id", "kwargs", "max_episode_steps")}
+    fields["action_mask"] = action_mask
     try:
         return EnvConfig.model_validate(fields)
     except ValidationError as exc:
@@ -56,14 +58,23 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
         raise RltabError(f"{target}: no such run directory or model file")
     from rltab.algos import load_model  # torch and SB3: only once the arguments are known to be good
 
-    algorithm = load_model(path)
     if run_config is not None:
         env_config, source, horizon = run_config.env, str(Path(target) / "config.yaml"), run_config.eval.horizon
-    elif algorithm.env_spec is not None:
-        env_config, source, horizon = _env_config(algorithm.env_spec, str(path)), str(path), EvalConfig().horizon
+        env, model = make_model(env_config, source, required=False, trusted=allow_import)
+        # The env first: a model of indexed observations (MiniGrid's, whose mission text is no plain data) keeps
+        # no observation space in its file, so it loads with the env that gives it one.
+        try:
+            algorithm = load_model(path, env=env if needs_index(env.observation_space) else None)
+        except BaseException:
+            env.close()
+            raise
     else:
-        raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
-    env, model = make_model(env_config, source, required=False, trusted=allow_import)
+        algorithm = load_model(path)
+        if algorithm.env_spec is None:
+            raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
+        env_config = _env_config(algorithm.env_spec, str(path), algorithm.action_mask)
+        source, horizon = str(path), EvalConfig().horizon
+        env, model = make_model(env_config, source, required=False, trusted=allow_import)
     index = getattr(algorithm, "state_index", None)
     rows = model.n_states if model is not None else (index.n_states if index is not None else None)
     if (rows, env.action_space.n) != algorithm.q_tables.shape[1:]:

@@ -61,6 +61,7 @@ def build_algorithm(config: Config, env: Any, seed: int) -> TabularAlgorithm:
         engine=algo.engine,
         chunk_episodes=math.gcd(config.eval.every, config.logging.every),
         max_states=algo.max_states,
+        action_mask=config.env.action_mask,
         seed=seed,
     )
 
