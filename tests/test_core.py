@@ -131,9 +131,10 @@ def reference(name, world, steps, seed, alpha=0.5, gamma=0.9, eps=(1.0, 0.05, 0.
 
     def act(s, epsilon):
         ok = np.flatnonzero(allowed[s])
+        explore = rng.random() < epsilon
         if not len(ok):
             return -1
-        if rng.random() < epsilon:
+        if explore:
             return ok[min(int(rng.random() * len(ok)), len(ok) - 1)]
         ties = greedy_ties(q[:, s].sum(axis=0), s)
         return ties[0] if len(ties) == 1 else ties[min(int(rng.random() * len(ties)), len(ties) - 1)]

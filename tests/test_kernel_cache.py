@@ -37,9 +37,9 @@ def test_editing_the_core_takes_effect_in_the_compiled_engine_on_the_next_run(tm
     assert agree and any((tmp_path / "cache").rglob("*.nbi"))
     core = package / "engine" / "core.py"
     source = core.read_text()
-    q_learning_end = "    return best\n\n\n@njit"  # the end of the Q-learning target: halve what it returns
+    q_learning_end = "    return best if count else 0.0\n\n\n@njit"  # the end of the Q-learning target: halve it
     assert source.count(q_learning_end) == 1
-    edited = source.replace(q_learning_end, "    return 0.5 * best\n\n\n@njit")
+    edited = source.replace(q_learning_end, "    return 0.5 * best if count else 0.0\n\n\n@njit")
     assert edited != source
     core.write_text(edited)
     after, agree = run()

@@ -24,9 +24,11 @@ from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
 
 from rltab.engine.core import (
+    EVERY_ACTION,
     Q_LEARNING,
     Clock,
     EnvState,
+    EveryAction,
     Exploration,
     Learner,
     TDTarget,
@@ -100,7 +102,7 @@ class Dynamics(NamedTuple):
     terminated: np.ndarray
     start_cdf: np.ndarray
     goal: np.ndarray  # (S,) bool
-    allowed: np.ndarray  # (S, A) bool: the actions the agent may take (all True where the model has no mask)
+    allowed: np.ndarray | EveryAction  # (S, A) bool: the actions the agent may take; EVERY_ACTION: no mask
     n_actions: int
     time_limit: int  # 0: none
 
@@ -117,7 +119,7 @@ class Dynamics(NamedTuple):
             model.terminated.astype(np.bool_),
             start_cdf,
             model.goal.astype(np.bool_),
-            np.ascontiguousarray(model.allowed, dtype=np.bool_),
+            EVERY_ACTION if model.mask is None else np.ascontiguousarray(model.mask, dtype=np.bool_),
             model.n_actions,
             int(model.time_limit or 0),
         )
@@ -322,7 +324,7 @@ def load_kernel(target: TDTarget = Q_LEARNING) -> None:
     """Load (or, on first use after installing, compile) ``target``'s kernel now, so later timings measure
     training only."""
     one, offsets, zero, no = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_)
-    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, np.ones((1, 1), bool), 1, 0)
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, EVERY_ACTION, 1, 0)
     run_chunk(target.learner(0.0), np.zeros((target.n_tables, 1, 1)), 0.0, 0.0, dynamics,
               Exploration.of(1.0, 0.0, 1.0, None),
               Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), *generators(0)[:2], 0, 0)  # fmt: skip

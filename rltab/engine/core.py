@@ -11,12 +11,15 @@ uniformly at random, ``greedy_action`` (Double Q-learning's argmax, and ``planni
 takes the lowest tied index.
 
 Every choice and every target is over the allowed actions of a state: ``allowed`` is that state's row of a
-boolean (S, A) mask (all True where the env has none, which gives exactly the unmasked arithmetic and draws). A
-state with no allowed action is never acted in (the behaviour policy returns -1 there) and is worth 0.
+boolean (S, A) mask. Where the env has none, the mask is all True, which gives exactly the unmasked arithmetic
+and draws; the compiled engine then passes ``EVERY_ACTION``, which compiled code knows to allow everything, so
+the checks cost nothing. A state with no allowed action is never acted in (the behaviour policy returns -1
+there) and is worth 0. The functions only test an entry's truth (``if allowed[a]``), which both kinds support.
 """
 
 from __future__ import annotations
 
+import operator
 import types
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,11 +27,61 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+from numba.core import types as numba_types
 from numba.core.registry import CPUDispatcher
+from numba.extending import NativeValue, models, overload, register_model, typeof_impl, unbox
 
 from rltab.planning import TIE_TOLERANCE
 
 UNLIMITED = 2**62  # "no budget" for step and episode counts
+
+
+# ----------------------------------------------------------------------------------------------- no mask
+class EveryAction:
+    """The mask of an env without one: indexed by a state or an action it gives itself, and it is true."""
+
+    def __getitem__(self, index: int) -> EveryAction:
+        return self
+
+    def __bool__(self) -> bool:
+        return True
+
+
+EVERY_ACTION = EveryAction()
+
+
+class EveryActionType(numba_types.Type):
+    """``EveryAction`` in compiled code: no data, and every test of an entry is the constant True."""
+
+    def __init__(self) -> None:
+        super().__init__(name="EveryAction")
+
+
+register_model(EveryActionType)(models.OpaqueModel)
+
+
+@typeof_impl.register(EveryAction)
+def _typeof_every_action(value: EveryAction, context: object) -> EveryActionType:
+    return EveryActionType()
+
+
+@unbox(EveryActionType)
+def _unbox_every_action(typ: EveryActionType, obj: object, c: object) -> NativeValue:
+    return NativeValue(c.context.get_dummy_value())
+
+
+@overload(operator.getitem)
+def _every_action_getitem(mask, index):  # noqa: ANN001, ANN202 (numba matches the signature with the lambda's)
+    if isinstance(mask, EveryActionType):
+        return lambda mask, index: mask
+    return None
+
+
+@overload(bool)
+def _every_action_truth(mask):  # noqa: ANN001, ANN202
+    if isinstance(mask, EveryActionType):
+        return lambda mask: True
+    return None
 
 
 # ----------------------------------------------------------------------------------------------- typed groups
@@ -126,6 +179,16 @@ def allowed_max(row, allowed):
 
 
 @njit(cache=True, inline="always")
+def allowed_count(allowed, n_actions):
+    """How many of the ``n_actions`` actions are allowed."""
+    count = 0
+    for a in range(n_actions):
+        if allowed[a]:
+            count += 1
+    return count
+
+
+@njit(cache=True, inline="always")
 def greedy_action(row, allowed):
     """The greedy action of one row of values over the allowed actions, ties to the lowest index; -1: none allowed."""
     best, count = allowed_max(row, allowed)
@@ -153,12 +216,15 @@ def nth_allowed(allowed, pick, floor, row):
 def behaviour(row, allowed, epsilon, rng):
     """Epsilon-greedy on one row of action values (see ``acting_row``) over the allowed actions: a uniform allowed
     action with probability epsilon, else a greedy one, ties broken uniformly at random (one draw, only when there
-    is a tie). -1, without a draw, where no action is allowed."""
+    is a tie). -1 where no action is allowed (after the one draw that decides whether to explore)."""
+    if rng.random() < epsilon:
+        count = allowed_count(allowed, len(row))
+        if count == 0:
+            return -1
+        return nth_allowed(allowed, min(int(rng.random() * count), count - 1), -np.inf, row)
     best, count = allowed_max(row, allowed)
     if count == 0:
         return -1
-    if rng.random() < epsilon:
-        return nth_allowed(allowed, min(int(rng.random() * count), count - 1), -np.inf, row)
     floor = tie_floor(best)
     ties, first = 0, 0
     for a in range(len(row)):
