@@ -23,6 +23,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CORE_TESTS = ("tests/test_core.py",)
+MASK_TESTS = ("tests/test_core.py", "tests/test_masks.py")
 
 
 @dataclass(frozen=True)
@@ -38,20 +39,20 @@ MUTANTS = (
     Mutant(
         "Expected SARSA bootstraps like Q-learning",
         "rltab/engine/core.py",
-        "return (1.0 - epsilon) * best + epsilon * total / len(q_next)",
+        "return (1.0 - epsilon) * best + epsilon * total / count",
         "return best",
     ),
     Mutant(
         "Double Q evaluates with its selecting table (target)",
         "rltab/engine/core.py",
-        "return q_other[greedy_action(q_next)]",
-        "return q_next[greedy_action(q_next)]",
+        "return q_other[best] if best >= 0 else 0.0",
+        "return q_next[best] if best >= 0 else 0.0",
     ),
     Mutant(
         "Double Q evaluates with its selecting table (update)",
         "rltab/engine/core.py",
-        "tables[updated][s2], tables[other][s2], a2, epsilon)",
-        "tables[updated][s2], tables[updated][s2], a2, epsilon)",
+        "tables[updated][s2], tables[other][s2], mask[s2], a2, epsilon",
+        "tables[updated][s2], tables[updated][s2], mask[s2], a2, epsilon",
     ),
     Mutant(
         "Double Q always updates its first table",
@@ -80,20 +81,21 @@ MUTANTS = (
     Mutant(
         "Q-learning bootstraps from the smallest value",
         "rltab/engine/core.py",
-        "        if q_next[a] > best:\n            best = q_next[a]\n    return best",
-        "        if q_next[a] < best:\n            best = q_next[a]\n    return best",
+        "    best, count = allowed_max(q_next, allowed)\n    return best if count else 0.0",
+        "    best, count = allowed_max(q_next, allowed)\n"
+        "    return q_next[greedy_action([-v for v in q_next], allowed)] if count else 0.0",
     ),
     Mutant(
         "Q-learning bootstraps from the first action",
         "rltab/engine/core.py",
-        "            best = q_next[a]\n    return best",
-        "            best = q_next[0]\n    return best",
+        "    return best if count else 0.0",
+        "    return q_next[0] if count else 0.0",
     ),
     Mutant(
         "SARSA bootstraps from the greedy action",
         "rltab/engine/core.py",
-        "return q_next[next_action]",
-        "return q_next[greedy_action(q_next)]",
+        "return q_next[next_action] if next_action >= 0 else 0.0",
+        "return q_next[greedy_action(q_next, allowed)] if next_action >= 0 else 0.0",
     ),
     Mutant(
         "SARSA draws its next action after the update",
@@ -116,14 +118,50 @@ MUTANTS = (
     Mutant(
         "no bootstrap on truncation (compiled engine)",
         "rltab/engine/compiled.py",
-        "_, td = td_update(learner, tables, s, a, r, s2, terminated, a2,",
-        "_, td = td_update(learner, tables, s, a, r, s2, terminated or local.steps[i] + 1 >= dynamics.time_limit, a2,",
+        "_, td = td_update(learner, tables, dynamics.allowed, s, a, r, s2, terminated, a2,",
+        "_, td = td_update(learner, tables, dynamics.allowed, s, a, r, s2, "
+        "terminated or local.steps[i] + 1 >= dynamics.time_limit, a2,",
     ),
     Mutant(
         "greedy ties always go to the lowest index in the behaviour policy",
         "rltab/engine/core.py",
         "    if ties == 1:\n        return first",
         "    if ties >= 1:\n        return first",
+    ),
+    Mutant(
+        "exploration ignores the mask",
+        "rltab/engine/core.py",
+        "return nth_allowed(allowed, min(int(rng.random() * count), count - 1), -np.inf, row)",
+        "return min(int(rng.random() * len(row)), len(row) - 1)",
+        MASK_TESTS,
+    ),
+    Mutant(
+        "Expected SARSA spreads epsilon over the masked actions too",
+        "rltab/engine/core.py",
+        "epsilon * total / count",
+        "epsilon * total / len(q_next)",
+        MASK_TESTS,
+    ),
+    Mutant(
+        "greedy ties go to a masked action",
+        "rltab/engine/core.py",
+        "    for a in range(len(row)):\n        if allowed[a] and row[a] >= floor:\n            return a",
+        "    for a in range(len(row)):\n        if row[a] >= floor:\n            return a",
+        MASK_TESTS,
+    ),
+    Mutant(
+        "the compiled engine ignores the mask",
+        "rltab/engine/compiled.py",
+        "EVERY_ACTION if model.mask is None else",
+        "EVERY_ACTION if True else",
+        MASK_TESTS,
+    ),
+    Mutant(
+        "the python engine ignores the mask",
+        "rltab/algos/engines.py",
+        "allowed.tolist() if allowed is not None else",
+        "[[True] * tables.shape[2]] * tables.shape[1] if allowed is not None else",
+        MASK_TESTS,
     ),
     Mutant(
         "the kernel's cache follows its own file only",

@@ -28,6 +28,7 @@ from gymnasium import spaces
 
 from rltab.algos.policy import TabularPolicy
 from rltab.errors import RltabError
+from rltab.model import MASK_SOURCES
 
 MAX_DATA_BYTES = 16 * 1024 * 1024  # the JSON entry: a few KiB in practice
 MAX_TOTAL_BYTES = 8 * 1024**3  # all entries once unpacked (a zip bomb declares petabytes)
@@ -150,4 +151,22 @@ def check(path: Path, classes: dict[str, type]) -> tuple[type, dict[str, Any]]:
     table = params.get("q_table") if isinstance(params, dict) else None
     if not isinstance(table, torch.Tensor) or set(params) != {"q_table"} or tuple(table.shape) != shape:
         raise RltabError(f"policy.pth does not hold one q_table of shape {shape}")
+    _check_masks(data, *shape[1:])
     return cls, custom
+
+
+def _check_masks(data: dict[str, Any], n_states: int, n_actions: int) -> None:
+    """``action_mask`` names a mask source, and ``reported_masks`` lists [state, allowed actions...] in the table."""
+    source = data.get("action_mask", "auto")
+    if source not in MASK_SOURCES:
+        raise RltabError(f"action_mask is {str(source)[:40]!r}, not one of {', '.join(MASK_SOURCES)}")
+    reported = data.get("reported_masks")
+
+    def entry(item: Any) -> bool:
+        return (
+            isinstance(item, list) and len(item) >= 1 and all(type(v) is int for v in item)
+            and 0 <= item[0] < n_states and all(0 <= v < n_actions for v in item[1:])
+        )  # fmt: skip
+
+    if reported is not None and (not isinstance(reported, list) or not all(map(entry, reported))):
+        raise RltabError("reported_masks is not a list of [state, allowed actions...] within the table")
