@@ -119,6 +119,7 @@ def test_grid3_config_is_the_resolved_config(grid3_run):
         "max_episode_steps": None,
         "import": [],
         "max_memory_mb": 4096,
+        "action_mask": "auto",
     }
     assert saved["solve"]["max_iterations"] == 5000
     assert saved["solve"]["gamma"] == 0.9 and saved["solve"]["threshold"] == 1e-6

@@ -141,7 +141,8 @@ def test_set_does_not_touch_its_input():
         ),
         (
             "env.bogus.x=3",
-            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps, import, max_memory_mb "
+            "env.bogus: unknown key 'bogus'; allowed: id, kwargs, n_envs, max_episode_steps, import, max_memory_mb, "
+            "action_mask "
             "(--set env.bogus.x=3)",
         ),
         ("solve.gamma.x=3", "solve.gamma: takes a single value, not sub-keys (--set solve.gamma.x=3)"),
@@ -180,7 +181,8 @@ def test_set_errors(tmp_path, override, expected):
         ),
         (
             "  bogus: 1\n",
-            "env.bogus: unknown key; allowed: id, kwargs, n_envs, max_episode_steps, import, max_memory_mb",
+            "env.bogus: unknown key; allowed: id, kwargs, n_envs, max_episode_steps, import, max_memory_mb, "
+            "action_mask",
         ),
         ("algo: {learning_rate: 0}\n", "algo.learning_rate: got 0; allowed: a number in (0, 1]"),
         ("algo: {learning_rate: 1.5}\n", "algo.learning_rate: got 1.5; allowed: a number in (0, 1]"),
