@@ -557,7 +557,7 @@ class RunRecorder:
         origins = self._centres[keep][None] - vectors / 2
         colors = np.broadcast_to(np.array(OPTIMAL_COLOR, dtype=np.uint8), (*chosen.shape, 4)).copy()
         if q_star is not None:
-            best = q_star.max(axis=1)[keep]
+            best = planning.best_values(q_star, self.model.mask)[keep]
             values = q_star[keep[None, :], chosen]
             colors[values < best - 1e-9 * np.maximum(1.0, np.abs(best))] = SUBOPTIMAL_COLOR
         return origins.reshape(-1, 2), vectors.reshape(-1, 2), colors.reshape(-1, 4)
@@ -801,12 +801,14 @@ class RunRecorder:
             for index in range(self.n_tables):
                 self._send_tensors(self._q_path(index), "episode", episodes, tables[:, index], "tensor")
             mean = tables[:, 0] if self.n_tables == 1 else tables.mean(axis=1)
-            self._send_heat_maps("learned/values", "episode", episodes, mean.max(axis=2), self._value_range is None)
-            self._send_part_maps(episodes, mean.max(axis=2))
+            mask = self.model.mask if self.model is not None else None  # values and policies: allowed actions
+            values = planning.best_values(mean, mask)
+            self._send_heat_maps("learned/values", "episode", episodes, values, self._value_range is None)
+            self._send_part_maps(episodes, values)
             if self.grid:
-                self._send_policies(episodes, planning.greedy(mean))
+                self._send_policies(episodes, planning.greedy(mean, mask))
             if self._labels_values:
-                self._send_value_labels("learned/value_labels", "episode", episodes, mean.max(axis=2))
+                self._send_value_labels("learned/value_labels", "episode", episodes, values)
         for (path, timeline), (times, values) in series.items():
             self._send_series(path, timeline, np.concatenate(times), np.concatenate(values))
 
