@@ -179,7 +179,7 @@ def run(mutant: Mutant, workdir: Path) -> tuple[bool, str, float]:
     if copy.exists():
         shutil.rmtree(copy)
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-    for folder in ("rltab", "tests"):
+    for folder in ("rltab", "tests", "configs"):
         shutil.copytree(ROOT / folder, copy / folder, ignore=ignore)
     shutil.copy(ROOT / "pyproject.toml", copy / "pyproject.toml")
     target = copy / mutant.path
