@@ -224,6 +224,12 @@ def single_env() -> object:
     return gym.make(FROZENLAKE)
 
 
+def taxi_env() -> object:
+    import gymnasium as gym
+
+    return gym.make("Taxi-v4")
+
+
 def rltab_vec_env(n: int) -> Callable[[], object]:
     def make() -> object:
         import gymnasium as gym
@@ -304,6 +310,20 @@ def bench_engines(report: Report, repeats: int, quick: bool) -> None:
     against_figure = {"plain": base, "one": r1}
     for key, name, what, figure, against, label in rows:
         report.row(key, what, rate(figure), figure / against_figure[against], label, cpu_ratio=cpu[name] / cpu[against])
+    taxi_episodes = 500 if quick else 5000
+    log(f"rows 4c-4d: compiled engine on Taxi-v4 without and with its action mask, {taxi_episodes} episodes")
+    masks = interleaved(
+        repeats,
+        {mask: lambda mask=mask: learn_rate(taxi_env, taxi_episodes, engine="compiled", chunk_episodes=10_000,
+                                            action_mask=mask) for mask in ("auto", "info")},
+    )  # fmt: skip
+    plain_taxi, masked_taxi = (median([r[0] for r in masks[mask]]) for mask in ("auto", "info"))
+    cpu_taxi = [median([r[1] for r in masks[mask]]) for mask in ("auto", "info")]
+    report.row("4c", f"rltab compiled engine, Taxi-v4, {taxi_episodes:,} episodes, no mask", rate(plain_taxi))
+    report.row(
+        "4d", "the same with Taxi's action mask (env.action_mask: info): steps are dearer, episodes shorter",
+        rate(masked_taxi), masked_taxi / plain_taxi, "row 4c", cpu_ratio=cpu_taxi[1] / cpu_taxi[0],
+    )  # fmt: skip
     report.goal("python engine, 1 env ≥ 0.7× plain loop", f"{r1 / base:.2f}×", r1 / base >= 0.7)
     report.goal("python engine, 8 envs faster than 1 env", f"{r8 / r1:.2f}×", r8 > r1)
     report.goal("compiled engine ≥ 200× plain loop", f"{rc / base:,.0f}×", rc / base >= 200)
