@@ -157,7 +157,14 @@ def test_taxi_run_with_its_mask_through_the_cli(tmp_path):
     assert mask[np.arange(500), summary["baseline_policy"]].all()  # value iteration's, over the same mask
     assert summary["engine"] == "compiled"
     evaluated = run_rltab("eval", str(out), "--episodes", "20")
-    assert evaluated.returncode == 0, evaluated.stderr
+    bare = run_rltab("eval", str(out / "model.zip"), "--episodes", "20")  # the mask source saved in the model
+    assert evaluated.returncode == 0 == bare.returncode, evaluated.stderr + bare.stderr
+
+    def exact(result):
+        return [line for line in result.stdout.splitlines() if line.startswith("Exact expected return")]
+
+    assert exact(evaluated) == exact(bare) and len(exact(bare)) == 1
+    assert f"best possible {summary['optimal_return']:.4f}" in exact(bare)[0]
 
 
 # ----------------------------------------------------------------------------------------------- info masks

@@ -1,5 +1,6 @@
 """Tabular TD control on SB3's BaseAlgorithm: the config names map to the classes here."""
 
+import json
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -30,15 +31,30 @@ def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
     that check is not the file's and is not reported as one.
     """
     path = Path(path)
+    cls, custom_objects = _checked(path)
+    return cls.load(path, env=env, device="cpu", custom_objects=custom_objects)
+
+
+def saved_env(path: str | Path) -> tuple[Any, Any]:
+    """The env spec and the ``action_mask`` a model file was saved with (plain JSON), once the file is known to
+    be a model rltab wrote: what ``rltab eval`` builds the env from before loading the model with it."""
+    path = Path(path)
+    _checked(path)
+    with zipfile.ZipFile(path) as archive:
+        data = json.loads(archive.read("data"))
+    return data.get("env_spec"), data.get("action_mask", "auto")
+
+
+def _checked(path: Path) -> tuple[type[TabularAlgorithm], dict[str, Any]]:
+    """``model_file.check`` with its failures as one-line ``RltabError``s naming the file."""
     if not path.is_file():
         raise RltabError(f"{path}: no such model file")
     try:
-        cls, custom_objects = model_file.check(path, ALGORITHMS_BY_CLASS)
+        return model_file.check(path, ALGORITHMS_BY_CLASS)
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError) as exc:
         raise RltabError(f"{path}: not a readable model file ({type(exc).__name__}: {exc})") from None
     except RltabError as exc:
         raise RltabError(f"{path}: {exc}") from None
-    return cls.load(path, env=env, device="cpu", custom_objects=custom_objects)
 
 
 __all__ = [
@@ -50,4 +66,5 @@ __all__ = [
     "TabularAlgorithm",
     "TabularPolicy",
     "load_model",
+    "saved_env",
 ]

@@ -56,25 +56,23 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
             raise RltabError(f"{target}: this run has no model.zip (solve and sweep runs save no model)")
     elif not path.is_file():
         raise RltabError(f"{target}: no such run directory or model file")
-    from rltab.algos import load_model  # torch and SB3: only once the arguments are known to be good
+    from rltab.algos import load_model, saved_env  # torch and SB3: only once the arguments are known to be good
 
     if run_config is not None:
         env_config, source, horizon = run_config.env, str(Path(target) / "config.yaml"), run_config.eval.horizon
-        env, model = make_model(env_config, source, required=False, trusted=allow_import)
-        # The env first: a model of indexed observations (MiniGrid's, whose mission text is no plain data) keeps
-        # no observation space in its file, so it loads with the env that gives it one.
-        try:
-            algorithm = load_model(path, env=env if needs_index(env.observation_space) else None)
-        except BaseException:
-            env.close()
-            raise
     else:
-        algorithm = load_model(path)
-        if algorithm.env_spec is None:
+        spec, action_mask = saved_env(path)
+        if spec is None:
             raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
-        env_config = _env_config(algorithm.env_spec, str(path), algorithm.action_mask)
-        source, horizon = str(path), EvalConfig().horizon
-        env, model = make_model(env_config, source, required=False, trusted=allow_import)
+        env_config, source, horizon = _env_config(spec, str(path), action_mask), str(path), EvalConfig().horizon
+    env, model = make_model(env_config, source, required=False, trusted=allow_import)
+    # The env first: a model of indexed observations (MiniGrid's, whose mission text is no plain data) keeps no
+    # observation space in its file, so it loads with the env that gives it one.
+    try:
+        algorithm = load_model(path, env=env if needs_index(env.observation_space) else None)
+    except BaseException:
+        env.close()
+        raise
     index = getattr(algorithm, "state_index", None)
     rows = model.n_states if model is not None else (index.n_states if index is not None else None)
     if (rows, env.action_space.n) != algorithm.q_tables.shape[1:]:
