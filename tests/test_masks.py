@@ -167,6 +167,23 @@ def test_taxi_run_with_its_mask_through_the_cli(tmp_path):
     assert f"best possible {summary['optimal_return']:.4f}" in exact(bare)[0]
 
 
+def test_the_recording_shows_values_over_the_allowed_actions(tmp_path):
+    from test_recording import rows, tensor, verify
+
+    from rltab.recording import RunRecorder
+
+    model = from_env(gym.make("Taxi-v4"), action_mask="info")
+    q = -np.random.default_rng(2).random((1, 500, 6))  # every allowed value below the masked pairs' 0
+    q[0][~model.mask] = 0.0
+    path = tmp_path / "taxi.rrd"
+    with RunRecorder.for_train(path, model, None, value_iteration(model, 0.99, 1e-8)) as recorder:
+        recorder.log_snapshot(50, q)
+    verify(path)
+    bars = tensor(rows(path, "/learned/values", "BarChart:values", "episode")[-1][1])
+    np.testing.assert_array_equal(bars, np.where(model.mask, q[0], -np.inf).max(axis=1))
+    assert (bars < 0).all()  # a masked 0 never shows as a state's value
+
+
 # ----------------------------------------------------------------------------------------------- info masks
 class Ladder(gym.Env):
     """Five rungs without a ``P`` table; action 0 climbs, 1 steps down, 2 jumps to the top, allowed only on the
