@@ -37,6 +37,8 @@ UNLIMITED = 2**62  # "no budget" for step and episode counts
 
 
 # ----------------------------------------------------------------------------------------------- no mask
+# Defined in this file so that the compiled kernel's cache key, which hashes the files of the core functions it
+# compiles in, also covers these overloads.
 class EveryAction:
     """The mask of an env without one: indexed by a state or an action it gives itself, and it is true."""
 
