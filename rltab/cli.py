@@ -152,7 +152,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     """One command; bad input is one line and exit status 2."""
-    from rltab import signals
+    from rltab import signals, startup
     from rltab.errors import RltabError
 
     warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
@@ -163,6 +163,7 @@ def _run(args: argparse.Namespace) -> int:
 
             run_solve(args.config, args.overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn)
         elif args.command == "train":
+            startup.pause_collector()  # run_train resumes it once torch, SB3, numba and rerun are loaded
             from rltab.runner.train import run_train
 
             overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
+from numba.core.runtime import rtsys
 
 from rltab.engine.core import (
     Q_LEARNING,
@@ -152,9 +153,19 @@ def sample_transition(dynamics, s, a, env_rng):
 
 @njit(cache=True, inline="always")
 def sample_start(dynamics, env_rng):
-    """Draw a start state from the env's own stream."""
+    """Draw a start state from the env's own stream: the first state whose cumulative probability exceeds the
+    draw (a bisection written out: ``np.searchsorted`` would make loading the kernel import numba's array maths,
+    and scipy.linalg with it)."""
     cdf = dynamics.start_cdf
-    return min(np.searchsorted(cdf, env_rng.random(), side="right"), cdf.shape[0] - 1)
+    u = env_rng.random()
+    low, high = 0, cdf.shape[0] - 1
+    while low < high:
+        middle = (low + high) // 2
+        if u >= cdf[middle]:
+            low = middle + 1
+        else:
+            high = middle
+    return low
 
 
 def _sources_digest(func: Callable) -> str:
@@ -192,6 +203,17 @@ class _KernelCache(FunctionCache):
 
     def _index_key(self, sig: Any, codegen: Any) -> tuple:
         return (*super()._index_key(sig, codegen), self._sources)
+
+    def load_overload(self, sig: Any, target_context: Any) -> Any:
+        """Load cached machine code with only numba's runtime started. numba's own load first refreshes its
+        compiler (imports and registers every typing and lowering module: most of a cached kernel's 0.5 s load),
+        which running machine code never needs; a cache miss compiles, and compiling refreshes it."""
+        rtsys.initialize(target_context)
+        with self._guard_against_spurious_io_errors():
+            return self._load_overload(sig, target_context)
+
+
+_segment_cumsum._cache = _KernelCache(_segment_cumsum.py_func)  # keyed and loaded as the kernel is
 
 
 @functools.cache

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 import numpy as np
 
-from rltab import display, planning, signals
+from rltab import display, planning, signals, startup
 from rltab.config import Config, load_config
 from rltab.envs import blackjack
 from rltab.envs.factory import check_episodes_end, make_env, make_model
@@ -167,6 +167,7 @@ def run_train(
                 logger.output_formats.append(RerunOutputFormat(recorder))
                 callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
             algorithm.set_logger(logger)
+            startup.loaded()
             evaluation = PeriodicEvaluation(
                 eval_env,
                 model,
