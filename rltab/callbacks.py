@@ -35,7 +35,7 @@ HISTORY_CURVES = (
     ("td_errors", "td_error"),
 )
 REQUIRED_ATTRIBUTES = ("q_tables", "tabular_model", "episode_history")
-EXACT_BATCH = 64  # greedy policies evaluated together
+EXACT_BATCH = 256  # snapshots recorded together (their greedy policies evaluated in one batch)
 
 
 class RerunCallback(BaseCallback):
@@ -85,7 +85,8 @@ class RerunCallback(BaseCallback):
         self._read = 0
         self._next_snapshot = self.every
         self._last_snapshot: int | None = None
-        self._pending: list[tuple[int, np.ndarray, float]] = []  # snapshots' (episode, greedy policy, distance)
+        self._pending: list[tuple[int, np.ndarray]] = []  # snapshots (episode, Q-tables) not yet recorded
+        self._curves: list[tuple[int, dict[str, np.ndarray]]] = []  # (first episode, values) not yet recorded
         self._exact_cache: dict[bytes, float] = {}
         self._last_exact = time.monotonic()
 
@@ -149,43 +150,58 @@ class RerunCallback(BaseCallback):
     def _record(
         self, start: int, recent: dict[str, np.ndarray], episode: int, q_tables: np.ndarray | None, final: bool
     ) -> None:
-        """On the writer thread: the curve points of ``recent`` (block means, each at its block's last episode),
-        the snapshot of ``q_tables`` at ``episode``, and the batched curves of the snapshots so far."""
+        """On the writer thread: queue the new episodes and the snapshot of ``q_tables`` at ``episode``; they are
+        recorded together every ``EXACT_BATCH`` snapshots, every ``flush_seconds`` and at the end (what one batch
+        costs hardly depends on its size)."""
         if recent:
-            size, count = self.curve_every, len(next(iter(recent.values())))
-            ends = np.arange(start + size, start + count + 1, size)
-            if count % size:
-                ends = np.append(ends, start + count)
-            self.recorder.log_curves(ends, {curve: _block_means(values, size) for curve, values in recent.items()})
+            if self._curves:  # a history reset starts a new run of blocks: the earlier one ends here
+                first, values = self._curves[-1]
+                if start != first + len(values["episode_return"]):
+                    self._log_curves()
+            self._curves.append((start, recent))
         if q_tables is not None:
-            self.recorder.log_snapshot(episode, q_tables)
-            mean = q_tables[0] if q_tables.shape[0] == 1 else q_tables.mean(axis=0)
-            # The algorithm's greedy_policy() at this snapshot: greedy in the sum of the tables.
-            distance, policy = float("nan"), planning.greedy(q_tables.sum(axis=0))
-            if self.baseline is not None:  # over the states the greedy policy acts in: the others are never learned
-                acted = planning.reachable(self.model.tabular_model, policy)
-                distance = float(np.max(np.abs(mean.max(axis=1) - self.baseline.values)[acted]))
-            self._pending.append((episode, policy, distance))
+            self._pending.append((episode, q_tables))
         waited = time.monotonic() - self._last_exact
         if final or len(self._pending) >= EXACT_BATCH or waited >= self.recorder.flush_seconds:
             self._evaluate_pending()
 
+    def _log_curves(self) -> None:
+        """The queued episodes' curve points: means over blocks of ``curve_every``, each at its block's last
+        episode (the queued episodes are consecutive and, but for the last of a run, whole blocks)."""
+        if not self._curves:
+            return
+        parts, self._curves = self._curves, []
+        start = parts[0][0]
+        values = {curve: np.concatenate([part[curve] for _, part in parts]) for curve in parts[0][1]}
+        size, count = self.curve_every, len(values["episode_return"])
+        ends = np.arange(start + size, start + count + 1, size)
+        if count % size:
+            ends = np.append(ends, start + count)
+        self.recorder.log_curves(ends, {curve: _block_means(series, size) for curve, series in values.items()})
+
     def _evaluate_pending(self) -> None:
-        """The curves of the queued snapshots: exact success of their greedy policies (in one batch), distance."""
+        """Record what is queued: the curve points, the snapshots and, for all snapshots at once, the exact success
+        of their greedy policies and their distance to the optimum."""
         self._last_exact = time.monotonic()
+        self._log_curves()
         if not self._pending:
             return
         pending, self._pending = self._pending, []
         episodes = np.array([item[0] for item in pending])
+        tables = np.stack([item[1] for item in pending])  # (k, n_tables, S, A)
+        self.recorder.log_snapshots(episodes, tables)
+        policies = planning.greedy(tables.sum(axis=1))  # the algorithm's greedy_policy(): greedy in the sum
         curves: dict[str, np.ndarray] = {}
         tabular = self.model.tabular_model
         if tabular is not None and tabular.has_goals and tabular.time_limit is not None:
-            policies = np.stack([item[1] for item in pending])
             curves["exact_success"] = planning.exact_success_many(
                 tabular, policies, tabular.time_limit, self._exact_cache
             )
-        if self.baseline is not None:
-            curves["distance_to_optimal"] = np.array([item[2] for item in pending])
+        if self.baseline is not None:  # over the states the greedy policy acts in: the others are never learned
+            gaps = np.abs(tables.mean(axis=1).max(axis=2) - self.baseline.values)
+            curves["distance_to_optimal"] = np.array(
+                [gap[planning.reachable(tabular, policy)].max() for gap, policy in zip(gaps, policies)]
+            )
         if curves:
             self.recorder.log_curves(episodes, curves)
 
@@ -211,7 +227,7 @@ class RerunCallback(BaseCallback):
         self.recorder.defer(self._start_batch)
 
     def _start_batch(self) -> None:
-        self._pending = []
+        self._pending, self._curves = [], []
         self._last_exact = time.monotonic()
 
     def _on_step(self) -> bool:

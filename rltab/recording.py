@@ -76,7 +76,7 @@ DENSE_SWEEPS = 200  # solve: the value heat map of every sweep up to this one, t
 SWEEP_VALUE_BUDGET = 4_000_000  # solve: at most this many logged values (frames x states) in the heat maps
 FLUSH_SECONDS = 2.0  # train: send buffered snapshots and curves at least this often (0.5 s with a live viewer)
 FLUSH_BYTES = 32 * 2**20  # ... or when this much is buffered
-FLUSH_SNAPSHOTS = 50  # ... or this many snapshots (the writer thread sends them while training goes on)
+FLUSH_SNAPSHOTS = 256  # ... or this many snapshots (the writer thread sends them while training goes on)
 FLUSH_TIMEOUT = 10.0  # seconds to wait for the sinks when closing
 
 CURVE_LABELS = {
@@ -703,15 +703,19 @@ class RunRecorder:
 
         Buffered (a copy of the tables is kept); sent in columns by ``flush``, at most ``flush_seconds`` later.
         """
+        q = np.asarray(q_tables)
+        self.log_snapshots([episode], (q[None] if q.ndim == 2 else q)[None])
+
+    def log_snapshots(self, episodes: np.ndarray | Sequence[int], q_tables: np.ndarray) -> None:
+        """``log_snapshot`` of several snapshots at once: ``q_tables[i]`` (n_tables, S, A) at ``episodes[i]``."""
         q = np.array(q_tables, dtype=np.float64, copy=True)
-        if q.ndim == 2:
-            q = q[None]
-        if q.shape != (self.n_tables, self.n_states, self.n_actions):
+        episodes = np.asarray(episodes, dtype=np.int64).ravel()
+        if q.shape != (len(episodes), self.n_tables, self.n_states, self.n_actions):
             raise ValueError(
-                f"q_tables has shape {q.shape}; expected ({self.n_tables}, {self.n_states}, {self.n_actions})"
+                f"q_tables has shape {q.shape[1:]}; expected ({self.n_tables}, {self.n_states}, {self.n_actions})"
             )
         with self._lock:
-            self._pending_snapshots.append((int(episode), q))
+            self._pending_snapshots.extend(zip(episodes.tolist(), q))
             self._pending_bytes += q.nbytes
         self._maybe_flush()
 

@@ -462,6 +462,9 @@ def _check_train_recording(model, callback, path: Path) -> None:
     assert exact[-1] == pytest.approx(planning.evaluate_policy_exact(tabular, greedy, tabular.time_limit).success)
     distance_times, distance = scalars(path, "/curves/distance_to_optimal")
     assert list(distance_times) == snapshot_times and np.all(distance >= 0)
+    acted = planning.reachable(tabular, greedy)  # the distance is over the states the greedy policy acts in
+    gap = np.abs(model.q_tables.mean(axis=0).max(axis=1) - callback.baseline.values)[acted]
+    assert distance[-1] == pytest.approx(gap.max())
 
 
 def test_train_recording_compiled_engine(tmp_path: Path) -> None:
