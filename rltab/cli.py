@@ -159,15 +159,16 @@ def _run(args: argparse.Namespace) -> int:
     signals.pause_for_test("startup")
     try:
         if args.command == "solve":
-            from rltab.runner.solve import run_solve
+            with startup.collector_paused():  # until run_solve has loaded rerun
+                from rltab.runner.solve import run_solve
 
-            run_solve(args.config, args.overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn)
+                run_solve(args.config, args.overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn)
         elif args.command == "train":
-            startup.pause_collector()  # run_train resumes it once torch, SB3, numba and rerun are loaded
-            from rltab.runner.train import run_train
-
             overrides = args.overrides + ([f"train.seed={args.seed}"] if args.seed is not None else [])
-            run_train(args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet)
+            with startup.collector_paused():  # until run_train has loaded torch, SB3, numba and rerun
+                from rltab.runner.train import run_train
+
+                run_train(args.config, overrides, args.out, rerun=not args.no_rerun, spawn=args.spawn, quiet=args.quiet)
         elif args.command == "sweep":
             from rltab.runner.sweep import run_sweep
 

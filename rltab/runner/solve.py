@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from rltab import display, planning
+from rltab import display, planning, startup
 from rltab.config import Config, load_config
 from rltab.envs.factory import make_model
 from rltab.model import TabularModel
@@ -99,6 +99,7 @@ def run_solve(
 
             spawn = spawn or config.logging.spawn
             recorder = RunRecorder.for_solve(recording_path(run_dir), model, config, spawn=spawn)
+        startup.loaded()
         solution, seconds = solve_model(model, config, gamma, recorder.log_sweep if recorder else None)
         for line in solution_lines(model, solution, config.name, display.use_color()):
             print(line)
