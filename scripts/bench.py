@@ -460,6 +460,13 @@ def bench_rerun(report: Report, repeats: int, quick: bool) -> None:
         report.row("6b", f"{label}, with the Rerun recording", seconds(t1), t1 / t0, "row 6a", c1 / c0)
         report.goal("rltab train: with Rerun ≤ 1.2× without", f"{t1 / t0:.2f}×", t1 / t0 <= 1.2)
 
+        def empty_recording() -> tuple[float, float, object]:
+            """``RerunCallback(every=100)`` on a compiled learn call that trains no episode: the recording's file
+            opened (blueprint, map, config) and closed, with the one final snapshot."""
+            model = rltab.QLearning("TabularPolicy", gym.make(FROZENLAKE), seed=0, engine="compiled")
+            callback = RerunCallback(Path(tmp) / f"rec-{next(counter)}.rrd", every=100)
+            return timed_cpu(lambda: model.learn(0, callback=callback))
+
         cases = (
             ("python", 300 if quick else 3000, {"engine": "python"}),
             ("compiled", 2000 if quick else 20_000, {"engine": "compiled", "chunk_episodes": 100}),
@@ -473,7 +480,10 @@ def bench_rerun(report: Report, repeats: int, quick: bool) -> None:
                 elapsed, cpu, _ = timed_cpu(lambda: model.learn(UNLIMITED, max_episodes=episodes, callback=callback))
                 return elapsed, cpu, model.num_timesteps
 
-            runs = interleaved(repeats, {"without": lambda: learn(False), "with": lambda: learn(True)})
+            tasks = {"without": lambda: learn(False), "with": lambda: learn(True)}
+            if engine == "compiled":
+                tasks["file"] = empty_recording
+            runs = interleaved(repeats, tasks)
             t0, t1 = (median([r[0] for r in runs[name]]) for name in ("without", "with"))
             c0, c1 = (median([r[1] for r in runs[name]]) for name in ("without", "with"))
             steps = runs["without"][0][2]
@@ -487,7 +497,17 @@ def bench_rerun(report: Report, repeats: int, quick: bool) -> None:
                 key_rerun, f"learn, {engine} engine, + RerunCallback(every=100)", seconds(t1), t1 / t0, f"row {key}",
                 c1 / c0,
             )  # fmt: skip
-            report.goal(f"learn ({engine}): RerunCallback ≤ 1.2× without", f"{t1 / t0:.2f}×", t1 / t0 <= 1.2)
+            if engine == "compiled":
+                fixed, c_fixed = (median([r[i] for r in runs["file"]]) for i in (0, 1))
+                report.row(
+                    "6g", "learn(0) + RerunCallback(every=100): the recording file's fixed cost (no episode)",
+                    seconds(fixed), fixed / t0, "row 6e", c_fixed / c0,
+                )  # fmt: skip
+            measured = f"{t1 / t0:.2f}× (CPU time {c1 / c0:.2f}×)"
+            if engine == "compiled":
+                fixed = median([r[0] for r in runs["file"]])
+                measured += f"; the file's fixed cost alone (row 6g): {fixed / t0:.2f}×"
+            report.goal(f"learn ({engine}): RerunCallback ≤ 1.2× without", measured, t1 / t0 <= 1.2)
 
 
 # ----------------------------------------------------------------------------------------------- 7. planning
@@ -625,14 +645,16 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
             "help": lambda: wall([*rltab, "--help"]),
             "bad": lambda: wall([*rltab, "train", "configs/frozenlake.yaml", "--set", "algo.gamma=2"], check=False),
             "plain": lambda: wall(solve("--no-rerun")),
-            "rerun": lambda: wall(solve()),
+            "recording": lambda: wall(solve()),
+            "gymnasium": lambda: wall([sys.executable, "-c", "import gymnasium"]),
+            "rerun": lambda: wall([sys.executable, "-c", "import gymnasium, rerun"]),
         }
         on_path = shutil.which("rltab")
         if on_path and Path(on_path).resolve() != Path(rltab[0]).resolve():
             tasks["path"] = lambda: wall([on_path, "--help"])
         runs = interleaved(repeats, tasks)
     (base, t_help, t_bad, t_plain, t_rerun), (c_base, c_help, c_bad, c_plain, c_rerun) = (
-        [median([r[i] for r in runs[n]]) for n in ("python", "help", "bad", "plain", "rerun")] for i in (0, 1)
+        [median([r[i] for r in runs[n]]) for n in ("python", "help", "bad", "plain", "recording")] for i in (0, 1)
     )
     report.row("8", "python -c pass (interpreter start-up)", seconds(base))
     report.row("8a", "rltab --help", seconds(t_help), t_help / base, "row 8", c_help / c_base)
@@ -642,12 +664,18 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
                c_plain / c_base)  # fmt: skip
     report.row("8c", "rltab solve configs/grid3.yaml (with recording.rrd)", seconds(t_rerun), t_rerun / t_plain,
                "row 8b", c_rerun / c_plain)  # fmt: skip
+    (t_gym, t_import), (c_gym, c_import) = ([median([r[i] for r in runs[n]]) for n in ("gymnasium", "rerun")]
+                                            for i in (0, 1))  # fmt: skip
+    report.row("8f", 'python -c "import gymnasium"', seconds(t_gym), t_gym / base, "row 8", c_gym / c_base)
+    report.row("8g", 'python -c "import gymnasium, rerun" (rerun-sdk\'s import: the least a recording adds)',
+               seconds(t_import), t_import / t_gym, "row 8f", c_import / c_gym)  # fmt: skip
     if "path" in runs:
         t_path = median([r[0] for r in runs["path"]])
         report.row("8d", f"rltab --help through PATH ({on_path})", seconds(t_path), t_path / t_help, "row 8a")
     report.goal("rltab --help < 0.3 s", seconds(t_help), t_help < 0.3)
     report.goal("rltab solve grid3 --no-rerun < 0.5 s", seconds(t_plain), t_plain < 0.5)
-    report.goal("rltab solve grid3 with its recording ≤ 0.6 s", seconds(t_rerun), t_rerun <= 0.6)
+    floor = f"; row 8b + rerun's import (8g − 8f): {seconds(t_plain + t_import - t_gym)}"
+    report.goal("rltab solve grid3 with its recording ≤ 0.6 s", seconds(t_rerun) + floor, t_rerun <= 0.6)
     ratio = t_bad / t_help
     report.goal("a bad train config fails about as fast as --help (≤ 1.5×)", f"{ratio:.2f}×", ratio <= 1.5)
 
@@ -664,16 +692,24 @@ def bench_train_startup(report: Report, repeats: int, quick: bool) -> None:
             return wall([*rltab, "train", "configs/frozenlake.yaml", "--quiet", "--out", f"{tmp}/t{next(counter)}"])
 
         train()  # numba's cache and the file cache warm, as for any run after the first
+        paused = "import gc; gc.disable(); import stable_baselines3"
         runs = interleaved(repeats, {"floor": lambda: wall([sys.executable, "-c", "import stable_baselines3"]),
+                                     "paused": lambda: wall([sys.executable, "-c", paused]),
                                      "train": train})  # fmt: skip
-    (floor, whole), (c_floor, c_whole) = ([median([r[i] for r in runs[n]]) for n in ("floor", "train")] for i in (0, 1))
+    (floor, paused_floor, whole), (c_floor, c_paused, c_whole) = (
+        [median([r[i] for r in runs[n]]) for n in ("floor", "paused", "train")] for i in (0, 1)
+    )
     report.row("10", 'python -c "import stable_baselines3" (the floor of any SB3 command)', seconds(floor))
+    report.row("10b", "the same import with the cyclic GC off, as rltab train starts up", seconds(paused_floor),
+               paused_floor / floor, "row 10", c_paused / c_floor)  # fmt: skip
     report.row(
         "10a", "rltab train configs/frozenlake.yaml, whole process, with its recording",
         f"{seconds(whole)} (+{seconds(whole - floor)}; CPU time +{seconds(c_whole - c_floor)})", whole / floor,
         "row 10", c_whole / c_floor,
     )  # fmt: skip
-    report.goal("rltab train frozenlake ≤ floor + 1.0 s", f"+{seconds(whole - floor)}", whole - floor <= 1.0)
+    measured = f"+{seconds(whole - floor)} (CPU time +{seconds(c_whole - c_floor)})"
+    measured += f"; over row 10b: +{seconds(whole - paused_floor)}"
+    report.goal("rltab train frozenlake ≤ floor + 1.0 s", measured, whole - floor <= 1.0)
 
 
 # ----------------------------------------------------------------------------------------------- 9. studies
