@@ -88,6 +88,7 @@ class RerunCallback(BaseCallback):
         self._pending: list[tuple[int, np.ndarray]] = []  # snapshots (episode, Q-tables) not yet recorded
         self._curves: list[tuple[int, dict[str, np.ndarray]]] = []  # (first episode, values) not yet recorded
         self._exact_cache: dict[bytes, float] = {}
+        self._acted_cache: dict[bytes, np.ndarray] = {}
         self._last_exact = time.monotonic()
 
     # ----------------------------------------------------------------------------------------------- helpers
@@ -200,10 +201,17 @@ class RerunCallback(BaseCallback):
         if self.baseline is not None:  # over the states the greedy policy acts in: the others are never learned
             gaps = np.abs(tables.mean(axis=1).max(axis=2) - self.baseline.values)
             curves["distance_to_optimal"] = np.array(
-                [gap[planning.reachable(tabular, policy)].max() for gap, policy in zip(gaps, policies)]
+                [gap[self._acted(policy)].max() for gap, policy in zip(gaps, policies)]
             )
         if curves:
             self.recorder.log_curves(episodes, curves)
+
+    def _acted(self, policy: np.ndarray) -> np.ndarray:
+        """The states ``policy`` acts in (``planning.reachable``), remembered: snapshots often share a policy."""
+        key = policy.tobytes()
+        if key not in self._acted_cache:
+            self._acted_cache[key] = planning.reachable(self.model.tabular_model, policy)
+        return self._acted_cache[key]
 
     # ----------------------------------------------------------------------------------------------- SB3 hooks
 
