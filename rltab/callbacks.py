@@ -36,6 +36,7 @@ HISTORY_CURVES = (
 )
 REQUIRED_ATTRIBUTES = ("q_tables", "tabular_model", "episode_history")
 EXACT_BATCH = 256  # snapshots recorded together (their greedy policies evaluated in one batch)
+BATCH_BYTES = 32 * 2**20  # ... or fewer, when their tables hold this much
 
 
 class RerunCallback(BaseCallback):
@@ -152,8 +153,8 @@ class RerunCallback(BaseCallback):
         self, start: int, recent: dict[str, np.ndarray], episode: int, q_tables: np.ndarray | None, final: bool
     ) -> None:
         """On the writer thread: queue the new episodes and the snapshot of ``q_tables`` at ``episode``; they are
-        recorded together every ``EXACT_BATCH`` snapshots, every ``flush_seconds`` and at the end (what one batch
-        costs hardly depends on its size)."""
+        recorded together every ``EXACT_BATCH`` snapshots (fewer for large tables), every ``flush_seconds`` and at
+        the end (what one batch costs hardly depends on its size)."""
         if recent:
             if self._curves:  # a history reset starts a new run of blocks: the earlier one ends here
                 first, values = self._curves[-1]
@@ -162,8 +163,9 @@ class RerunCallback(BaseCallback):
             self._curves.append((start, recent))
         if q_tables is not None:
             self._pending.append((episode, q_tables))
-        waited = time.monotonic() - self._last_exact
-        if final or len(self._pending) >= EXACT_BATCH or waited >= self.recorder.flush_seconds:
+        queued = len(self._pending)
+        full = queued >= EXACT_BATCH or (queued and queued * self._pending[0][1].nbytes >= BATCH_BYTES)
+        if final or full or time.monotonic() - self._last_exact >= self.recorder.flush_seconds:
             self._evaluate_pending()
 
     def _log_curves(self) -> None:
