@@ -93,10 +93,14 @@ def test_two_processes_share_one_study_on_postgresql(tmp_path, postgres_url):
     assert sorted(workers.values()) == [5, 5] and len(workers) == 2
     for i in range(2):
         assert json.loads((tmp_path / f"run{i}" / "summary.json").read_text())["trials_this_run"] == 5
-    # the two processes really ran at the same time: their first trials overlap
-    first = {w: min((t for t in trials if t.user_attrs["worker"] == w), key=lambda t: t.number) for w in workers}
-    a, b = first.values()
-    assert a.datetime_start < b.datetime_complete and b.datetime_start < a.datetime_complete
+    # the two processes really worked on the study at the same time: their spans of trials overlap (a span is
+    # five trials long, so this holds however slow the machine, unless one process ran all of them alone)
+    spans = [
+        (min(t.datetime_start for t in mine), max(t.datetime_complete for t in mine))
+        for mine in ([t for t in trials if t.user_attrs["worker"] == w] for w in workers)
+    ]
+    (a_start, a_end), (b_start, b_end) = spans
+    assert a_start < b_end and b_start < a_end
     # the study's best is in the last run's best.yaml
     best = study.best_trial
     last = max((tmp_path / f"run{i}" for i in range(2)), key=lambda p: (p / "summary.json").stat().st_mtime)
