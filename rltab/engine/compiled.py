@@ -22,12 +22,15 @@ import numpy as np
 from numba import njit
 from numba.core.caching import FunctionCache
 from numba.core.registry import CPUDispatcher
+from numba.core.runtime import rtsys
 
 from rltab import signals
 from rltab.engine.core import (
+    EVERY_ACTION,
     Q_LEARNING,
     Clock,
     EnvState,
+    EveryAction,
     Exploration,
     Learner,
     TDTarget,
@@ -101,6 +104,7 @@ class Dynamics(NamedTuple):
     terminated: np.ndarray
     start_cdf: np.ndarray
     goal: np.ndarray  # (S,) bool
+    allowed: np.ndarray | EveryAction  # (S, A) bool: the actions the agent may take; EVERY_ACTION: no mask
     n_actions: int
     time_limit: int  # 0: none
 
@@ -117,6 +121,7 @@ class Dynamics(NamedTuple):
             model.terminated.astype(np.bool_),
             start_cdf,
             model.goal.astype(np.bool_),
+            EVERY_ACTION if model.mask is None else np.ascontiguousarray(model.mask, dtype=np.bool_),
             model.n_actions,
             int(model.time_limit or 0),
         )
@@ -153,9 +158,19 @@ def sample_transition(dynamics, s, a, env_rng):
 
 @njit(cache=True, inline="always")
 def sample_start(dynamics, env_rng):
-    """Draw a start state from the env's own stream."""
+    """Draw a start state from the env's own stream: the first state whose cumulative probability exceeds the
+    draw (a bisection written out: ``np.searchsorted`` would make loading the kernel import numba's array maths,
+    and scipy.linalg with it)."""
     cdf = dynamics.start_cdf
-    return min(np.searchsorted(cdf, env_rng.random(), side="right"), cdf.shape[0] - 1)
+    u = env_rng.random()
+    low, high = 0, cdf.shape[0] - 1
+    while low < high:
+        middle = (low + high) // 2
+        if u >= cdf[middle]:
+            low = middle + 1
+        else:
+            high = middle
+    return low
 
 
 def _sources_digest(func: Callable) -> str:
@@ -194,6 +209,17 @@ class _KernelCache(FunctionCache):
     def _index_key(self, sig: Any, codegen: Any) -> tuple:
         return (*super()._index_key(sig, codegen), self._sources)
 
+    def load_overload(self, sig: Any, target_context: Any) -> Any:
+        """Load cached machine code with only numba's runtime started. numba's own load first refreshes its
+        compiler (imports and registers every typing and lowering module: most of a cached kernel's 0.5 s load),
+        which running machine code never needs; a cache miss compiles, and compiling refreshes it."""
+        rtsys.initialize(target_context)
+        with self._guard_against_spurious_io_errors():
+            return self._load_overload(sig, target_context)
+
+
+_segment_cumsum._cache = _KernelCache(_segment_cumsum.py_func)  # keyed and loaded as the kernel is
+
 
 @functools.cache
 def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatcher:
@@ -222,12 +248,12 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
                 for i in range(n_envs):
                     if local.next_actions[i] < 0:
                         acting_row(tables, local.obs[i], scratch)
-                        local.next_actions[i] = behaviour(scratch, epsilon, rng)
+                        local.next_actions[i] = behaviour(scratch, dynamics.allowed[local.obs[i]], epsilon, rng)
             for i in range(local.cursor[0], n_envs):
                 s, a = local.obs[i], local.next_actions[i]
                 s2, r, terminated = sample_transition(dynamics, s, a, env_rng)
-                a2 = next_action(learner, tables, s2, epsilon, rng, scratch)
-                _, td = td_update(learner, tables, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
+                a2 = next_action(learner, tables, dynamics.allowed, s2, epsilon, rng, scratch)
+                _, td = td_update(learner, tables, dynamics.allowed, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                 record_step(local, i, r, td, dynamics.goal[s2])
                 steps += 1
                 if terminated or (dynamics.time_limit > 0 and local.steps[i] >= dynamics.time_limit):
@@ -322,7 +348,7 @@ def load_kernel(target: TDTarget = Q_LEARNING) -> None:
     """Load (or, on first use after installing, compile) ``target``'s kernel now, so later timings measure
     training only."""
     one, offsets, zero, no = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_)
-    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, 1, 0)
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, EVERY_ACTION, 1, 0)
     run_chunk(target.learner(0.0), np.zeros((target.n_tables, 1, 1)), 0.0, 0.0, dynamics,
               Exploration.of(1.0, 0.0, 1.0, None),
               Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), *generators(0)[:2], 0, 0)  # fmt: skip
