@@ -249,6 +249,7 @@ def test_only_states_episodes_end_in_may_allow_no_action():
 
 # ----------------------------------------------------------------------------------------------- eval bug
 def test_eval_of_a_minigrid_run(tmp_path):
+    pytest.importorskip("minigrid", reason="the envs extra (pip install -e '.[envs]') installs minigrid")
     out = tmp_path / "minigrid"
     args = ["--set", "env.id=MiniGrid-Empty-5x5-v0", "--set", "train.episodes=30", "--set", "eval.every=30",
             "--set", "eval.episodes=5", "--set", "eval.final_episodes=10"]  # fmt: skip
