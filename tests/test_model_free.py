@@ -118,29 +118,16 @@ def total(raw: int, ace: bool) -> int:
 
 
 @functools.cache
-def dealer(raw: int, ace: bool) -> tuple[tuple[int, float], ...]:
-    """The dealer's final total (22 for a bust) from a hand, hitting below 17."""
+def final_totals(raw: int, ace: bool, stick_at: int) -> tuple[tuple[int, float], ...]:
+    """The final total (22 for a bust) of a hand that hits below ``stick_at``: 17 for the dealer, 20 for the
+    player's 'stick on 20 or 21'."""
     if raw > 21:
         return ((22, 1.0),)
-    if total(raw, ace) >= 17:
+    if total(raw, ace) >= stick_at:
         return ((total(raw, ace), 1.0),)
     result: dict[int, float] = {}
     for card, p in CARDS.items():
-        for final, q in dealer(raw + card, ace or card == 1):
-            result[final] = result.get(final, 0.0) + p * q
-    return tuple(result.items())
-
-
-@functools.cache
-def player(raw: int, ace: bool) -> tuple[tuple[int, float], ...]:
-    """The player's final total (22 for a bust) under 'stick on 20 or 21'."""
-    if raw > 21:
-        return ((22, 1.0),)
-    if total(raw, ace) >= 20:
-        return ((total(raw, ace), 1.0),)
-    result: dict[int, float] = {}
-    for card, p in CARDS.items():
-        for final, q in player(raw + card, ace or card == 1):
+        for final, q in final_totals(raw + card, ace or card == 1, stick_at):
             result[final] = result.get(final, 0.0) + p * q
     return tuple(result.items())
 
@@ -151,11 +138,11 @@ def stick_on_20_value() -> float:
     for (a, pa), (b, pb), (c, pc), (d, pd) in itertools.product(CARDS.items(), repeat=4):
         p = pa * pb * pc * pd
         natural, dealer_natural = {a, b} == {1, 10}, {c, d} == {1, 10}
-        for mine, q in player(a + b, 1 in (a, b)):
+        for mine, q in final_totals(a + b, 1 in (a, b), 20):
             if mine > 21:
                 value -= p * q
                 continue
-            for theirs, r in dealer(c + d, 1 in (c, d)):
+            for theirs, r in final_totals(c + d, 1 in (c, d), 17):
                 reward = 1.0 if theirs > 21 else float(np.sign(mine - theirs))
                 if natural and not dealer_natural:
                     reward = 1.0
