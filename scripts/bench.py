@@ -170,16 +170,26 @@ def machine_line() -> str:
 
 
 # ----------------------------------------------------------------------------------------------- 1. baseline
-def plain_q_learning(episodes: int, seed: int = 0) -> tuple[int, float, float]:
-    """The usual tutorial loop: Python over ``env.step``, a NumPy Q-table. Returns (steps, wall s, CPU s)."""
+def plain_q_learning(
+    episodes: int,
+    seed: int = 0,
+    env_id: str = FROZENLAKE,
+    env_kwargs: dict | None = None,
+    q: object = None,
+    alpha: float = 0.1,
+    gamma: float = 0.99,
+    floor: float = 0.01,
+) -> tuple[int, float, float]:
+    """The usual tutorial loop: Python over ``env.step``, Q rows indexed by the observation (a NumPy table, or
+    the ``q`` given, e.g. a dict for tuple observations), ε decaying by 0.999 an episode down to ``floor``.
+    Returns (steps, wall s, CPU s)."""
     import gymnasium as gym
 
-    env = gym.make(FROZENLAKE)
+    env = gym.make(env_id, **(env_kwargs or {}))
     n_actions = env.action_space.n
-    q = np.zeros((env.observation_space.n, n_actions))
+    q = np.zeros((env.observation_space.n, n_actions)) if q is None else q
     rng = np.random.default_rng(seed)
-    alpha, gamma, epsilon = 0.1, 0.99, 1.0
-    total = 0
+    epsilon, total = 1.0, 0
     gc.collect()
     start, cpu = time.perf_counter(), time.process_time()
     state, _ = env.reset(seed=seed)
@@ -190,11 +200,12 @@ def plain_q_learning(episodes: int, seed: int = 0) -> tuple[int, float, float]:
             action = int(rng.integers(n_actions)) if explore else int(np.argmax(q[state]))
             next_state, reward, terminated, truncated, _ = env.step(action)
             best_next = 0.0 if terminated else np.max(q[next_state])
-            q[state, action] += alpha * (reward + gamma * best_next - q[state, action])
+            row = q[state]
+            row[action] += alpha * (reward + gamma * best_next - row[action])
             state = next_state
             total += 1
             finished = terminated or truncated
-        epsilon = max(0.01, epsilon * 0.999)
+        epsilon = max(floor, epsilon * 0.999)
         state, _ = env.reset()
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
@@ -353,31 +364,8 @@ def plain_blackjack(episodes: int, seed: int = 0) -> tuple[int, float, float]:
     """Gymnasium's Blackjack tutorial loop: a dict of Q rows keyed by the tuple observation. (steps, wall, CPU)."""
     from collections import defaultdict
 
-    import gymnasium as gym
-
-    env = gym.make("Blackjack-v1", **BLACKJACK_KWARGS)
-    q: defaultdict = defaultdict(lambda: np.zeros(2))
-    rng = np.random.default_rng(seed)
-    alpha, gamma, epsilon = 0.01, 1.0, 1.0
-    total = 0
-    gc.collect()
-    start, cpu = time.perf_counter(), time.process_time()
-    state, _ = env.reset(seed=seed)
-    for _ in range(episodes):
-        finished = False
-        while not finished:
-            action = int(rng.integers(2)) if rng.random() < epsilon else int(np.argmax(q[state]))
-            next_state, reward, terminated, truncated, _ = env.step(action)
-            best_next = 0.0 if terminated else np.max(q[next_state])
-            q[state][action] += alpha * (reward + gamma * best_next - q[state][action])
-            state = next_state
-            total += 1
-            finished = terminated or truncated
-        epsilon = max(0.05, epsilon * 0.999)
-        state, _ = env.reset()
-    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
-    env.close()
-    return total, elapsed, cpu
+    rows: defaultdict = defaultdict(lambda: np.zeros(2))
+    return plain_q_learning(episodes, seed, "Blackjack-v1", BLACKJACK_KWARGS, rows, alpha=0.01, gamma=1.0, floor=0.05)
 
 
 def blackjack_env() -> object:
