@@ -26,6 +26,7 @@ IMPORTLIB = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_exte
 _received: int | None = None
 _deferring = False
 _again: queue.SimpleQueue[int] = queue.SimpleQueue()  # signals put back (``put`` may be called in a handler)
+_sender: threading.Thread | None = None  # sends them again (``_send_again``)
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
@@ -69,7 +70,10 @@ def guard_start_up() -> None:
 
 def install() -> None:
     """Make SIGTERM (``kill``, a container stop, a scheduler's pre-emption) behave like Ctrl-C."""
-    threading.Thread(target=_send_again, name="rltab-signals", daemon=True).start()
+    global _sender
+    if _sender is None:  # one sender for the process, however often a command runs in it
+        _sender = threading.Thread(target=_send_again, name="rltab-signals", daemon=True)
+        _sender.start()
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
 
