@@ -858,11 +858,9 @@ class RunRecorder:
     # ----------------------------------------------------------------------------------------------- blueprints
 
     def _map_view(self) -> Any:
-        if self.grid:
-            contents = ["/map/cells", "/map/markers", "/map/legend/**"]
-            bounds = heat_map_bounds(self.model.grid_shape, below=1.6)  # type: ignore[arg-type]
-            return rrb.Spatial2DView(name="Map", origin="/map", contents=contents, visual_bounds=bounds)
-        return rrb.TextDocumentView(name="Config", origin="/config")
+        contents = ["/map/cells", "/map/markers", "/map/legend/**"]
+        bounds = heat_map_bounds(self.model.grid_shape, below=1.6)  # type: ignore[arg-type]
+        return rrb.Spatial2DView(name="Map", origin="/map", contents=contents, visual_bounds=bounds)
 
     def _value_view(self, root: str, name: str) -> Any:
         """A value heat map with its colour scale, the policy's arrows, values on small maps, special cells."""
@@ -889,13 +887,17 @@ class RunRecorder:
             view_fit="fill",
         )
 
-    def _side(self, *below: Any) -> rrb.Vertical:
-        """Config and summary as tabs, above the map (and whatever else is given)."""
+    def _side(self, *below: Any) -> rrb.Vertical | rrb.Tabs:
+        """Config and summary as tabs, above the map (on a grid) and whatever else is given."""
         texts = rrb.Tabs(
             rrb.TextDocumentView(name="Config", origin="/config"),
             rrb.TextDocumentView(name="Summary", origin="/summary"),
         )
-        return rrb.Vertical(texts, rrb.Tabs(self._map_view(), *below) if below else self._map_view())
+        lower = [self._map_view()] if self.grid else []
+        lower += below
+        if not lower:
+            return texts
+        return rrb.Vertical(texts, rrb.Tabs(*lower) if len(lower) > 1 else lower[0])
 
     def _solve_blueprint(self) -> rrb.Blueprint:
         values_name = "V per iteration, final policy" if self.grid else "V per iteration"

@@ -229,3 +229,18 @@ def test_policy_iteration_recording_plots_policy_changes(tmp_path: Path) -> None
     found = views(out / "recording.rrd")
     assert found["Policy changes per iteration"]["contents"] == ["/solve/max_change"]
     assert "/solve/log10_max_change" not in {c.entity_path for c in RrdReader(out / "recording.rrd").store().stream()}
+
+
+def test_an_env_without_a_map_shows_its_config_once(tmp_path: Path) -> None:
+    env = gym.make("Taxi-v4")
+    model = from_env(env, "Taxi-v4")
+    config = validate({"name": "taxi", "env": {"id": "Taxi-v4"}, "train": {"episodes": 100}}, "test")
+    path = tmp_path / "train.rrd"
+    with RunRecorder.for_train(path, model, config, planning.value_iteration(model, 0.99, 1e-8)) as recorder:
+        recorder.log_snapshot(100, np.zeros((500, 6)))
+    names = [
+        values["ViewBlueprint:display_name"][0]
+        for values in last_values(path, blueprint=True).values()
+        if "ViewBlueprint:display_name" in values
+    ]
+    assert names.count("Config") == 1 and names.count("Summary") == 1 and "Map" not in names
