@@ -1,4 +1,4 @@
-"""``rltab train`` and ``rltab eval`` end to end, through the real command line."""
+"""``rltab train`` and ``rltab eval`` end to end, through the command line's ``main`` (Ctrl-C: real processes)."""
 
 from __future__ import annotations
 
@@ -13,34 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_here
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def rltab(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "rltab", *args], cwd=cwd, capture_output=True, text=True, timeout=300, check=False
-    )
-
-
-@pytest.fixture
-def rltab_here(capsys, monkeypatch):
-    """The command line run in this process, which imports torch once for every test that uses it."""
-    from rltab.cli import main
-
-    def run(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-        monkeypatch.chdir(cwd)
-        status = main(list(args))
-        captured = capsys.readouterr()
-        return subprocess.CompletedProcess(["rltab", *args], status, captured.out, captured.err)
-
-    return run
 
 
 @pytest.fixture(scope="module")
 def chapter_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
     out = tmp_path_factory.mktemp("train") / "run"
-    return rltab("train", "configs/frozenlake.yaml", "--out", str(out)), out
+    return run_here("train", "configs/frozenlake.yaml", "--out", str(out)), out
 
 
 def test_train_prints_the_chapter_output_shape(chapter_run):
@@ -140,8 +121,8 @@ def test_q_learning_on_the_grid_recovers_the_optimal_policy(tmp_path, rltab_here
     assert "(9 of 9 states agree with the value-iteration policy)" in result.stdout
 
 
-def test_train_refuses_a_solve_only_config_without_writing_anything(tmp_path):
-    result = rltab("train", "configs/grid3.yaml", "--out", str(tmp_path / "never"))
+def test_train_refuses_a_solve_only_config_without_writing_anything(tmp_path, rltab_here):
+    result = rltab_here("train", "configs/grid3.yaml", "--out", str(tmp_path / "never"))
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "train" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "never").exists()
@@ -210,17 +191,17 @@ def test_a_run_never_overwrites_another(tmp_path, rltab_here):
         (("sweep", "configs/frozenlake.yaml", "--seed", "3", "--seeds", "2", "--workers", "-1"), "--workers"),
     ],
 )  # fmt: skip
-def test_refusals_leave_no_run_directory(tmp_path, args, key):
+def test_refusals_leave_no_run_directory(tmp_path, rltab_here, args, key):
     out = tmp_path / "never"
-    result = rltab(*args, "--out", str(out))
+    result = rltab_here(*args, "--out", str(out))
     assert result.returncode == 2, result.stderr
     assert result.stderr.count("\n") == 1 and key in result.stderr and "Traceback" not in result.stderr
     assert not out.exists()
 
 
-def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
-    result = rltab("sweep", "configs/frozenlake.yaml", "--seeds", "4", "--set", "train.episodes=1000",
-                   "--out", str(tmp_path / "s"))  # fmt: skip
+def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path, rltab_here):
+    result = rltab_here("sweep", "configs/frozenlake.yaml", "--seeds", "4", "--set", "train.episodes=1000",
+                        "--out", str(tmp_path / "s"))  # fmt: skip
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     (point,) = summary["points"]
@@ -230,8 +211,8 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
     rows = (tmp_path / "s" / "results.csv").read_text().splitlines()
     header, third = rows[0].split(","), rows[3].split(",")
     assert len(rows) == 5 and third[header.index("seed")] == "2"
-    single = rltab("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set", "train.episodes=1000",
-                   "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
+    single = rltab_here("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set",
+                        "train.episodes=1000", "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
     # The same policy, evaluated alone here and in a batch there: equal up to summation order.

@@ -4,8 +4,6 @@ values. Every case ends with one line and exit status 2, or a saved run; never a
 from __future__ import annotations
 
 import base64
-import contextlib
-import io
 import json
 import os
 import pickle
@@ -20,11 +18,11 @@ from pathlib import Path
 
 import gymnasium as gym
 import pytest
+from conftest import run_here
 from rerun.chunk import RrdReader
 
 from rltab import signals
 from rltab.algos import ALGORITHMS, QLearning, TabularAlgorithm, load_model, model_file
-from rltab.cli import main
 from rltab.errors import RltabError
 from rltab.rundir import MIN_FREE_BYTES
 
@@ -42,14 +40,6 @@ def rltab(*args: str, cwd: Path = ROOT, env: dict[str, str] | None = None) -> su
         check=False,
         env={**os.environ, **(env or {})},
     )
-
-
-def cli(*args: str) -> subprocess.CompletedProcess:
-    """``rltab ARGS`` in this process: the command's own code path, without starting Python each time."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        status = main([str(ROOT / arg) if arg.startswith("configs/") else arg for arg in args])
-    return subprocess.CompletedProcess(args, status, out.getvalue(), err.getvalue())
 
 
 def one_line_error(result: subprocess.CompletedProcess) -> str:
@@ -104,7 +94,7 @@ def test_a_crafted_pickle_in_a_model_never_runs(model_zip, tmp_path, field):
     with pytest.raises(RltabError, match="refused"):
         load_model(bad)
     assert not marker.exists()
-    line = one_line_error(cli("eval", str(bad), "--episodes", "5"))
+    line = one_line_error(run_here("eval", str(bad), "--episodes", "5"))
     assert str(bad) in line and "refused" in line
     assert not marker.exists()
     QLearning.load(bad)  # SB3's own load trusts the file: it runs the payload, so the test above means something
@@ -156,7 +146,7 @@ def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp
     ],
 )
 def test_a_tampered_model_is_one_line(model_zip, tmp_path, change, message):
-    line = one_line_error(cli("eval", str(tampered(model_zip, tmp_path / "model.zip", change)), "--episodes", "5"))
+    line = one_line_error(run_here("eval", str(tampered(model_zip, tmp_path / "model.zip", change)), "--episodes", "5"))
     assert message in line
 
 
@@ -381,7 +371,7 @@ def test_a_killed_run_is_visibly_incomplete(tmp_path):
     status, _ = interrupt([*TRAIN, "--out", str(out)], "  Episode ", signal.SIGKILL)
     assert status == -signal.SIGKILL
     assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
-    result = cli("eval", str(out))
+    result = run_here("eval", str(out))
     assert result.returncode == 2 and "incomplete run" in result.stderr
 
 
@@ -403,9 +393,9 @@ def test_a_directory_claimed_by_another_run_is_refused_and_eval_says_a_run_is_in
     run = tmp_path / "run"
     run.mkdir()
     (run / "INCOMPLETE").write_text("another run\n")
-    assert "another run has claimed" in one_line_error(cli("solve", "configs/grid3.yaml", "--out", str(run)))
+    assert "another run has claimed" in one_line_error(run_here("solve", "configs/grid3.yaml", "--out", str(run)))
     (run / "model.zip").write_bytes(model_zip.read_bytes())
-    result = cli("eval", str(run), "--episodes", "5")
+    result = run_here("eval", str(run), "--episodes", "5")
     assert result.returncode == 0 and "incomplete run" in result.stderr
 
 
@@ -506,7 +496,7 @@ def test_a_sweep_on_a_full_disk_is_one_error_and_keeps_its_run_marked_incomplete
         "--grid",
         "train.episodes=100",
     )
-    line = one_line_error(cli(*sweep))
+    line = one_line_error(run_here(*sweep))
     assert "cannot save the run" in line and "No space left on device" in line and "INCOMPLETE" in line
     assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
 
@@ -514,7 +504,7 @@ def test_a_sweep_on_a_full_disk_is_one_error_and_keeps_its_run_marked_incomplete
 def test_a_disk_too_full_to_start_is_refused_before_the_run(small_disk):
     fill(small_disk, 16 * 1024)  # Rerun's file sink blocks for good when it cannot write its first bytes
     out = small_disk / "run"
-    assert "MiB free on its disk" in one_line_error(cli("train", "configs/frozenlake.yaml", "--out", str(out)))
+    assert "MiB free on its disk" in one_line_error(run_here("train", "configs/frozenlake.yaml", "--out", str(out)))
     assert not out.exists()
 
 
@@ -540,7 +530,7 @@ def test_a_disk_too_full_to_start_is_refused_before_the_run(small_disk):
 def test_hostile_configs_are_one_line(tmp_path, text, message):
     config = tmp_path / "hostile.yaml"
     config.write_text(text)
-    line = one_line_error(cli("train", str(config), "--out", str(tmp_path / "run")))
+    line = one_line_error(run_here("train", str(config), "--out", str(tmp_path / "run")))
     assert message in line and len(line) < 400
     assert not (tmp_path / "run").exists()
 
@@ -552,7 +542,7 @@ def test_a_config_that_is_not_a_file_is_refused_at_once(tmp_path, special):
         os.mkfifo(path)
     else:
         path = Path(special)
-    assert "not a regular file" in one_line_error(cli("solve", str(path)))
+    assert "not a regular file" in one_line_error(run_here("solve", str(path)))
 
 
 @pytest.mark.parametrize(
@@ -567,7 +557,7 @@ def test_a_config_that_is_not_a_file_is_refused_at_once(tmp_path, special):
     ],
 )
 def test_seeds_outside_32_bits_are_one_line(tmp_path, args):
-    assert "seed" in one_line_error(cli(*args))
+    assert "seed" in one_line_error(run_here(*args))
 
 
 @pytest.mark.parametrize(
@@ -582,7 +572,9 @@ def test_seeds_outside_32_bits_are_one_line(tmp_path, args):
     ids=["digits", "aliases", "recursive", "deep", "int64"],
 )
 def test_hostile_set_values_are_one_line(tmp_path, value, message):
-    result = cli("train", "configs/grid3_qlearning.yaml", "--set", f"train.episodes={value}", "--out", str(tmp_path))
+    result = run_here(
+        "train", "configs/grid3_qlearning.yaml", "--set", f"train.episodes={value}", "--out", str(tmp_path)
+    )
     assert message in one_line_error(result)
 
 
@@ -590,7 +582,7 @@ def test_a_model_too_big_for_the_memory_limit_is_refused_with_the_estimate(tmp_p
     layout = ['"' + "." * 60 + '"'] * 60
     config = tmp_path / "big.yaml"
     config.write_text(f"env: {{id: rltab/GridWorld-v0, kwargs: {{layout: [{', '.join(layout)}]}}, max_memory_mb: 1}}\n")
-    line = one_line_error(cli("solve", str(config), "--out", str(tmp_path / "run")))
+    line = one_line_error(run_here("solve", str(config), "--out", str(tmp_path / "run")))
     assert "3,600 states x 4 actions" in line and "env.max_memory_mb" in line
     assert not (tmp_path / "run").exists()
 
@@ -611,7 +603,7 @@ def test_non_finite_results_are_written_as_strict_json(tmp_path):
         "env: {id: rltab/GridWorld-v0, kwargs: {layout: ['S.G'], rewards: {G: 1.0e308, '.': 1.0e308}},"
         " max_episode_steps: 20}\nalgo: {gamma: 0.5}\n"
     )
-    result = cli("solve", str(config), "--out", str(tmp_path / "run"), "--no-rerun")
+    result = run_here("solve", str(config), "--out", str(tmp_path / "run"), "--no-rerun")
     assert result.returncode == 0, result.stderr
     text = (tmp_path / "run" / "summary.json").read_text()
     summary = json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in summary.json"))

@@ -9,8 +9,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import ROOT, run_here
 from gymnasium import spaces
-from test_cli_solve import ROOT, run_rltab
 
 from rltab import DoubleQLearning, QLearning
 from rltab.algos import load_model
@@ -140,7 +140,7 @@ def test_bad_mask_sources_are_refused(tmp_path):
     config.write_text("env: {id: Taxi-v4, action_mask: always}\ntrain: {episodes: 5}\n")
     with pytest.raises(ConfigError, match=r"env\.action_mask: got 'always'; allowed: 'auto', 'info' or 'none'"):
         load_config(config)
-    result = run_rltab("train", str(config), "--out", str(tmp_path / "never"))
+    result = run_here("train", str(config), "--out", str(tmp_path / "never"))
     assert result.returncode == 2 and result.stderr.count("\n") == 1 and "env.action_mask" in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "never").exists()
 
@@ -148,7 +148,7 @@ def test_bad_mask_sources_are_refused(tmp_path):
 def test_taxi_run_with_its_mask_through_the_cli(tmp_path):
     out = tmp_path / "taxi"
     args = ["--set", "env.action_mask=info", "--set", "train.episodes=300", "--set", "eval.every=300"]
-    result = run_rltab("train", "configs/taxi.yaml", *args, "--set", "eval.final_episodes=50", "--no-rerun",
+    result = run_here("train", "configs/taxi.yaml", *args, "--set", "eval.final_episodes=50", "--no-rerun",
                        "--out", str(out))  # fmt: skip
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "summary.json").read_text())
@@ -156,8 +156,8 @@ def test_taxi_run_with_its_mask_through_the_cli(tmp_path):
     assert mask[np.arange(500), summary["policy"]].all()  # the learned greedy policy: allowed actions only
     assert mask[np.arange(500), summary["baseline_policy"]].all()  # value iteration's, over the same mask
     assert summary["engine"] == "compiled"
-    evaluated = run_rltab("eval", str(out), "--episodes", "20")
-    bare = run_rltab("eval", str(out / "model.zip"), "--episodes", "20")  # the mask source saved in the model
+    evaluated = run_here("eval", str(out), "--episodes", "20")
+    bare = run_here("eval", str(out / "model.zip"), "--episodes", "20")  # the mask source saved in the model
     assert evaluated.returncode == 0 == bare.returncode, evaluated.stderr + bare.stderr
 
     def exact(result):
@@ -253,10 +253,10 @@ def test_eval_of_a_minigrid_run(tmp_path):
     out = tmp_path / "minigrid"
     args = ["--set", "env.id=MiniGrid-Empty-5x5-v0", "--set", "train.episodes=30", "--set", "eval.every=30",
             "--set", "eval.episodes=5", "--set", "eval.final_episodes=10"]  # fmt: skip
-    trained = run_rltab("train", "configs/minigrid_empty.yaml", *args, "--no-rerun", "--out", str(out))
+    trained = run_here("train", "configs/minigrid_empty.yaml", *args, "--no-rerun", "--out", str(out))
     assert trained.returncode == 0, trained.stderr
     summary = json.loads((out / "summary.json").read_text())
-    result = run_rltab("eval", str(out), "--episodes", "10", "--allow-import")
+    result = run_here("eval", str(out), "--episodes", "10", "--allow-import")
     assert result.returncode == 0, result.stderr
     assert "=== QLearning on MiniGrid-Empty-5x5-v0" in result.stdout
     assert "Exact success and return: not available: MiniGrid-Empty-5x5-v0 has no transition model" in result.stdout

@@ -8,7 +8,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_cli_solve import ROOT, run_rltab
+from conftest import ROOT, run_here
 
 import rltab  # noqa: F401  (registers rltab/MDP-v0)
 from rltab.config import EnvConfig
@@ -245,7 +245,7 @@ def test_forest_is_pymdptoolbox_example():
 
 
 def test_rltab_solve_on_the_forest_config(tmp_path):
-    result = run_rltab("solve", "configs/forest.yaml", "--no-rerun", "--out", str(tmp_path / "run"))
+    result = run_here("solve", "configs/forest.yaml", "--no-rerun", "--out", str(tmp_path / "run"))
     assert result.returncode == 0, result.stderr
     assert result.stdout.splitlines()[:6] == [
         "=== Forest management ===",
@@ -268,7 +268,7 @@ def test_rltab_solve_on_the_forest_config(tmp_path):
 def test_rltab_solve_on_bad_inline_arrays_is_one_line(tmp_path):
     config = tmp_path / "mdp.yaml"
     config.write_text("env:\n  id: rltab/MDP-v0\n  kwargs:\n    P: [[[0.5, 0.6], [0, 1]]]\n    R: [0, 1]\n")
-    result = run_rltab("solve", str(config), "--out", str(tmp_path / "run"))
+    result = run_here("solve", str(config), "--out", str(tmp_path / "run"))
     assert result.returncode == 2 and result.stdout == "" and not (tmp_path / "run").exists()
     assert result.stderr == (
         f"rltab: error: {config}: env.kwargs: rltab/MDP-v0 rejected its arguments: P row P[0, 0] sums to 1.1, not 1\n"
@@ -278,11 +278,11 @@ def test_rltab_solve_on_bad_inline_arrays_is_one_line(tmp_path):
 def test_training_where_episodes_never_end_is_refused(tmp_path):
     """The forest MDP has no terminal state and no time limit: a training episode would run for ever."""
     out = tmp_path / "run"
-    result = run_rltab("train", "configs/forest.yaml", "--set", "train.episodes=5", "--out", str(out), "--no-rerun")
+    result = run_here("train", "configs/forest.yaml", "--set", "train.episodes=5", "--out", str(out), "--no-rerun")
     assert result.returncode == 2 and not out.exists()
     (line,) = result.stderr.splitlines()
     assert "env.max_episode_steps" in line and "would never end" in line
-    limited = run_rltab(
+    limited = run_here(
         "train", "configs/forest.yaml", "--set", "train.episodes=5", "--set", "env.max_episode_steps=20",
         "--set", "eval.every=5", "--out", str(out), "--no-rerun", "--quiet",
     )  # fmt: skip

@@ -10,7 +10,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_cli_solve import ROOT, run_rltab
+from conftest import ROOT, run_here
 from test_recording import depth_values, entities, rows, tensor, verify
 
 from rltab.algos import load_model
@@ -26,7 +26,7 @@ UNAVAILABLE = f"not available: {PLAIN_GRID_ID} has no transition model"
 @pytest.fixture(scope="module")
 def grid_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("model_free") / "run"
-    result = run_rltab("train", "configs/plain_grid.yaml", *GRID_RUN, "--out", str(out))
+    result = run_here("train", "configs/plain_grid.yaml", *GRID_RUN, "--out", str(out))
     assert result.returncode == 0, result.stderr
     return result, out
 
@@ -64,9 +64,9 @@ def test_the_saved_model_keeps_its_index_and_its_run_evaluates(grid_run):
     assert isinstance(model.state_index, RadixIndex) and model.state_index.sizes == (5, 5)
     summary = json.loads((out / "summary.json").read_text())
     assert model.greedy_policy().tolist() == summary["policy"]
-    refused = run_rltab("eval", str(out), "--episodes", "200")  # its env.import runs code: only when trusted
+    refused = run_here("eval", str(out), "--episodes", "200")  # its env.import runs code: only when trusted
     assert refused.returncode == 2 and "env.import: names the module 'tests.envs'" in refused.stderr
-    result = run_rltab("eval", str(out), "--episodes", "200", "--allow-import")
+    result = run_here("eval", str(out), "--episodes", "200", "--allow-import")
     assert result.returncode == 0, result.stderr
     assert "Sampled success rate (200 episodes): " in result.stdout
     assert f"Exact success and return: {UNAVAILABLE}" in result.stdout
@@ -86,9 +86,7 @@ def test_the_recording_has_the_table_and_a_heat_map_over_the_parts(grid_run):
 
 
 def test_compiled_engine_is_refused_in_one_line(tmp_path):
-    result = run_rltab(
-        "train", "configs/plain_grid.yaml", "--set", "algo.engine=compiled", "--out", str(tmp_path / "r")
-    )
+    result = run_here("train", "configs/plain_grid.yaml", "--set", "algo.engine=compiled", "--out", str(tmp_path / "r"))
     assert result.returncode == 2 and not (tmp_path / "r").exists()
     assert result.stderr == (
         "rltab: error: configs/plain_grid.yaml: algo.engine: engine 'compiled' cannot be used: "
@@ -99,7 +97,7 @@ def test_compiled_engine_is_refused_in_one_line(tmp_path):
 def test_the_state_cap_saves_the_run_and_exits_2(tmp_path):
     config = tmp_path / "cartpole.yaml"
     config.write_text("env: {id: CartPole-v1}\nalgo: {max_states: 50}\ntrain: {episodes: 100}\n")
-    result = run_rltab("train", str(config), "--no-rerun", "--out", str(tmp_path / "run"))
+    result = run_here("train", str(config), "--no-rerun", "--out", str(tmp_path / "run"))
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
     assert result.stderr.startswith(

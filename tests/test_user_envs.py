@@ -9,7 +9,7 @@ import sys
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_cli_solve import run_rltab
+from conftest import run_here
 
 import rltab  # noqa: F401
 from rltab.config import EnvConfig
@@ -95,7 +95,7 @@ def test_the_opt_in_lets_the_compiled_engine_and_exact_evaluation_in():
 
 def test_sweep_runs_on_the_opt_in_env(tmp_path):
     (tmp_path / "chain.yaml").write_text(CHAIN_CONFIG)
-    result = run_rltab(
+    result = run_here(
         "sweep", str(tmp_path / "chain.yaml"), "--seeds", "4", "--workers", "1", "--out", str(tmp_path / "s")
     )
     assert result.returncode == 0, result.stderr
@@ -108,7 +108,7 @@ def test_sweep_runs_on_the_opt_in_env(tmp_path):
 
 def test_solve_on_an_env_without_a_model_is_one_line(tmp_path):
     (tmp_path / "grid.yaml").write_text(f"env:\n  id: {PLAIN_GRID_ID}\n  import: [tests.envs]\n")
-    result = run_rltab("solve", str(tmp_path / "grid.yaml"), "--out", str(tmp_path / "run"))
+    result = run_here("solve", str(tmp_path / "grid.yaml"), "--out", str(tmp_path / "run"))
     assert result.returncode == 2
     assert result.stderr == (
         f"rltab: error: {tmp_path / 'grid.yaml'}: env.id: {PLAIN_GRID_ID} has no transition model "
@@ -119,7 +119,7 @@ def test_solve_on_an_env_without_a_model_is_one_line(tmp_path):
 
 def test_import_errors_are_one_line_on_the_key(tmp_path):
     (tmp_path / "bad.yaml").write_text("env:\n  id: FrozenLake-v1\n  import: [no_such_package.envs]\n")
-    result = run_rltab("solve", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "run"))
+    result = run_here("solve", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "run"))
     assert result.returncode == 2 and not (tmp_path / "run").exists()
     assert result.stderr == (
         f"rltab: error: {tmp_path / 'bad.yaml'}: env.import: cannot import 'no_such_package.envs': "
