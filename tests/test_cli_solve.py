@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
+from conftest import run_here
 
 import rltab  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab import display
@@ -363,21 +364,25 @@ def _bad_run(base: Path, name: str, with_out: bool):
     for filename, text in files.items():
         (cwd / filename).write_text(text, encoding="utf-8")
     before = listing(cwd)
-    extra = ["--out", str(cwd / "must_not_appear")] if with_out else []
-    result = run_rltab(*args, *extra, cwd=cwd, python_flags=("-X", "importtime"))
-    modules = imported_modules(result.stderr)
-    result.stderr = "".join(line for line in result.stderr.splitlines(True) if not line.startswith("import time:"))
+    if with_out:  # a real process, whose imports are checked
+        result = run_rltab(*args, "--out", str(cwd / "must_not_appear"), cwd=cwd, python_flags=("-X", "importtime"))
+        modules = imported_modules(result.stderr)
+        result.stderr = "".join(line for line in result.stderr.splitlines(True) if not line.startswith("import time:"))
+    else:  # the default location: the same input in this process (its imports are the --out run's)
+        result, modules = run_here(*args, cwd=cwd), None
     return result, modules, before, listing(cwd)
 
 
 @pytest.fixture(scope="module")
 def bad_runs(tmp_path_factory):
-    """Every bad input twice, concurrently: with --out to a fresh path, and with the default runs/ location."""
+    """Every bad input twice: with --out to a fresh path (real processes, concurrently), and with the default runs/
+    location (in this process, one at a time: ``run_here`` changes the working directory)."""
     base = tmp_path_factory.mktemp("bad")
-    jobs = [(name, with_out) for name in BAD_INPUT for with_out in (True, False)]
     with ThreadPoolExecutor(max_workers=min(8, 2 * (os.cpu_count() or 1))) as pool:
-        results = list(pool.map(lambda job: _bad_run(base, *job), jobs))
-    return dict(zip(jobs, results))
+        processes = list(pool.map(lambda name: _bad_run(base, name, True), BAD_INPUT))
+    runs = {(name, True): run for name, run in zip(BAD_INPUT, processes)}
+    runs.update({(name, False): _bad_run(base, name, False) for name in BAD_INPUT})
+    return runs
 
 
 @pytest.mark.parametrize("with_out", [True, False], ids=["out", "default-location"])
@@ -386,9 +391,10 @@ def test_bad_input(bad_runs, name, with_out):
     result, modules, before, after = bad_runs[(name, with_out)]
     expected = BAD_INPUT[name][2]
     assert result.returncode == 2, result.stderr
-    assert not modules & HEAVY
-    if name not in NEEDS_THE_ENV:  # found in the config alone, before gymnasium and numpy load
-        assert not modules & {"gymnasium", "numpy"}
+    if modules is not None:
+        assert not modules & HEAVY
+        if name not in NEEDS_THE_ENV:  # found in the config alone, before gymnasium and numpy load
+            assert not modules & {"gymnasium", "numpy"}
     assert "Traceback" not in result.stderr
     if isinstance(expected, re.Pattern):  # argparse's wording differs between Python versions
         assert expected.fullmatch(result.stderr.rstrip("\n")) and result.stderr.count("\n") == 1
