@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import os
+import signal
 import subprocess
+import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -23,9 +27,10 @@ LONGEST_FIRST = (
     "test_cli_solve.py",
     "test_algorithms.py",
     "test_cli_train.py",
-    "test_model_free.py",
-    "test_masks.py",
     "test_tune.py",
+    "test_study.py",
+    "test_masks.py",
+    "test_model_free.py",
 )
 
 
@@ -39,23 +44,57 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 
 def run_here(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    """``rltab ARGS`` run by the command line's own ``main`` in this process, its output captured: what a real
-    process would print and exit with, without importing torch and SB3 again for every command. Tests of what
-    only a process shows (signals, imports, exit at start-up) use real processes."""
+    """``rltab ARGS`` run by the command line's own ``main`` in this process, its output captured and its warnings
+    printed there under Python's default filters (pytest would record them instead): what a process prints and
+    exits with, without importing torch and SB3 again for every command. The handlers, formatter and working
+    directory the command changes are put back. What only a real process shows needs one: signals, the modules a
+    command imports (``env.import`` included: a module loaded here already is not imported again), output written
+    by native code, and a command that hangs (nothing here times out)."""
+    from rltab import signals
     from rltab.cli import main
 
     out, err = io.StringIO(), io.StringIO()
-    previous = Path.cwd()
+    previous_dir, formatwarning = Path.cwd(), warnings.formatwarning
+    handlers = {signum: signal.getsignal(signum) for signum in signals.HELD}
     os.chdir(cwd)
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
+            warnings.resetwarnings()
+            for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                warnings.simplefilter("ignore", category)
+            warnings.showwarning = _print_warning
             try:
                 status = main(list(args))
             except SystemExit as exit_:  # argparse's usage errors
-                status = exit_.code if isinstance(exit_.code, int) else 1
+                status = _exit_status(exit_.code)
     finally:
-        os.chdir(previous)
+        os.chdir(previous_dir)
+        warnings.formatwarning = formatwarning
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        signals._received = None  # a signal that reached this command is not the next one's
+        gc.unfreeze()  # the command froze what was alive (rltab.startup): the test process collects it again
     return subprocess.CompletedProcess(["rltab", *args], status, out.getvalue(), err.getvalue())
+
+
+def _print_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: object = None,
+    line: str | None = None,
+) -> None:
+    """A warning as a process prints it: formatted by ``warnings.formatwarning``, on (the captured) stderr."""
+    sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
+def _exit_status(code: object) -> int:
+    """The exit status of ``SystemExit(code)``, as the interpreter sets it (a message goes to stderr)."""
+    if code is None or isinstance(code, int):
+        return code or 0
+    print(code, file=sys.stderr)
+    return 1
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,5 @@
-"""``rltab solve`` end to end through real subprocesses: the chapter's output, the run directory, bad input."""
+"""``rltab solve`` end to end, through real processes (each bad input also in-process, ``run_here``): the chapter's
+output, the run directory, bad input."""
 
 from __future__ import annotations
 

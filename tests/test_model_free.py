@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from conftest import ROOT, run_here
+from test_cli_solve import run_rltab
 from test_recording import depth_values, entities, rows, tensor, verify
 
 from rltab.algos import load_model
@@ -26,7 +27,8 @@ UNAVAILABLE = f"not available: {PLAIN_GRID_ID} has no transition model"
 @pytest.fixture(scope="module")
 def grid_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("model_free") / "run"
-    result = run_here("train", "configs/plain_grid.yaml", *GRID_RUN, "--out", str(out))
+    # A real process: the env comes from env.import (tests.envs, already imported in this one).
+    result = run_rltab("train", "configs/plain_grid.yaml", *GRID_RUN, "--out", str(out))
     assert result.returncode == 0, result.stderr
     return result, out
 

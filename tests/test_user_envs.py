@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from conftest import run_here
+from test_cli_solve import run_rltab
 
 import rltab  # noqa: F401
 from rltab.config import EnvConfig
@@ -95,7 +96,7 @@ def test_the_opt_in_lets_the_compiled_engine_and_exact_evaluation_in():
 
 def test_sweep_runs_on_the_opt_in_env(tmp_path):
     (tmp_path / "chain.yaml").write_text(CHAIN_CONFIG)
-    result = run_here(
+    result = run_rltab(  # a real process, which imports the config's env.import itself
         "sweep", str(tmp_path / "chain.yaml"), "--seeds", "4", "--workers", "1", "--out", str(tmp_path / "s")
     )
     assert result.returncode == 0, result.stderr
