@@ -25,7 +25,7 @@ def main(examples: int) -> int:
         report = Path(work) / "cases.jsonl"
         env = {**os.environ, "RLTAB_FUZZ_EXAMPLES": str(examples), "RLTAB_FUZZ_REPORT": str(report)}
         test = "tests/test_fuzz.py::test_a_mutated_config_is_a_run_or_one_line"
-        command = [sys.executable, "-m", "pytest", "-q", "-n", "0", test]
+        command = [sys.executable, "-m", "pytest", "-q", "-n0", test]
         verdict = subprocess.run(command, cwd=ROOT, env=env, check=False)
         cases = [json.loads(line) for line in report.read_text().splitlines()] if report.exists() else []
     by_status = collections.Counter(case["status"] for case in cases)

@@ -26,7 +26,7 @@ from rltab.rundir import (
     create_run_dir,
     recording_path,
     remove_run_dir,
-    save_error,
+    saving,
     write_config,
     write_summary,
 )
@@ -136,8 +136,9 @@ def run_sweep(
         results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores))
         train_seconds = time.perf_counter() - started
         summary = summarize(resolved, grid, results, primary, train_seconds)
-        write_results(run_dir / "results.csv", grid, results)
-        write_curves(run_dir / "curves.csv", grid, results)
+        with saving(run_dir):
+            write_results(run_dir / "results.csv", grid, results)
+            write_curves(run_dir / "curves.csv", grid, results)
         print_table(summary, grid)
         steps = sum(int(r.steps.sum()) for r in results)
         runs = sum(len(r.seeds) for r in results)
@@ -147,12 +148,11 @@ def run_sweep(
         )
         if plots:
             started = time.perf_counter()
-            write_pictures(run_dir, resolved, summary)
+            with saving(run_dir):
+                write_pictures(run_dir, resolved, summary)
             summary["plot_seconds"] = time.perf_counter() - started
             print(f"Plots and recording written in {summary['plot_seconds']:.2f} s")
         write_summary(run_dir, summary)
-    except OSError as exc:  # a write error (a full disk) while writing the pictures: one line, as for the rest
-        raise save_error(run_dir, exc) from None
     except SaveError:  # the run stays, marked incomplete, as a train or solve run that could not be saved
         raise
     except BaseException:  # refused or interrupted before the summary: leave no half-written run behind
