@@ -124,7 +124,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--bind", default="127.0.0.1", metavar="ADDR", help="address the web viewer listens on (default 127.0.0.1)"
     )
     view.add_argument("--port", type=int, default=9090, metavar="N", help="web viewer page port (0: any free port)")
-    view.add_argument("--grpc-port", type=int, default=9876, metavar="N", help="data port (0: any free port)")
+    view.add_argument(
+        "--data-port",
+        type=int,
+        default=9876,
+        metavar="N",
+        help="port the page loads recordings from (0: any free port)",
+    )
+    view.add_argument("--grpc-port", type=int, dest="data_port", help=argparse.SUPPRESS)  # --data-port's earlier name
     return parser
 
 
@@ -209,7 +216,7 @@ def _run(args: argparse.Namespace) -> int:
         elif args.command == "view":
             from rltab.runner.view import run_view
 
-            return run_view(args.runs, args.web, args.bind, args.port, args.grpc_port)
+            return run_view(args.runs, args.web, args.bind, args.port, args.data_port)
         else:
             from rltab.runner.evaluate import run_eval
 

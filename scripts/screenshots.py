@@ -10,7 +10,7 @@ chromium (``/usr/bin/chromium``, or ``--browser``) through playwright with softw
 viewer reports the recording loaded and its views drawn (two identical frames in a row), and saves a PNG. It
 prints one JSON line: the recordings and views the viewer reports, any view errors, the time cursor, the PNG.
 The exit status is 1 when the viewer never reports the recording, a view reports an error, or the picture is
-blank. About a minute per picture on 2 cores (most of it compiling the viewer's shaders in software).
+blank. 15–25 s per picture on 2 cores (most of it compiling the viewer's shaders in software).
 """
 
 from __future__ import annotations

@@ -10,13 +10,14 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
-from urllib.parse import unquote, urlparse
+from urllib.parse import parse_qs, urlparse
 
 import pytest
 
-from rltab.cli import main
+from rltab.cli import build_parser, main
 from rltab.runner.view import has_display, native_command, recording_paths, rerun_executable
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,7 +63,8 @@ def _get(url: str) -> tuple[int, bytes]:
 def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    command = [sys.executable, "-m", "rltab", "view", str(solve_run), "--port", "0", "--grpc-port", "0"]
+    runs = [str(solve_run), str(solve_run / "recording.rrd")]
+    command = [sys.executable, "-m", "rltab", "view", *runs, "--port", "0", "--data-port", "0"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         lines = []
@@ -76,20 +78,34 @@ def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Pat
         url = next(line.split()[1] for line in lines if line.startswith("Open "))
         page = urlparse(url)
         assert page.hostname == "127.0.0.1" and page.port
-        assert "127.0.0.1" in lines[0] and "ssh -L" in "".join(lines)
         status, body = _get(url)
         assert status == 200 and b"Rerun" in body
-        data = urlparse(unquote(page.query.removeprefix("url=")))
-        assert data.scheme == "rerun+http" and data.hostname == "127.0.0.1" and data.path == "/proxy"
+        data = [urlparse(data_url) for data_url in parse_qs(page.query)["url"]]  # one per recording, in order
+        assert [d.path for d in data] == ["/0/recording.rrd", "/1/recording.rrd"]
+        assert {(d.scheme, d.hostname) for d in data} == {("http", "127.0.0.1")} and data[0].port != page.port
+        assert "2 recordings" in lines[0] and f"-L {data[0].port}:localhost:{data[0].port}" in "".join(lines)
+        with urllib.request.urlopen(data[1].geturl(), timeout=30) as response:
+            assert response.headers["Access-Control-Allow-Origin"] == "*"  # the page is another origin
+            assert response.read() == (solve_run / "recording.rrd").read_bytes()
+        for other in ("/", "/0/summary.json", "/0/../summary.json", "/2/recording.rrd"):  # only what was given
+            with pytest.raises(urllib.error.HTTPError, match="404"):
+                _get(f"http://127.0.0.1:{data[0].port}{other}")
         process.send_signal(signal.SIGINT)  # what Ctrl-C sends
         assert process.wait(timeout=30) == 0
         assert "Viewer stopped." in process.stdout.read()  # type: ignore[union-attr]
-        with pytest.raises(OSError):  # the server went away with the command
-            _get(f"http://127.0.0.1:{page.port}/")
+        for port in (page.port, data[0].port):  # both servers went away with the command
+            with pytest.raises(OSError):
+                _get(f"http://127.0.0.1:{port}/")
     finally:
         if process.poll() is None:
             process.kill()
             process.wait()
+
+
+def test_the_data_port_keeps_its_earlier_name() -> None:
+    parser = build_parser()
+    assert parser.parse_args(["view", "run", "--grpc-port", "5"]).data_port == 5
+    assert parser.parse_args(["view", "run"]).data_port == 9876
 
 
 BROWSER = Path("/usr/bin/chromium")

@@ -1,9 +1,9 @@
 """``rltab view``: open runs' recordings in the Rerun viewer, natively or, without a display, in a browser.
 
 The native viewer needs a display (on Linux, X11 or Wayland). Without one, the web viewer bundled with the
-rerun-sdk wheel is served on 127.0.0.1 (another address only with ``--bind``), and the URL to open is printed:
-from another machine, forward both ports over SSH. Several runs open as several recordings of the one ``rltab``
-application, so one layout shows each in turn. Ctrl-C stops the viewer.
+rerun-sdk wheel is served on 127.0.0.1 (another address only with ``--bind``), the recordings beside it over
+HTTP, and the URL to open is printed: from another machine, forward both ports over SSH. Several runs open as
+several recordings of the one ``rltab`` application, so one layout shows each in turn. Ctrl-C stops the viewer.
 """
 
 from __future__ import annotations
@@ -12,21 +12,22 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from urllib.parse import quote
+from urllib.parse import quote, urlsplit
 
 from rltab.errors import RltabError
 
 WEB_PORT = 9090  # the web viewer's page (rerun's default)
-GRPC_PORT = 9876  # the data the page loads (rerun's default)
+DATA_PORT = 9876  # the recordings the page loads (rerun's gRPC port, which users may have forwarded)
 START_TIMEOUT = 60.0  # seconds to wait for the web viewer to report its address
 HOSTING = re.compile(r"Hosting a web-viewer at http://[^\s:]+:(\d+)")
-LISTENING = re.compile(r"Listening for gRPC connections on [^\s]*:(\d+)")
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -73,32 +74,93 @@ def native_command(paths: Sequence[Path]) -> list[str]:
     return [*rerun_executable(), *map(str, paths)]
 
 
-def web_command(paths: Sequence[Path], bind: str, web_port: int, grpc_port: int) -> list[str]:
-    """The command line that serves the web viewer (page and data) on ``bind``; port 0 picks a free one."""
-    ports = ["--web-viewer-port", str(web_port), "--port", str(grpc_port)]
-    return [*rerun_executable(), "--serve-web", "--bind", bind, *ports, *map(str, paths)]
+def web_command(data_urls: Sequence[str], bind: str, web_port: int) -> list[str]:
+    """The command line that serves the web viewer's page on ``bind`` (port 0 picks a free one) for recordings
+    the page loads from ``data_urls``.
+
+    Given URLs it can load itself, ``rerun --serve-web`` hosts only the page. Given files, it would also load them
+    into a gRPC server for the page, and that server spins one core for as long as it runs (rerun 0.41).
+    """
+    return [*rerun_executable(), "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), *data_urls]
 
 
-def viewer_url(host: str, web_port: int, grpc_port: int) -> str:
-    """The page to open: the web viewer, told where to load the data from."""
-    if host in ("0.0.0.0", "::", ""):
-        host = "127.0.0.1"
-    data = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
-    return f"http://{host}:{web_port}/?url={data}"
+def viewer_url(host: str, web_port: int, data_urls: Sequence[str]) -> str:
+    """The page to open: the web viewer, told where to load each recording from."""
+    query = "&".join(f"url={quote(url, safe='')}" for url in data_urls)
+    return f"http://{_reachable(host)}:{web_port}/?{query}"
+
+
+def _reachable(host: str) -> str:
+    """The address to give a browser on this machine for a server bound to ``host``."""
+    return "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+
+
+class _RecordingServer(ThreadingHTTPServer):
+    """Serves exactly the recordings it is given, each at ``/<n>/<file name>``, over HTTP."""
+
+    daemon_threads = True
+
+    def __init__(self, bind: str, port: int, paths: Sequence[Path]) -> None:
+        self.address_family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+        self.files = {f"/{n}/{quote(path.name)}": path for n, path in enumerate(paths)}
+        super().__init__((bind, port), _RecordingHandler)
+
+    def urls(self, host: str) -> list[str]:
+        address = _reachable(host)
+        address = f"[{address}]" if ":" in address else address
+        return [f"http://{address}:{self.server_address[1]}{route}" for route in self.files]
+
+
+class _RecordingHandler(BaseHTTPRequestHandler):
+    """GET or HEAD of one served recording, readable from the viewer's page (another port: another origin)."""
+
+    server: _RecordingServer
+
+    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+        self._send(body=True)
+
+    def do_HEAD(self) -> None:  # noqa: N802
+        self._send(body=False)
+
+    def _send(self, body: bool) -> None:
+        path = self.server.files.get(urlsplit(self.path).path)
+        try:
+            file = path.open("rb") if path else None
+        except OSError:
+            file = None
+        if file is None:
+            self.send_error(404)
+            return
+        with file:
+            self.send_response(200)
+            self.send_header("Content-Type", "application/octet-stream")
+            self.send_header("Content-Length", str(os.fstat(file.fileno()).st_size))
+            self.send_header("Access-Control-Allow-Origin", "*")
+            self.end_headers()
+            if body:
+                shutil.copyfileobj(file, self.wfile)
+
+    def log_message(self, format: str, *args: object) -> None:  # noqa: A002 (http.server's signature)
+        """Quiet: the terminal shows rltab's own lines only."""
 
 
 @dataclass
 class WebViewer:
-    """A running web viewer: the ``rerun --serve-web`` process and the URL to open."""
+    """A running web viewer: the ``rerun --serve-web`` process hosting the page, the server of the recordings it
+    loads, and the URL to open."""
 
     process: subprocess.Popen[str]
+    data: _RecordingServer
     url: str
     web_port: int
-    grpc_port: int
+
+    @property
+    def data_port(self) -> int:
+        return self.data.server_address[1]
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Stop the server and everything it started (the ``rerun`` script runs the viewer binary as a child):
-        its whole process group is terminated, then killed if it lingers."""
+        """Stop both servers. The ``rerun`` script runs the viewer binary as a child, so its whole process group
+        is terminated, then killed if it lingers."""
         for sig in (signal.SIGTERM, signal.SIGKILL):
             try:
                 os.killpg(self.process.pid, sig)
@@ -111,6 +173,8 @@ class WebViewer:
                 continue
             break
         self.process.wait()
+        self.data.shutdown()
+        self.data.server_close()
 
     def __enter__(self) -> WebViewer:
         return self
@@ -120,10 +184,17 @@ class WebViewer:
 
 
 def serve_web(
-    paths: Sequence[Path], bind: str = "127.0.0.1", web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT
+    paths: Sequence[Path], bind: str = "127.0.0.1", web_port: int = WEB_PORT, data_port: int = DATA_PORT
 ) -> WebViewer:
-    """Start the web viewer on ``paths`` and wait until it reports both ports (its output is then drained)."""
-    command = web_command(paths, bind, web_port, grpc_port)
+    """Serve ``paths`` on ``data_port`` and the web viewer's page on ``web_port``, and wait until the viewer
+    reports its port (its output is then drained)."""
+    try:
+        data = _RecordingServer(bind, data_port, paths)
+    except OSError as error:
+        raise ViewError(f"cannot serve the recordings on {bind}:{data_port}: {error.strerror or error}") from None
+    threading.Thread(target=data.serve_forever, name="rltab-view-data", daemon=True).start()
+    urls = data.urls(bind)
+    command = web_command(urls, bind, web_port)
     process = subprocess.Popen(
         command,
         stdout=subprocess.PIPE,
@@ -134,7 +205,7 @@ def serve_web(
         start_new_session=True,  # a group of its own, stopped as one (and Ctrl-C reaches only rltab)
     )
     assert process.stdout is not None
-    found: dict[str, int] = {}
+    found: list[int] = []
     lines: list[str] = []
     ready = threading.Event()
 
@@ -143,23 +214,19 @@ def serve_web(
             line = ANSI.sub("", raw).strip()
             if not ready.is_set():
                 lines.append(line)
-                for key, pattern in (("web", HOSTING), ("grpc", LISTENING)):
-                    match = pattern.search(line)
-                    if match:
-                        found[key] = int(match.group(1))
-                if len(found) == 2:
+                match = HOSTING.search(line)
+                if match:
+                    found.append(int(match.group(1)))
                     ready.set()
         ready.set()  # the process ended
 
     threading.Thread(target=read, daemon=True).start()
     ready.wait(START_TIMEOUT)
-    if len(found) < 2:
-        viewer = WebViewer(process, "", 0, 0)
-        viewer.stop()
+    if not found:
+        WebViewer(process, data, "", 0).stop()
         detail = next((line for line in reversed(lines) if "error" in line.lower()), lines[-1] if lines else "")
         raise ViewError(f"the Rerun web viewer did not start ({detail or 'no output'}): {' '.join(command)}")
-    url = viewer_url(bind, found["web"], found["grpc"])
-    return WebViewer(process, url, found["web"], found["grpc"])
+    return WebViewer(process, data, viewer_url(bind, found[0], urls), found[0])
 
 
 def run_view(
@@ -167,7 +234,7 @@ def run_view(
     web: bool | None = None,
     bind: str = "127.0.0.1",
     web_port: int = WEB_PORT,
-    grpc_port: int = GRPC_PORT,
+    data_port: int = DATA_PORT,
 ) -> int:
     """The whole ``view`` command: native viewer with a display (unless ``web``), else the web viewer until
     Ctrl-C. Returns the exit status."""
@@ -179,13 +246,13 @@ def run_view(
             return subprocess.run(native_command(paths)).returncode
         except KeyboardInterrupt:
             return 0
-    with serve_web(paths, bind, web_port, grpc_port) as viewer:
+    with serve_web(paths, bind, web_port, data_port) as viewer:
         print(f"Serving the Rerun web viewer on {bind} ({len(paths)} recording{'s' * (len(paths) > 1)}).")
         print(f"Open {viewer.url}")
         if bind in ("127.0.0.1", "localhost", "::1"):
             print(
                 f"From another machine: ssh -L {viewer.web_port}:localhost:{viewer.web_port} "
-                f"-L {viewer.grpc_port}:localhost:{viewer.grpc_port} <this host>, then open the same URL there."
+                f"-L {viewer.data_port}:localhost:{viewer.data_port} <this host>, then open the same URL there."
             )
         print("Press Ctrl-C to stop.", flush=True)
         try:
