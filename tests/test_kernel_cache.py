@@ -8,33 +8,37 @@ import sys
 from pathlib import Path
 
 import rltab
+from rltab.engine.compiled import load_kernel
 
 SCRIPT = """
 import gymnasium as gym, numpy as np
 from rltab import QLearning
+from rltab.engine.compiled import kernel
 tables = []
 for engine in ("compiled", "python"):
     model = QLearning("TabularPolicy", gym.make("FrozenLake-v1", is_slippery=False), seed=0, engine=engine)
     model.learn(3000)
     tables.append(model.q_tables)
-print(float(tables[0].sum()), np.array_equal(*tables))
+hits = sum(kernel(QLearning.target.index, 1, False).stats.cache_hits.values())
+print(float(tables[0].sum()), np.array_equal(*tables), hits)
 """
 
 
 def test_editing_the_core_takes_effect_in_the_compiled_engine_on_the_next_run(tmp_path):
+    load_kernel()  # the package's cache holds the Q-learning kernel: the copy starts with it, as an installed one
     package = tmp_path / "rltab"
-    shutil.copytree(Path(rltab.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(Path(rltab.__file__).parent, package)  # with __pycache__ and numba's cache in it
 
-    def run() -> tuple[float, bool]:
-        env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin", "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    def run() -> tuple[float, bool, int]:
+        env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
         out = subprocess.run(
             [sys.executable, "-c", SCRIPT], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
         )
-        total, agree = out.stdout.split()
-        return float(total), agree == "True"
+        total, agree, hits = out.stdout.split()
+        return float(total), agree == "True", int(hits)
 
-    before, agree = run()
-    assert agree and any((tmp_path / "cache").rglob("*.nbi"))
+    before, agree, hits = run()
+    assert agree and hits == 1, "the copy did not load the cached kernel, so the test below would prove nothing"
     core = package / "engine" / "core.py"
     source = core.read_text()
     q_learning_end = "    return best if count else 0.0\n\n\n@njit"  # the end of the Q-learning target: halve it
@@ -42,6 +46,6 @@ def test_editing_the_core_takes_effect_in_the_compiled_engine_on_the_next_run(tm
     edited = source.replace(q_learning_end, "    return 0.5 * best if count else 0.0\n\n\n@njit")
     assert edited != source
     core.write_text(edited)
-    after, agree = run()
-    assert agree, "the compiled engine ran a stale kernel from the cache"
+    after, agree, hits = run()
+    assert agree and hits == 0, "the compiled engine ran a stale kernel from the cache"
     assert after != before
