@@ -159,14 +159,16 @@ def test_a_bug_while_loading_is_not_called_a_damaged_file(model_zip, monkeypatch
         load_model(model_zip)
 
 
-def test_eval_imports_no_module_a_model_names_unless_allowed(model_zip, tmp_path):
+def test_eval_imports_no_module_a_model_names_unless_allowed(model_zip, tmp_path, monkeypatch, request):
     marker = tmp_path / "imported"
     (tmp_path / "evil_env_module.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
     bad = tampered(model_zip, tmp_path / "model.zip", lambda d: d["env_spec"].update(id="evil_env_module:Evil-v0"))
-    env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    line = one_line_error(rltab("eval", str(bad), "--episodes", "5", env=env))
+    monkeypatch.syspath_prepend(tmp_path)  # importable, as from the user's working directory
+    request.addfinalizer(lambda: sys.modules.pop("evil_env_module", None))  # and forgotten afterwards
+    line = one_line_error(run_here("eval", str(bad), "--episodes", "5"))
     assert "--allow-import" in line and "evil_env_module" in line and not marker.exists()
-    allowed = rltab("eval", str(bad), "--episodes", "5", "--allow-import", env=env)
+    assert "evil_env_module" not in sys.modules
+    allowed = run_here("eval", str(bad), "--episodes", "5", "--allow-import")
     assert marker.exists()  # the user vouched for it: imported (the env itself does not exist)
     assert "unknown environment" in one_line_error(allowed)
 
