@@ -316,7 +316,8 @@ def test_learning_quality_over_seeds_against_the_exact_optimum(cls):
 @pytest.mark.slow
 @pytest.mark.parametrize("cls", [QLearning, SARSA])
 def test_both_engines_learn_the_same_distribution(cls):
-    """Same schedule, 16 seeds per engine: the learned values and the policies' exact success are alike."""
+    """Same schedule, 10 seeds of the python engine and 40 of the cheap compiled one (power follows the harmonic
+    mean of the sizes: 16, as with 16 and 16): the learned values and the policies' exact success are alike."""
     from scipy.stats import mannwhitneyu
 
     def outcome(engine, seed):
@@ -325,11 +326,11 @@ def test_both_engines_learn_the_same_distribution(cls):
         success = evaluate_policy_exact(model.tabular_model, model.greedy_policy()).success
         return model.q_table.max(axis=1).mean(), success
 
-    python = np.array([outcome("python", seed) for seed in range(16)])
-    compiled = np.array([outcome("compiled", seed) for seed in range(100, 116)])
+    python = np.array([outcome("python", seed) for seed in range(10)])
+    compiled = np.array([outcome("compiled", seed) for seed in range(100, 140)])
     assert mannwhitneyu(python[:, 0], compiled[:, 0]).pvalue > 0.01
     assert mannwhitneyu(python[:, 1], compiled[:, 1]).pvalue > 0.01
-    spread = np.sqrt(python[:, 0].var() / 16 + compiled[:, 0].var() / 16)
+    spread = np.sqrt(python[:, 0].var() / len(python) + compiled[:, 0].var() / len(compiled))
     assert abs(python[:, 0].mean() - compiled[:, 0].mean()) < 4 * spread
 
 
