@@ -16,21 +16,24 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# The files that take longest (a real browser, two numba compiles, many real processes, PostgreSQL and Ray
-# servers, statistical tests), longest first, are handed out before the others (``--no-loadscope-reorder``:
-# xdist would otherwise start with the files of most tests), so that the workers finish together.
+# The files that take longest (many real processes, statistical tests, a real browser, a numba compile,
+# PostgreSQL and Ray servers), longest first, are handed out before the others (``--no-loadscope-reorder``: xdist
+# would otherwise start with the files of most tests), so that the workers finish together.
 LONGEST_FIRST = (
+    "test_hardening.py",
+    "test_algorithms.py",
     "test_view.py",
     "test_kernel_cache.py",
-    "test_hardening.py",
     "test_scaleout.py",
     "test_cli_solve.py",
-    "test_algorithms.py",
     "test_cli_train.py",
     "test_tune.py",
-    "test_study.py",
+    "test_sb3_spaces.py",
+    "test_budgets.py",
     "test_masks.py",
+    "test_recording.py",
     "test_model_free.py",
+    "test_core.py",
 )
 
 
