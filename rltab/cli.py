@@ -139,6 +139,20 @@ def _one_line_warning(message: Warning | str, category: type[Warning], *args: ob
     return f"rltab: warning: {message}\n"
 
 
+def _show_each_warning_once() -> None:
+    """Print each distinct warning once per command. A config warns the same way for every env it makes, and
+    Python's once-per-place registry forgets what it showed whenever an import changes the warning filters."""
+    shown: set[tuple[type[Warning], str]] = set()
+    show = warnings.showwarning
+
+    def show_once(message: Warning | str, category: type[Warning], *args: object, **kwargs: object) -> None:
+        if (category, str(message)) not in shown:
+            shown.add((category, str(message)))
+            show(message, category, *args, **kwargs)  # type: ignore[arg-type]
+
+    warnings.showwarning = show_once
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from rltab import signals
 
@@ -169,6 +183,7 @@ def _run(args: argparse.Namespace) -> int:
     from rltab.errors import RltabError
 
     warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
+    _show_each_warning_once()
     signals.pause_for_test("startup")
     try:
         if args.command in ("solve", "train"):  # a bad config is reported before gymnasium or anything heavy loads

@@ -595,7 +595,7 @@ def test_a_render_mode_that_draws_is_ignored_with_a_warning(tmp_path):
         "--set", "train.episodes=20", "--set", "env.kwargs.render_mode=human",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert "render_mode 'human' is ignored" in result.stderr
+    assert result.stderr.count("render_mode 'human' is ignored") == 1, result.stderr  # once, not once per env
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # 1e308 rewards overflow on purpose
