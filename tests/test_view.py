@@ -18,7 +18,8 @@ from urllib.parse import parse_qs, urlparse
 import pytest
 
 from rltab.cli import build_parser, main
-from rltab.runner.view import has_display, native_command, recording_paths, rerun_executable
+from rltab.runner import view
+from rltab.runner.view import has_display, native_command, recording_paths, rerun_executable, serve_web
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -100,6 +101,32 @@ def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Pat
         if process.poll() is None:
             process.kill()
             process.wait()
+
+
+@pytest.mark.parametrize("bind", ["::", "0.0.0.0"])  # rerun prints the IPv6 one as http://[::]:PORT
+def test_the_web_viewer_on_every_address_is_opened_through_loopback(solve_run: Path, bind: str) -> None:
+    with serve_web(recording_paths([str(solve_run)]), bind, 0, 0) as viewer:
+        page = urlparse(viewer.url)
+        assert page.hostname == "127.0.0.1" and _get(viewer.url)[0] == 200
+        (data,) = parse_qs(page.query)["url"]
+        assert _get(data) == (200, (solve_run / "recording.rrd").read_bytes())
+
+
+def test_ctrl_c_while_the_viewer_starts_stops_both_servers(solve_run: Path, monkeypatch) -> None:
+    started = []
+
+    def interrupted(process: subprocess.Popen[str]) -> None:  # Ctrl-C before rerun printed its port
+        started.append(process)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(view, "_hosting_port", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        serve_web(recording_paths([str(solve_run)]), "127.0.0.1", 0, 0)
+    (process,) = started
+    assert process.poll() is not None  # the rerun process is gone
+    data = urlparse(process.args[-1])  # the recording's URL, the last argument
+    with pytest.raises(urllib.error.URLError):  # and so is the server of the recordings
+        _get(data.geturl())
 
 
 def test_the_data_port_keeps_its_earlier_name() -> None:

@@ -27,7 +27,7 @@ from rltab.errors import RltabError
 WEB_PORT = 9090  # the web viewer's page (rerun's default)
 DATA_PORT = 9876  # the recordings the page loads (rerun's gRPC port, which users may have forwarded)
 START_TIMEOUT = 60.0  # seconds to wait for the web viewer to report its address
-HOSTING = re.compile(r"Hosting a web-viewer at http://[^\s:]+:(\d+)")
+HOSTING = re.compile(r"Hosting a web-viewer at http://(?:\[[^\]]*\]|[^\s:/]+):(\d+)")  # [::] too
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -187,7 +187,8 @@ def serve_web(
     paths: Sequence[Path], bind: str = "127.0.0.1", web_port: int = WEB_PORT, data_port: int = DATA_PORT
 ) -> WebViewer:
     """Serve ``paths`` on ``data_port`` and the web viewer's page on ``web_port``, and wait until the viewer
-    reports its port (its output is then drained)."""
+    reports its port (its output is then drained). Whatever goes wrong on the way, Ctrl-C included, stops
+    both servers."""
     try:
         data = _RecordingServer(bind, data_port, paths)
     except OSError as error:
@@ -195,16 +196,37 @@ def serve_web(
     threading.Thread(target=data.serve_forever, name="rltab-view-data", daemon=True).start()
     urls = data.urls(bind)
     command = web_command(urls, bind, web_port)
-    process = subprocess.Popen(
-        command,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        encoding="utf-8",
-        errors="replace",
-        start_new_session=True,  # a group of its own, stopped as one (and Ctrl-C reaches only rltab)
-    )
-    assert process.stdout is not None
+    try:
+        process = subprocess.Popen(
+            command,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            encoding="utf-8",
+            errors="replace",
+            start_new_session=True,  # a group of its own, stopped as one (and Ctrl-C reaches only rltab)
+        )
+    except BaseException:
+        data.shutdown()
+        data.server_close()
+        raise
+    viewer = WebViewer(process, data, "", 0)
+    try:
+        port, lines = _hosting_port(process)
+    except BaseException:
+        viewer.stop()
+        raise
+    if port is None:
+        viewer.stop()
+        detail = next((line for line in reversed(lines) if "error" in line.lower()), lines[-1] if lines else "")
+        raise ViewError(f"the Rerun web viewer did not start ({detail or 'no output'}): {' '.join(command)}")
+    viewer.url, viewer.web_port = viewer_url(bind, port, urls), port
+    return viewer
+
+
+def _hosting_port(process: subprocess.Popen[str]) -> tuple[int | None, list[str]]:
+    """The page's port once ``rerun --serve-web`` prints it (None if it ends or takes too long first), and the
+    lines it printed until then; the rest of its output is drained, so that it never blocks on a full pipe."""
     found: list[int] = []
     lines: list[str] = []
     ready = threading.Event()
@@ -222,11 +244,7 @@ def serve_web(
 
     threading.Thread(target=read, daemon=True).start()
     ready.wait(START_TIMEOUT)
-    if not found:
-        WebViewer(process, data, "", 0).stop()
-        detail = next((line for line in reversed(lines) if "error" in line.lower()), lines[-1] if lines else "")
-        raise ViewError(f"the Rerun web viewer did not start ({detail or 'no output'}): {' '.join(command)}")
-    return WebViewer(process, data, viewer_url(bind, found[0], urls), found[0])
+    return (found[0] if found else None), lines
 
 
 def run_view(
