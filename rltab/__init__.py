@@ -18,7 +18,7 @@ def _launched_as_command() -> bool:
 if _launched_as_command():  # a Ctrl-C while the command imports exits quietly
     from rltab import signals as _signals
 
-    _signals.guard_start_up()
+    _signals.exit_at_once_on_signal()
     _signals.pause_for_test("import")
 else:  # the command registers the envs where it makes them (rltab.envs), so --help and bad input skip gymnasium
     import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0 and rltab/MDP-v0)

@@ -340,7 +340,10 @@ class PeriodicEvaluation(BaseCallback):
             self.seed = None
             self.curve.append((episode, success, mean_return))
             if self.tabular is None:
-                print(f"  Episode {episode:{self.width}d}: success = {success:.2f}, return = {mean_return:.2f}")
+                print(
+                    f"  Episode {episode:{self.width}d}: success = {success:.2f}, return = {mean_return:.2f}",
+                    flush=True,
+                )
             elif self.tabular.has_goals:
                 print(f"  Episode {episode:{self.width}d}: success = {success:.2f}", flush=True)
                 if self.recorder is not None:

@@ -154,6 +154,17 @@ def _show_each_warning_once() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import rltab
+    from rltab import signals
+
+    status = _main(argv)
+    if rltab._launched_as_command():  # done and saved: a late Ctrl-C ends the process without a traceback
+        signals.exit_at_once_on_signal()
+        signals.pause_for_test("exit")
+    return status
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from rltab import signals
 
     signals.install()

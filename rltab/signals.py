@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import _imp
 import _signal
+import contextlib
 import os
 import queue
 import signal
@@ -57,13 +58,17 @@ def _send_again() -> None:
 
 
 def _exit_at_once(signum: int, frame: FrameType | None) -> None:
-    print("rltab: interrupted", file=sys.stderr, flush=True)
+    for stream in (sys.stdout, sys.stderr):  # what was printed stays printed (unless the signal cut a write short:
+        with contextlib.suppress(Exception):  # Python refuses a write inside another to the same stream)
+            stream.flush()
+    os.write(2, b"rltab: interrupted\n")  # below Python's stderr, which may be mid-write
     os._exit(128 + signum)
 
 
-def guard_start_up() -> None:
-    """While the command's own modules import, a signal ends the process at once (130 or 143): nothing has
-    been started that needs saving, and Python's traceback from inside an import would only be noise."""
+def exit_at_once_on_signal() -> None:
+    """From now on a signal ends the process at once (130 or 143). While the command's own modules import,
+    nothing has been started that needs saving, and once the command is done everything is saved; Python's
+    traceback from inside an import, or from the interpreter's shut-down, would only be noise."""
     signal.signal(signal.SIGINT, _exit_at_once)
     signal.signal(signal.SIGTERM, _exit_at_once)
 

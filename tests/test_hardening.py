@@ -174,10 +174,10 @@ def test_eval_imports_no_module_a_model_names_unless_allowed(model_zip, tmp_path
 
 
 # ------------------------------------------------------------------------------------------------ signals
-def interrupt(args: list[str], wait_for: str, sig: int, hook: str = "", again: bool = False):
+def interrupt(args: list[str], wait_for: str, sig: int, hook: str = "", again: bool = False, buffered: bool = False):
     """Start ``rltab``, wait for a line starting with ``wait_for`` (stdout or stderr), send ``sig`` (twice with
-    ``again``) and return (exit status, everything printed)."""
-    env = {**os.environ, "RLTAB_TEST_PAUSE": hook} if hook else os.environ
+    ``again``) and return (exit status, everything printed). ``buffered``: stdout buffered, as in a pipe."""
+    env = {**os.environ, "RLTAB_TEST_PAUSE": hook, "PYTHONUNBUFFERED": "" if buffered else "1"}
     process = subprocess.Popen(
         [sys.executable, "-m", "rltab", *args],
         cwd=ROOT,
@@ -210,6 +210,17 @@ def test_a_signal_at_start_up_exits_quietly(tmp_path, sig, stage):
     assert status == STATUS[sig] and "Traceback" not in printed
     assert printed.splitlines()[-1] == "rltab: interrupted"
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_once_the_command_is_done_exits_quietly(tmp_path, sig):
+    """A second Ctrl-C as a run finishes saving lands in the interpreter's shut-down: no traceback there."""
+    out = tmp_path / "run"
+    args = ["solve", "configs/grid3.yaml", "--out", str(out)]
+    status, printed = interrupt(args, "rltab-test: at exit", sig, "exit", buffered=True)
+    assert status == STATUS[sig] and "Traceback" not in printed and "Exception ignored" not in printed, printed
+    assert printed.splitlines()[-1] == "rltab: interrupted" and f"Run saved to {out}" in printed  # stdout kept
+    assert json.loads((out / "summary.json").read_text())["status"] == "complete"
 
 
 @pytest.mark.parametrize(
