@@ -338,8 +338,8 @@ signals.install()
 sys.setswitchinterval(1e-6)  # the signal lands between any two bytecodes of importlib
 threading.Thread(target=one_signal_per_round, daemon=True).start()
 for _ in range(1000):
-    go.set()
     try:
+        go.set()  # the round's signal may come before this returns, on a busy machine
         while True:
             import_all()
     except KeyboardInterrupt:  # one per round, raised where rltab's handler finds it safe
