@@ -319,7 +319,7 @@ import importlib, os, random, signal, sys, threading, time
 from rltab import signals
 
 NAMES = ["csv", "difflib", "fractions", "statistics", "wave", "calendar", "colorsys", "fnmatch"]
-go = threading.Event()
+rounds, start_round = os.pipe()  # not a threading.Event: a signal inside its lock would leave the lock held
 
 def import_all():
     for name in NAMES:
@@ -329,8 +329,7 @@ def import_all():
 def one_signal_per_round():
     rng = random.Random(0)
     while True:
-        go.wait()
-        go.clear()
+        os.read(rounds, 1)
         time.sleep(rng.uniform(0.00005, 0.002))  # somewhere in the imports
         os.kill(os.getpid(), signal.SIGINT)
 
@@ -339,7 +338,7 @@ sys.setswitchinterval(1e-6)  # the signal lands between any two bytecodes of imp
 threading.Thread(target=one_signal_per_round, daemon=True).start()
 for _ in range(1000):
     try:
-        go.set()  # the round's signal may come before this returns, on a busy machine
+        os.write(start_round, b".")  # the round's signal may come as soon as this returns
         while True:
             import_all()
     except KeyboardInterrupt:  # one per round, raised where rltab's handler finds it safe
