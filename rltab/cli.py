@@ -4,10 +4,11 @@ Ray) happen in the commands."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 EXIT_BAD_INPUT = 2  # interrupted: 130 after Ctrl-C (SIGINT), 143 after SIGTERM (rltab.signals)
 
@@ -139,9 +140,10 @@ def _one_line_warning(message: Warning | str, category: type[Warning], *args: ob
     return f"rltab: warning: {message}\n"
 
 
-def _show_each_warning_once() -> None:
-    """Print each distinct warning once per command. A config warns the same way for every env it makes, and
-    Python's once-per-place registry forgets what it showed whenever an import changes the warning filters."""
+@contextlib.contextmanager
+def _each_warning_once() -> Iterator[None]:
+    """Print each distinct warning once in the block (one command). A config warns the same way for every env it
+    makes, and Python's once-per-place registry forgets what it showed whenever an import changes the filters."""
     shown: set[tuple[type[Warning], str]] = set()
     show = warnings.showwarning
 
@@ -151,6 +153,10 @@ def _show_each_warning_once() -> None:
             show(message, category, *args, **kwargs)  # type: ignore[arg-type]
 
     warnings.showwarning = show_once
+    try:
+        yield
+    finally:
+        warnings.showwarning = show
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -170,7 +176,8 @@ def _main(argv: Sequence[str] | None) -> int:
     signals.install()
     try:
         args = build_parser().parse_args(argv)
-        status = _run(args)
+        with _each_warning_once():
+            status = _run(args)
     except KeyboardInterrupt:  # before a run directory exists (start-up, imports, loading): nothing to save
         print("rltab: interrupted", file=sys.stderr)
         return signals.exit_status()
@@ -194,7 +201,6 @@ def _run(args: argparse.Namespace) -> int:
     from rltab.errors import RltabError
 
     warnings.formatwarning = _one_line_warning  # a terminal user wants the message, not the source line
-    _show_each_warning_once()
     signals.pause_for_test("startup")
     try:
         if args.command in ("solve", "train"):  # a bad config is reported before gymnasium or anything heavy loads

@@ -61,7 +61,8 @@ def _exit_at_once(signum: int, frame: FrameType | None) -> None:
     for stream in (sys.stdout, sys.stderr):  # what was printed stays printed (unless the signal cut a write short:
         with contextlib.suppress(Exception):  # Python refuses a write inside another to the same stream)
             stream.flush()
-    os.write(2, b"rltab: interrupted\n")  # below Python's stderr, which may be mid-write
+    with contextlib.suppress(OSError):  # stderr closed, or a pipe nobody reads: exit all the same
+        os.write(2, b"rltab: interrupted\n")  # below Python's stderr, which may be mid-write
     os._exit(128 + signum)
 
 

@@ -11,6 +11,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import warnings
 import zipfile
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -210,6 +211,20 @@ def test_a_signal_at_start_up_exits_quietly(tmp_path, sig, stage):
     assert status == STATUS[sig] and "Traceback" not in printed
     assert printed.splitlines()[-1] == "rltab: interrupted"
     assert not (tmp_path / "run").exists()
+
+
+def test_a_signal_at_start_up_exits_even_with_stderr_closed(tmp_path):
+    """``rltab ... 2>&-``: the quick exit cannot print its line, and exits all the same."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rltab", *TRAIN, "--out", str(tmp_path / "run")],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "RLTAB_TEST_PAUSE": "import"},
+        preexec_fn=lambda: os.close(2),
+    )  # fmt: skip
+    assert process.stdout is not None
+    assert process.stdout.readline() == "rltab-test: at import\n"  # with no stderr, Python prints it on stdout
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=TIMEOUT) == 143 and not (tmp_path / "run").exists()
+    process.stdout.close()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -606,6 +621,21 @@ def test_a_render_mode_that_draws_is_ignored_with_a_warning(tmp_path):
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert result.stderr.count("render_mode 'human' is ignored") == 1, result.stderr  # once, not once per env
+
+
+def test_each_command_shows_each_of_its_warnings_once():
+    from rltab.cli import _each_warning_once
+
+    with warnings.catch_warnings(record=True) as shown:
+        warnings.simplefilter("always")  # Python's own once-per-place registry out of the way
+        show = warnings.showwarning
+        for command in range(2):  # two commands in one process: each shows its own warnings
+            with _each_warning_once():
+                for _ in range(3):
+                    warnings.warn(f"ignored in command {command}", stacklevel=1)
+                warnings.warn("another", stacklevel=1)
+        assert warnings.showwarning is show
+    assert [str(w.message) for w in shown] == ["ignored in command 0", "another", "ignored in command 1", "another"]
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # 1e308 rewards overflow on purpose

@@ -27,7 +27,8 @@ print(float(tables[0].sum()), np.array_equal(*tables), hits)
 def test_editing_the_core_takes_effect_in_the_compiled_engine_on_the_next_run(tmp_path):
     load_kernel()  # the package's cache holds the Q-learning kernel: the copy starts with it, as an installed one
     package = tmp_path / "rltab"
-    shutil.copytree(Path(rltab.__file__).parent, package)  # with __pycache__ and numba's cache in it
+    # With numba's cache in __pycache__; not the files other workers may be writing there at the moment.
+    shutil.copytree(Path(rltab.__file__).parent, package, ignore=shutil.ignore_patterns("*.pyc*", "*.tmp*"))
 
     def run() -> tuple[float, bool, int]:
         env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}

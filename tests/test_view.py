@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -103,13 +104,36 @@ def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Pat
             process.wait()
 
 
-@pytest.mark.parametrize("bind", ["::", "0.0.0.0"])  # rerun prints the IPv6 one as http://[::]:PORT
-def test_the_web_viewer_on_every_address_is_opened_through_loopback(solve_run: Path, bind: str) -> None:
+def _has_ipv6() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("bind", ["::", "0.0.0.0", "::1"])  # rerun prints an IPv6 one as http://[::]:PORT
+def test_the_web_viewer_opens_on_every_kind_of_address(solve_run: Path, bind: str) -> None:
+    if ":" in bind and not _has_ipv6():
+        pytest.skip("no IPv6 on this machine")
     with serve_web(recording_paths([str(solve_run)]), bind, 0, 0) as viewer:
         page = urlparse(viewer.url)
-        assert page.hostname == "127.0.0.1" and _get(viewer.url)[0] == 200
+        assert page.hostname == ("::1" if bind == "::1" else "127.0.0.1") and _get(viewer.url)[0] == 200
         (data,) = parse_qs(page.query)["url"]
         assert _get(data) == (200, (solve_run / "recording.rrd").read_bytes())
+
+
+def test_recordings_with_any_file_name_are_served(solve_run: Path, tmp_path: Path) -> None:
+    named = tmp_path / "run 1 · é%.rrd"
+    shutil.copyfile(solve_run / "recording.rrd", named)
+    with serve_web([named], "127.0.0.1", 0, 0) as viewer:
+        (data,) = parse_qs(urlparse(viewer.url).query)["url"]
+        assert _get(data) == (200, named.read_bytes())
+        assert _get(data.lower() + "?t=1") == (200, named.read_bytes())  # any case of %xx, a query string
+        head = urllib.request.Request(data, method="HEAD")
+        with urllib.request.urlopen(head, timeout=30) as response:
+            assert int(response.headers["Content-Length"]) == named.stat().st_size and response.read() == b""
 
 
 def test_ctrl_c_while_the_viewer_starts_stops_both_servers(solve_run: Path, monkeypatch) -> None:

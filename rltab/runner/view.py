@@ -20,7 +20,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from urllib.parse import quote, urlsplit
+from urllib.parse import quote, unquote_to_bytes, urlsplit
 
 from rltab.errors import RltabError
 
@@ -87,12 +87,13 @@ def web_command(data_urls: Sequence[str], bind: str, web_port: int) -> list[str]
 def viewer_url(host: str, web_port: int, data_urls: Sequence[str]) -> str:
     """The page to open: the web viewer, told where to load each recording from."""
     query = "&".join(f"url={quote(url, safe='')}" for url in data_urls)
-    return f"http://{_reachable(host)}:{web_port}/?{query}"
+    return f"http://{_url_host(host)}:{web_port}/?{query}"
 
 
-def _reachable(host: str) -> str:
-    """The address to give a browser on this machine for a server bound to ``host``."""
-    return "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+def _url_host(host: str) -> str:
+    """The host to put in a URL for a browser on this machine, for a server bound to ``host`` (IPv6 bracketed)."""
+    address = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+    return f"[{address}]" if ":" in address else address
 
 
 class _RecordingServer(ThreadingHTTPServer):
@@ -102,13 +103,17 @@ class _RecordingServer(ThreadingHTTPServer):
 
     def __init__(self, bind: str, port: int, paths: Sequence[Path]) -> None:
         self.address_family = socket.AF_INET6 if ":" in bind else socket.AF_INET
-        self.files = {f"/{n}/{quote(path.name)}": path for n, path in enumerate(paths)}
+        self.routes = [f"/{n}/{quote(os.fsencode(path.name))}" for n, path in enumerate(paths)]  # any file name
+        self.files = {unquote_to_bytes(route): path for route, path in zip(self.routes, paths)}
         super().__init__((bind, port), _RecordingHandler)
 
     def urls(self, host: str) -> list[str]:
-        address = _reachable(host)
-        address = f"[{address}]" if ":" in address else address
-        return [f"http://{address}:{self.server_address[1]}{route}" for route in self.files]
+        return [f"http://{_url_host(host)}:{self.server_address[1]}{route}" for route in self.routes]
+
+    def handle_error(self, request: object, client_address: object) -> None:
+        """A browser that closes the page mid-download is no error worth a traceback on rltab's terminal."""
+        if not isinstance(sys.exc_info()[1], ConnectionError):
+            super().handle_error(request, client_address)
 
 
 class _RecordingHandler(BaseHTTPRequestHandler):
@@ -123,7 +128,7 @@ class _RecordingHandler(BaseHTTPRequestHandler):
         self._send(body=False)
 
     def _send(self, body: bool) -> None:
-        path = self.server.files.get(urlsplit(self.path).path)
+        path = self.server.files.get(unquote_to_bytes(urlsplit(self.path).path))
         try:
             file = path.open("rb") if path else None
         except OSError:
