@@ -304,10 +304,11 @@ def bench_engines(report: Report, repeats: int, quick: bool) -> None:
             "eight": lambda: learn_rate(rltab_vec_env(8), episodes, engine="python"),
             "sb3": lambda: learn_rate(sb3_vec_env(8), episodes, engine="python"),
             "compiled": lambda: learn_rate(single_env, compiled_episodes, engine="compiled", chunk_episodes=10_000),
+            "chunks": lambda: learn_rate(single_env, compiled_episodes, engine="compiled", chunk_episodes=10),
         },
     )
-    names = ("plain", "one", "eight", "sb3", "compiled")
-    base, r1, r8, rs, rc = (median([r[0] for r in runs[name]]) for name in names)
+    names = ("plain", "one", "eight", "sb3", "compiled", "chunks")
+    base, r1, r8, rs, rc, r10 = (median([r[0] for r in runs[name]]) for name in names)
     cpu = dict(zip(names, (median([r[1] for r in runs[name]]) for name in names)))
     report.row("1", f"plain gymnasium Q-learning loop, FrozenLake 4×4, {episodes} episodes (baseline)", rate(base))
     rows = (
@@ -317,8 +318,10 @@ def bench_engines(report: Report, repeats: int, quick: bool) -> None:
         ("3c", "eight", "rltab python engine, 8 envs (TabularVecEnv) vs 1 env", r8, "one", "row 2"),
         ("4", "compiled", f"rltab compiled engine, 1 seed, {compiled_episodes:,} episodes, chunks of 10,000", rc,
          "plain", "row 1"),
+        ("4e", "chunks", "the same in chunks of 10 episodes (a kernel call each: the cost of a call)", r10,
+         "compiled", "row 4"),
     )  # fmt: skip
-    against_figure = {"plain": base, "one": r1}
+    against_figure = {"plain": base, "one": r1, "compiled": rc}
     for key, name, what, figure, against, label in rows:
         report.row(key, what, rate(figure), figure / against_figure[against], label, cpu_ratio=cpu[name] / cpu[against])
     taxi_episodes = 500 if quick else 5000

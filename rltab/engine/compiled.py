@@ -94,6 +94,9 @@ def _segment_cumsum(probs, offsets):
     return cumulative
 
 
+_NO_ARRAY = np.zeros((0, 0), dtype=np.bool_)  # in place of ``Dynamics.allowed``, which the kernel takes apart
+
+
 class Dynamics(NamedTuple):
     """The model's arrays in the layout the kernel samples from."""
 
@@ -226,8 +229,8 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
     """The kernel of one TD method. Its target, table count and next-action rule are compile-time constants, so
     numba keeps only the code that method runs: twice the speed of dispatching on them at run time."""
 
-    def run_kernel(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, env_rng, max_steps,
-                   max_episodes):  # fmt: skip
+    def run_kernel(learner, tables, alpha, epsilon, dynamics, allowed, exploration, clock, state, out, rng, env_rng,
+                   max_steps, max_episodes):  # fmt: skip
         """Train for exactly ``max_steps`` env steps or ``max_episodes`` episodes: a loop over the TD core.
 
         Writes (steps, episodes, epsilon, 1.0) into ``out.counts`` when done, so a caller interrupted right after
@@ -248,12 +251,12 @@ def kernel(target_id: int, n_tables: int, uses_next_action: bool) -> CPUDispatch
                 for i in range(n_envs):
                     if local.next_actions[i] < 0:
                         acting_row(tables, local.obs[i], scratch)
-                        local.next_actions[i] = behaviour(scratch, dynamics.allowed[local.obs[i]], epsilon, rng)
+                        local.next_actions[i] = behaviour(scratch, allowed[local.obs[i]], epsilon, rng)
             for i in range(local.cursor[0], n_envs):
                 s, a = local.obs[i], local.next_actions[i]
                 s2, r, terminated = sample_transition(dynamics, s, a, env_rng)
-                a2 = next_action(learner, tables, dynamics.allowed, s2, epsilon, rng, scratch)
-                _, td = td_update(learner, tables, dynamics.allowed, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
+                a2 = next_action(learner, tables, allowed, s2, epsilon, rng, scratch)
+                _, td = td_update(learner, tables, allowed, s, a, r, s2, terminated, a2, epsilon, alpha, rng)
                 record_step(local, i, r, td, dynamics.goal[s2])
                 steps += 1
                 if terminated or (dynamics.time_limit > 0 and local.steps[i] >= dynamics.time_limit):
@@ -333,10 +336,13 @@ def run_chunk(
         )  # fmt: skip
 
     run = kernel(learner.target_id, learner.n_tables, learner.uses_next_action)
+    # The mask goes on its own: numba types a tuple holding EVERY_ACTION in Python on every call (about 85 µs, most
+    # of a call's cost), a tuple of arrays and numbers in C.
+    arrays_only = dynamics._replace(allowed=_NO_ARRAY)
     try:
         with signals.held():  # a KeyboardInterrupt while numba unboxes the generators would crash the process
-            run(learner, tables, alpha, epsilon, dynamics, exploration, clock, state, out, rng, env_rng, max_steps,
-                max_episodes)  # fmt: skip
+            run(learner, tables, alpha, epsilon, arrays_only, dynamics.allowed, exploration, clock, state, out, rng,
+                env_rng, max_steps, max_episodes)  # fmt: skip
     except KeyboardInterrupt:
         if out.counts[3]:
             raise ChunkInterrupted(result()) from None
