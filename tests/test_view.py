@@ -136,6 +136,12 @@ def test_recordings_with_any_file_name_are_served(solve_run: Path, tmp_path: Pat
             assert int(response.headers["Content-Length"]) == named.stat().st_size and response.read() == b""
 
 
+def test_serving_the_recordings_looks_up_no_host_name(solve_run: Path, monkeypatch) -> None:
+    """http.server would ask DNS for the bound address's name: seconds where DNS is unreachable."""
+    monkeypatch.setattr(socket, "getfqdn", lambda *args: pytest.fail("a host name lookup"))
+    view._RecordingServer("127.0.0.1", 0, recording_paths([str(solve_run)])).server_close()
+
+
 def test_ctrl_c_while_the_viewer_starts_stops_both_servers(solve_run: Path, monkeypatch) -> None:
     started = []
 

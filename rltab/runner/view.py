@@ -20,6 +20,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from socketserver import TCPServer
 from urllib.parse import quote, unquote_to_bytes, urlsplit
 
 from rltab.errors import RltabError
@@ -106,6 +107,11 @@ class _RecordingServer(ThreadingHTTPServer):
         self.routes = [f"/{n}/{quote(os.fsencode(path.name))}" for n, path in enumerate(paths)]  # any file name
         self.files = {unquote_to_bytes(route): path for route, path in zip(self.routes, paths)}
         super().__init__((bind, port), _RecordingHandler)
+
+    def server_bind(self) -> None:
+        """Bind without http.server's reverse lookup of the address's name, which waits on DNS (for nothing)."""
+        TCPServer.server_bind(self)
+        self.server_name, self.server_port = str(self.server_address[0]), self.server_address[1]
 
     def urls(self, host: str) -> list[str]:
         return [f"http://{_url_host(host)}:{self.server_address[1]}{route}" for route in self.routes]
