@@ -98,9 +98,3 @@ def _exit_status(code: object) -> int:
         return code or 0
     print(code, file=sys.stderr)
     return 1
-
-
-@pytest.fixture(scope="session")
-def rltab_here():
-    """``run_here``: the command line run in this process."""
-    return run_here

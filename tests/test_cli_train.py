@@ -74,21 +74,21 @@ def test_model_zip_reloads_with_the_learned_policy(chapter_run):
     assert "rollout/ep_rew_mean" in header
 
 
-def test_eval_reports_the_same_exact_success(chapter_run, rltab_here):
+def test_eval_reports_the_same_exact_success(chapter_run):
     _, out = chapter_run
     summary = json.loads((out / "summary.json").read_text())
     for target in (out, out / "model.zip"):
-        result = rltab_here("eval", str(target), "--episodes", "200")
+        result = run_here("eval", str(target), "--episodes", "200")
         assert result.returncode == 0, result.stderr
         assert f"Exact success within 100 steps: {summary['exact_success_rate']:.4f}" in result.stdout
 
 
 @pytest.mark.parametrize("engine", ["python", "compiled"])
-def test_several_envs_train_exactly_the_episodes_asked_for(tmp_path, rltab_here, engine):
+def test_several_envs_train_exactly_the_episodes_asked_for(tmp_path, engine):
     out = tmp_path / engine
     args = ("--set", "env.n_envs=8", "--set", f"algo.engine={engine}", "--set", "train.episodes=1001",
             "--set", "eval.every=250", "--set", "logging.every=50")  # fmt: skip
-    result = rltab_here("train", "configs/frozenlake.yaml", "--no-rerun", "--out", str(out), *args)
+    result = run_here("train", "configs/frozenlake.yaml", "--no-rerun", "--out", str(out), *args)
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 1001 and summary["engine"] == engine
@@ -97,9 +97,9 @@ def test_several_envs_train_exactly_the_episodes_asked_for(tmp_path, rltab_here,
     assert logged == ["250", "500", "750", "1000"]  # the logger dumps at exactly the evaluation points
 
 
-def test_same_seed_same_results_and_seed_flag(tmp_path, rltab_here):
+def test_same_seed_same_results_and_seed_flag(tmp_path):
     short = ("--no-rerun", "--set", "train.episodes=500", "--set", "eval.every=500")
-    runs = [rltab_here("train", "configs/frozenlake.yaml", *short, "--out", str(tmp_path / n), *extra)
+    runs = [run_here("train", "configs/frozenlake.yaml", *short, "--out", str(tmp_path / n), *extra)
             for n, extra in (("a", ()), ("b", ()), ("c", ("--seed", "5")))]  # fmt: skip
     assert all(r.returncode == 0 for r in runs), [r.stderr for r in runs]
     summaries = [json.loads((tmp_path / n / "summary.json").read_text()) for n in "abc"]
@@ -112,26 +112,26 @@ def test_same_seed_same_results_and_seed_flag(tmp_path, rltab_here):
     assert summaries[0]["eval_curve"] == summaries[1]["eval_curve"]
 
 
-def test_q_learning_on_the_grid_recovers_the_optimal_policy(tmp_path, rltab_here):
+def test_q_learning_on_the_grid_recovers_the_optimal_policy(tmp_path):
     """Practice problem (f): the learned greedy policy is value iteration's (gamma 0.9), state for state."""
-    result = rltab_here("train", "configs/grid3_qlearning.yaml", "--no-rerun", "--out", str(tmp_path / "f"))
+    result = run_here("train", "configs/grid3_qlearning.yaml", "--no-rerun", "--out", str(tmp_path / "f"))
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "f" / "summary.json").read_text())
     assert summary["policy"] == summary["baseline_policy"] == [1, 2, 2, 1, 2, 2, 1, 1, 1]
     assert "(9 of 9 states agree with the value-iteration policy)" in result.stdout
 
 
-def test_train_refuses_a_solve_only_config_without_writing_anything(tmp_path, rltab_here):
-    result = rltab_here("train", "configs/grid3.yaml", "--out", str(tmp_path / "never"))
+def test_train_refuses_a_solve_only_config_without_writing_anything(tmp_path):
+    result = run_here("train", "configs/grid3.yaml", "--out", str(tmp_path / "never"))
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "train" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "never").exists()
 
 
-def test_eval_refuses_a_corrupt_model(tmp_path, rltab_here):
+def test_eval_refuses_a_corrupt_model(tmp_path):
     bad = tmp_path / "model.zip"
     bad.write_bytes(b"not a zip")
-    result = rltab_here("eval", str(bad))
+    result = run_here("eval", str(bad))
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and str(bad) in result.stderr and "Traceback" not in result.stderr
 
@@ -167,11 +167,11 @@ def test_ctrl_c_saves_the_model_and_a_valid_recording(tmp_path, engine):
     assert stdout.rstrip().endswith(f"Run saved to {out}")
 
 
-def test_a_run_never_overwrites_another(tmp_path, rltab_here):
+def test_a_run_never_overwrites_another(tmp_path):
     config = tmp_path / "grid.yaml"
     config.write_text((ROOT / "configs" / "grid3_qlearning.yaml").read_text())
-    first = rltab_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
-    second = rltab_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
+    first = run_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
+    second = run_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
     assert first.returncode == second.returncode == 0
     dirs = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert len(dirs) == 2 and all(d.startswith("grid-") for d in dirs)
@@ -191,16 +191,16 @@ def test_a_run_never_overwrites_another(tmp_path, rltab_here):
         (("sweep", "configs/frozenlake.yaml", "--seed", "3", "--seeds", "2", "--workers", "-1"), "--workers"),
     ],
 )  # fmt: skip
-def test_refusals_leave_no_run_directory(tmp_path, rltab_here, args, key):
+def test_refusals_leave_no_run_directory(tmp_path, args, key):
     out = tmp_path / "never"
-    result = rltab_here(*args, "--out", str(out))
+    result = run_here(*args, "--out", str(out))
     assert result.returncode == 2, result.stderr
     assert result.stderr.count("\n") == 1 and key in result.stderr and "Traceback" not in result.stderr
     assert not out.exists()
 
 
-def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path, rltab_here):
-    result = rltab_here("sweep", "configs/frozenlake.yaml", "--seeds", "4", "--set", "train.episodes=1000",
+def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path):
+    result = run_here("sweep", "configs/frozenlake.yaml", "--seeds", "4", "--set", "train.episodes=1000",
                         "--out", str(tmp_path / "s"))  # fmt: skip
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
@@ -211,7 +211,7 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path, rltab_here):
     rows = (tmp_path / "s" / "results.csv").read_text().splitlines()
     header, third = rows[0].split(","), rows[3].split(",")
     assert len(rows) == 5 and third[header.index("seed")] == "2"
-    single = rltab_here("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set",
+    single = run_here("train", "configs/frozenlake.yaml", "--no-rerun", "--seed", "2", "--set",
                         "train.episodes=1000", "--set", "eval.every=1000", "--out", str(tmp_path / "t"))  # fmt: skip
     assert single.returncode == 0, single.stderr
     trained = json.loads((tmp_path / "t" / "summary.json").read_text())
@@ -219,9 +219,9 @@ def test_sweep_reports_the_spread_and_matches_single_runs(tmp_path, rltab_here):
     assert trained["exact_success_rate"] == pytest.approx(float(third[header.index("exact_success")]), abs=1e-12)
 
 
-def test_a_baseline_that_did_not_converge_is_reported_as_such(tmp_path, rltab_here):
+def test_a_baseline_that_did_not_converge_is_reported_as_such(tmp_path):
     out = tmp_path / "run"
-    result = rltab_here(
+    result = run_here(
         "train", "configs/grid3_qlearning.yaml", "--no-rerun", "--quiet", "--out", str(out),
         "--set", "solve.max_iterations=3", "--set", "train.episodes=20",
     )  # fmt: skip

@@ -116,6 +116,11 @@ class _RecordingServer(ThreadingHTTPServer):
     def urls(self, host: str) -> list[str]:
         return [f"http://{_url_host(host)}:{self.server_address[1]}{route}" for route in self.routes]
 
+    def stop(self) -> None:
+        """Stop serving (``serve_forever`` returns) and close the socket."""
+        self.shutdown()
+        self.server_close()
+
     def handle_error(self, request: object, client_address: object) -> None:
         """A browser that closes the page mid-download is no error worth a traceback on rltab's terminal."""
         if not isinstance(sys.exc_info()[1], ConnectionError):
@@ -184,8 +189,7 @@ class WebViewer:
                 continue
             break
         self.process.wait()
-        self.data.shutdown()
-        self.data.server_close()
+        self.data.stop()
 
     def __enter__(self) -> WebViewer:
         return self
@@ -218,8 +222,7 @@ def serve_web(
             start_new_session=True,  # a group of its own, stopped as one (and Ctrl-C reaches only rltab)
         )
     except BaseException:
-        data.shutdown()
-        data.server_close()
+        data.stop()
         raise
     viewer = WebViewer(process, data, "", 0)
     try:
