@@ -139,6 +139,17 @@ def test_refusals_are_one_line_and_leave_no_run_directory(tmp_path, capsys, args
     assert not out.exists()
 
 
+def test_a_solve_sweep_config_is_pointed_at_rltab_solve(tmp_path, capsys):
+    config = str(ROOT / "configs" / "grid3_gamma_sweep.yaml")
+    assert main(["sweep", config, "--out", str(tmp_path / "never")]) == 2
+    error = capsys.readouterr().err
+    assert (
+        error
+        == f"rltab: error: {config}: train: missing: rltab sweep trains; solve.sweep runs with rltab solve {config}\n"
+    )
+    assert not (tmp_path / "never").exists()
+
+
 def test_a_refused_grid_point_is_named(tmp_path):
     with pytest.raises(ConfigError, match=r"grid point algo.name=sarsa, algo.learning_rate=2") as caught:
         run_sweep(FROZEN, SMALL, 2, str(tmp_path / "x"), grid_options=["algo.name=sarsa", "algo.learning_rate=2"])

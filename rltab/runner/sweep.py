@@ -72,6 +72,10 @@ def plan(
     jobs = []
     for index, (values, config) in enumerate(point_configs(data, grid, config_path)):
         where = f" (grid point {point_label(values)})" if values else ""
+        if config.train is None and config.solve is not None and config.solve.sweep is not None:
+            raise ConfigError(
+                config_path, "train", f"missing: rltab sweep trains; solve.sweep runs with rltab solve {config_path}"
+            )
         if config.train is None or config.train.episodes is None:
             raise ConfigError(config_path, "train.episodes", f"missing: rltab sweep needs an episode budget{where}")
         if config.train.timesteps is not None:
