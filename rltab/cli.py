@@ -9,6 +9,7 @@ import os
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
+from typing import Any, TextIO
 
 EXIT_BAD_INPUT = 2  # interrupted: 130 after Ctrl-C (SIGINT), 143 after SIGTERM (rltab.signals)
 
@@ -159,6 +160,50 @@ def _each_warning_once() -> Iterator[None]:
         warnings.showwarning = show
 
 
+class _PipeSafeStdout:
+    """``sys.stdout`` during a command: once the reader of a pipe has gone (``rltab train ... | head``), further
+    output is dropped instead of raising, so the run still finishes and is saved whole."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+        self.reader_gone = False
+
+    def write(self, text: str) -> int:
+        if not self.reader_gone:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._drop()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.reader_gone:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._drop()
+
+    def _drop(self) -> None:
+        """From now on write nowhere, also what the stream still buffers (Python flushes it at exit)."""
+        self.reader_gone = True
+        with contextlib.suppress(OSError, ValueError):  # a stream without a file descriptor (captured output)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
+@contextlib.contextmanager
+def _output_survives_its_reader() -> Iterator[None]:
+    stream, safe = sys.stdout, _PipeSafeStdout(sys.stdout)
+    sys.stdout = safe  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        safe.flush()  # what is still buffered, here: a broken pipe at exit would print a traceback
+        sys.stdout = stream
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import rltab
     from rltab import signals
@@ -175,15 +220,13 @@ def _main(argv: Sequence[str] | None) -> int:
 
     signals.install()
     try:
-        args = build_parser().parse_args(argv)
-        with _each_warning_once():
-            status = _run(args)
+        with _output_survives_its_reader():
+            args = build_parser().parse_args(argv)
+            with _each_warning_once():
+                status = _run(args)
     except KeyboardInterrupt:  # before a run directory exists (start-up, imports, loading): nothing to save
         print("rltab: interrupted", file=sys.stderr)
         return signals.exit_status()
-    except BrokenPipeError:  # output piped into a program that stopped reading (e.g. head)
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
     if args.command == "view":  # Ctrl-C is how a viewer is stopped: a clean exit
         return status
     return signals.exit_status() if signals.received() else status

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from typing import TextIO
 
 import pytest
 
@@ -46,13 +47,14 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=_rank)
 
 
-def run_here(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+def run_here(*args: str, cwd: Path = ROOT, stdout: TextIO | None = None) -> subprocess.CompletedProcess:
     """``rltab ARGS`` run by the command line's own ``main`` in this process, its output captured and its warnings
     printed there under Python's default filters (pytest would record them instead): what a process prints and
     exits with, without importing torch and SB3 again for every command. The handlers, formatter and working
     directory the command changes are put back. What only a real process shows needs one: signals, the modules a
     command imports (``env.import`` included: a module loaded here already is not imported again), output written
-    by native code, and a command that hangs (nothing here times out)."""
+    by native code, and a command that hangs (nothing here times out). ``stdout``: write the output there instead
+    (it is then not captured)."""
     from rltab import signals
     from rltab.cli import main
 
@@ -61,7 +63,7 @@ def run_here(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     handlers = {signum: signal.getsignal(signum) for signum in signals.HELD}
     os.chdir(cwd)
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
+        with contextlib.redirect_stdout(stdout or out), contextlib.redirect_stderr(err), warnings.catch_warnings():
             warnings.resetwarnings()
             for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
                 warnings.simplefilter("ignore", category)

@@ -24,6 +24,21 @@ def chapter_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
     return run_here("train", "configs/frozenlake.yaml", "--out", str(out)), out
 
 
+@pytest.mark.parametrize("command", ["train", "solve"])
+def test_output_into_a_pipe_nobody_reads_still_saves_the_run_whole(tmp_path, command):
+    """``rltab train ... | head -1``: once the pipe's reader has gone, output is dropped and the run is saved."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # every write now fails with EPIPE, as after head exits
+    out = tmp_path / "run"
+    config = "configs/frozenlake.yaml" if command == "train" else "configs/grid3.yaml"
+    with open(write_end, "w", encoding="utf-8") as pipe:
+        result = run_here(command, config, "--set", "train.episodes=300", "--out", str(out), stdout=pipe)
+    assert (result.returncode, result.stderr) == (0, "")
+    assert json.loads((out / "summary.json").read_text())["status"] == "complete"
+    assert not (out / "INCOMPLETE").exists() and (out / "recording.rrd").stat().st_size > 0
+    assert (out / "model.zip").exists() == (command == "train")
+
+
 def test_train_prints_the_chapter_output_shape(chapter_run):
     result, out = chapter_run
     assert result.returncode == 0, result.stderr

@@ -400,6 +400,7 @@ def test_a_killed_run_is_visibly_incomplete(tmp_path):
     assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
     result = run_here("eval", str(out))
     assert result.returncode == 2 and "incomplete run" in result.stderr
+    assert result.stderr.endswith(f"rltab: error: {out}: this run has no model.zip: it stopped before saving one\n")
 
 
 # ------------------------------------------------------------------------------------------------ run directories

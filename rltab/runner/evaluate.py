@@ -43,7 +43,8 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
     path = Path(target)
     run_config = None
     if path.is_dir():
-        if is_incomplete(path):
+        incomplete = is_incomplete(path)
+        if incomplete:
             print(
                 f"Warning: {target} is an incomplete run (it was killed, ran out of disk or is still running); "
                 "its files may be from before the end",
@@ -52,6 +53,8 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
         if (path / "config.yaml").is_file():
             run_config = load_config(path / "config.yaml")
         path = path / "model.zip"
+        if not path.is_file() and incomplete:
+            raise RltabError(f"{target}: this run has no model.zip: it stopped before saving one")
         if not path.is_file():
             raise RltabError(f"{target}: this run has no model.zip (solve and sweep runs save no model)")
     elif not path.is_file():
