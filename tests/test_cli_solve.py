@@ -276,8 +276,13 @@ BAD_INPUT = {
     "kwarg-unknown": (
         {"exp.yaml": CARTPOLE + "  kwargs: {is_slippery: true}\n"},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: env.kwargs: CartPole-v1 rejected its arguments: CartPoleEnv.__init__() got an "
-        "unexpected keyword argument 'is_slippery'",
+        "rltab: error: exp.yaml: env.kwargs.is_slippery: CartPole-v1 takes no such keyword; allowed: "
+        "sutton_barto_reward, render_mode",
+    ),
+    "kwarg-flag-typo": (  # YAML reads the typo as text, which the env would take as true
+        {"exp.yaml": "env:\n  id: FrozenLake-v1\n"},
+        ["solve", "exp.yaml", "--set", "env.kwargs.is_slippery=flase"],
+        "rltab: error: exp.yaml: env.kwargs.is_slippery: got 'flase'; allowed: true or false",
     ),
     "kwarg-bad-map": (
         {"exp.yaml": "env:\n  id: FrozenLake-v1\n  kwargs: {map_name: 5x5}\n"},
@@ -351,7 +356,7 @@ BAD_INPUT = {
 
 # checked once gymnasium has loaded: the env is looked up, or (solve-only) the check is the train runner's
 NEEDS_THE_ENV = {"unknown-env-id", "misspelt-env-id", "no-model", "kwarg-rejected", "kwarg-unknown", "kwarg-bad-map",
-                 "train-solve-only-config", "train-unknown-env-id"}  # fmt: skip
+                 "kwarg-flag-typo", "train-solve-only-config", "train-unknown-env-id"}  # fmt: skip
 
 
 def listing(root: Path) -> dict[str, bytes]:

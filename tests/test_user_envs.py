@@ -143,3 +143,23 @@ def test_module_ids_and_the_working_directory(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
     import_env_modules(["my_envs_here"], "x.yaml", "env.import", trusted=True)  # found in the working directory
     assert from_env(gym.make("MyHere-v0")).n_states == 6
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"n": 2.5}, "env.kwargs.n: got 2.5; allowed: an integer"),
+        ({"n": "6"}, "env.kwargs.n: got '6'; allowed: an integer"),
+        ({"slip": False}, "env.kwargs.slip: got False; allowed: a number"),
+        ({"length": 6}, "env.kwargs.length: rltab_examples/SlipperyChain-v0 takes no such keyword; allowed: n, slip"),
+    ],
+)
+def test_kwargs_are_checked_against_the_constructor_of_a_user_env(kwargs, message):
+    with pytest.raises(ConfigError) as caught:
+        make_env(EnvConfig(id=SLIPPERY_CHAIN_ID, kwargs=kwargs), "exp.yaml")
+    assert str(caught.value) == f"exp.yaml: {message}"
+
+
+def test_an_integral_number_for_an_integer_keyword_arrives_as_an_integer():
+    env = make_env(EnvConfig(id=SLIPPERY_CHAIN_ID, kwargs={"n": 4.0, "slip": 0}), "exp.yaml")
+    assert type(env.unwrapped.n) is int and env.unwrapped.n == 4 and env.unwrapped.slip == 0.0

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import inspect
 import os
 import sys
 import warnings
+from typing import Any
 
 import gymnasium as gym
+from gymnasium.envs.registration import EnvSpec, load_env_creator
 
 import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab.config import EnvConfig
@@ -25,6 +28,7 @@ def _reason(exc: BaseException) -> str:
 
 
 TRAINING_RENDER_MODES = (None, "ansi")  # any other mode draws every step (a window at 4 fps, or images)
+MAKE_KEYWORDS = ("max_episode_steps",)  # taken by gymnasium.make itself, not by the env's constructor
 
 
 def import_env_modules(modules: list[str], source: str, key: str, trusted: bool, purpose: str = "") -> None:
@@ -50,6 +54,43 @@ def import_env_modules(modules: list[str], source: str, key: str, trusted: bool,
             raise ConfigError(source, key, f"cannot import {module!r}{purpose}: {_reason(exc)}") from None
 
 
+def _checked_kwargs(config: EnvConfig, source: str, spec: EnvSpec) -> dict[str, Any]:
+    """``env.kwargs`` checked against the env's constructor: a keyword it does not take, and a value whose type is
+    not that of the keyword's default, are refused: YAML reads ``"false"`` or a typo such as ``flase`` as text,
+    which a flag would silently take as true. A constructor without a readable signature is left to refuse its
+    arguments itself."""
+    kwargs = dict(config.kwargs)
+    try:
+        creator = load_env_creator(spec.entry_point) if isinstance(spec.entry_point, str) else spec.entry_point
+        parameters = inspect.signature(creator).parameters
+    except Exception:  # gymnasium.make reports an entry point that does not load
+        return kwargs
+    named = [name for name, p in parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in parameters.values())
+    for name, value in config.kwargs.items():
+        key = f"env.kwargs.{name}"
+        if name not in named:
+            if not takes_any and name not in MAKE_KEYWORDS:
+                raise ConfigError(source, key, f"{config.id} takes no such keyword; allowed: {', '.join(named)}")
+            continue
+        default = spec.kwargs.get(name, parameters[name].default)
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(source, key, f"got {value!r}; allowed: true or false")
+        elif isinstance(default, (int, float)):
+            kwargs[name] = _number(value, source, key, integer=isinstance(default, int))
+    return kwargs
+
+
+def _number(value: Any, source: str, key: str, integer: bool) -> int | float:
+    """``value`` as a number of the default's kind (an integral float becomes an int for an int default);
+    booleans, text and anything else are refused."""
+    allowed = "an integer" if integer else "a number"
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not float(value).is_integer()):
+        raise ConfigError(source, key, f"got {value!r}; allowed: {allowed}")
+    return int(value) if integer else value
+
+
 def make_env(
     config: EnvConfig, source: str, render_mode: str | None = None, check: bool = True, trusted: bool = True
 ) -> gym.Env:
@@ -67,7 +108,7 @@ def make_env(
         close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         raise ConfigError(source, "env.id", f"unknown environment {config.id!r}{hint}")
-    kwargs = dict(config.kwargs)
+    kwargs = _checked_kwargs(config, source, gym.registry[name])
     if kwargs.get("render_mode") not in TRAINING_RENDER_MODES:
         warnings.warn(
             f"{source}: env.kwargs.render_mode {kwargs.pop('render_mode')!r} is ignored: rltab steps its envs "
