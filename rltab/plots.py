@@ -30,13 +30,6 @@ STYLES = ("-", "--", ":", "-.")
 FAMILIES = ("Blues", "Oranges", "Greens", "Purples", "Reds", "Greys", "YlOrBr", "PuRd")
 
 
-def possible_band(metric: str, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A 95% band as drawn: over few seeds a success rate's band can pass 0 or 1, which a rate cannot."""
-    if metric == "exact_success":
-        return np.clip(low, 0.0, 1.0), np.clip(high, 0.0, 1.0)
-    return low, high
-
-
 @dataclass
 class Series:
     """One line of a figure, with an optional band (low, high)."""
@@ -160,7 +153,6 @@ def study_figure(
     mean = np.array([s["mean"] for s in stats], dtype=float)
     low = np.array([s["ci95"][0] for s in stats], dtype=float)
     high = np.array([s["ci95"][1] for s in stats], dtype=float)
-    low, high = possible_band(metric, low, high)
     if x_key is None:
         x = np.arange(len(points))
         errors = np.abs(np.stack([mean - low, high - mean]))
@@ -276,8 +268,7 @@ def curves_figure(
             label = line.shade_label if panels and line.shade_label is not None else line.label
             axis.plot(line.x, line.mean, color=color, label=label, linewidth=1.6)
             if line.low is not None and line.high is not None:
-                low, high = possible_band(curve, line.low, line.high)
-                axis.fill_between(line.x, low, high, color=color, alpha=BAND_ALPHA, linewidth=0)
+                axis.fill_between(line.x, line.low, line.high, color=color, alpha=BAND_ALPHA, linewidth=0)
         _log_scale(axis, np.concatenate([line.x for line in members]))
         axis.grid(True, alpha=0.3)
         if panels:

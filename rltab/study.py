@@ -29,6 +29,7 @@ from rltab.config import Config, validate
 from rltab.engine.many import ManyResult, judge, train_many
 from rltab.envs.factory import check_episodes_end, make_model
 from rltab.errors import ConfigError
+from rltab.model import TabularModel
 
 # Per-seed metrics of a point, in the order of results.csv and the terminal table.
 METRICS = (
@@ -45,7 +46,8 @@ METRIC_LABELS = {
 # Learning curves: at each checkpoint, the greedy policy judged exactly, and the training episodes since the last.
 CURVES = ("exact_success", "exact_return", "train_return")
 CONFIDENCE = 0.95
-CI_METHOD = "Student t interval of the mean over seeds (95%)"
+CI_METHOD = "Student t interval of the mean over seeds (95%), clipped to the range the metric can take"
+UNBOUNDED = (-np.inf, np.inf)
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,23 @@ class PointResult:
     optimal_success: float | None
     optimal_return: float
     horizon: int
+    bounds: dict[str, tuple[float, float]]  # metric or curve -> the range it can take (metric_bounds)
+
+
+def metric_bounds(model: TabularModel) -> dict[str, tuple[float, float]]:
+    """The range each metric and curve can take. Intervals are clipped to it: a t interval of values near a bound
+    (success rates near 1, returns of an env whose rewards are never positive) would otherwise reach past it."""
+    rewards = model.rewards[model.probs > 0]
+    returns = (0.0 if (rewards >= 0).all() else -np.inf, 0.0 if (rewards <= 0).all() else np.inf)
+    proportion = (0.0, 1.0)
+    return {
+        "exact_success": proportion,
+        "optimal_policy": proportion,
+        "settled_episode": (0.0, np.inf),
+        "exact_return": returns,
+        "train_return": returns,
+        "train_return_last100": returns,
+    }
 
 
 def stable_from(curve: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
@@ -221,6 +240,7 @@ def run_job(job: Job) -> PointResult:
         optimal_success=optimum.success if model.has_goals else None,
         optimal_return=optimum.expected_return,
         horizon=horizon,
+        bounds=metric_bounds(model),
     )
 
 
@@ -256,11 +276,13 @@ def _t_quantile(degrees: int) -> float:
     return float(stats.t.ppf(0.5 + CONFIDENCE / 2, degrees))
 
 
-def describe(samples: np.ndarray, axis: int = 0) -> dict[str, np.ndarray]:
-    """Mean, sample std, median and the 95% Student t interval of the mean along ``axis`` (NaN for one seed)."""
+def describe(samples: np.ndarray, axis: int = 0, bounds: tuple[float, float] = UNBOUNDED) -> dict[str, np.ndarray]:
+    """Mean, sample std, median and the 95% Student t interval of the mean along ``axis`` (NaN for one seed),
+    clipped to ``bounds``, the range the values can take."""
     samples = np.asarray(samples, dtype=float)
     n = samples.shape[axis]
     mean = samples.mean(axis=axis)
     std = samples.std(axis=axis, ddof=1) if n > 1 else np.full_like(mean, np.nan)
     half = _t_quantile(n - 1) * std / np.sqrt(n) if n > 1 else np.full_like(mean, np.nan)
-    return {"mean": mean, "std": std, "median": np.median(samples, axis=axis), "low": mean - half, "high": mean + half}
+    low, high = np.clip(mean - half, *bounds), np.clip(mean + half, *bounds)
+    return {"mean": mean, "std": std, "median": np.median(samples, axis=axis), "low": low, "high": high}

@@ -7,6 +7,7 @@ import csv
 import json
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from matplotlib.image import imread
@@ -19,9 +20,10 @@ from rltab.config import load_config
 from rltab.engine.many import train_many
 from rltab.errors import ConfigError
 from rltab.grid import merge_grids, parse_values
-from rltab.plots import DPI, SIZE, possible_band
+from rltab.model import from_env
+from rltab.plots import DPI, SIZE
 from rltab.runner.sweep import run_sweep
-from rltab.study import stable_from
+from rltab.study import describe, metric_bounds, stable_from
 
 ROOT = Path(__file__).resolve().parent.parent
 FROZEN = str(ROOT / "configs" / "frozenlake.yaml")
@@ -215,7 +217,8 @@ def test_results_and_summary_match_train_many_by_hand(study):
     assert success["mean"] == pytest.approx(result.exact_success.mean(), abs=1e-15)
     assert success["std"] == pytest.approx(result.exact_success.std(ddof=1), abs=1e-15)
     assert success["median"] == pytest.approx(np.median(result.exact_success), abs=1e-15)
-    assert success["ci95"] == pytest.approx([result.exact_success.mean() - half, result.exact_success.mean() + half])
+    interval = np.clip([result.exact_success.mean() - half, result.exact_success.mean() + half], 0.0, 1.0)
+    assert success["ci95"] == pytest.approx(interval.tolist()) and interval[0] == 0.0  # t reaches below 0 here
     assert point["optimal_success_rate"] == pytest.approx(0.7442, abs=5e-5)
 
     exact = [r for r in curves if r["point"] == str(point["point"]) and r["curve"] == "exact_success"]
@@ -287,10 +290,22 @@ def test_a_grid_of_one_numeric_key_is_plotted_as_one_line(tmp_path):
     assert (out / "curves.png").exists() and (out / "recording.rrd").exists()
 
 
-def test_success_bands_are_drawn_within_what_a_rate_can_be():
-    low, high = np.array([-0.4, 0.2]), np.array([0.6, 1.3])  # a t-interval over three seeds
-    assert [b.tolist() for b in possible_band("exact_success", low, high)] == [[0.0, 0.2], [0.6, 1.0]]
-    assert [b.tolist() for b in possible_band("exact_return", low, high)] == [[-0.4, 0.2], [0.6, 1.3]]
+def test_intervals_are_clipped_to_what_the_metric_can_be():
+    seeds = np.array([[0.0, 0.9], [0.05, 1.0], [0.1, 1.0]])  # three seeds at two checkpoints
+    half = stats.t.ppf(0.975, 2) * seeds.std(axis=0, ddof=1) / np.sqrt(3)
+    rate = describe(seeds, bounds=(0.0, 1.0))
+    np.testing.assert_allclose(rate["low"], [0.0, seeds[:, 1].mean() - half[1]])  # t reaches below 0 ...
+    np.testing.assert_allclose(rate["high"], [seeds[:, 0].mean() + half[0], 1.0])  # ... and above 1
+    free = describe(seeds)
+    np.testing.assert_allclose(free["low"], seeds.mean(axis=0) - half)
+    np.testing.assert_allclose(free["high"], seeds.mean(axis=0) + half)
+
+
+def test_returns_are_bounded_by_the_sign_of_the_rewards():
+    cliff = metric_bounds(from_env(gym.make("CliffWalking-v1")))  # every reward is -1 or -100
+    lake = metric_bounds(from_env(gym.make("FrozenLake-v1")))  # 0 or 1
+    assert cliff["exact_return"] == cliff["train_return"] == (-np.inf, 0.0)
+    assert lake["train_return_last100"] == (0.0, np.inf) and lake["exact_success"] == (0.0, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------- recording

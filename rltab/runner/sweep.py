@@ -204,8 +204,8 @@ def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any
     check_recording(run_dir)
 
 
-def _stats(samples: np.ndarray) -> dict[str, Any]:
-    stats = describe(samples)
+def _stats(samples: np.ndarray, bounds: tuple[float, float]) -> dict[str, Any]:
+    stats = describe(samples, bounds=bounds)
     return {
         "mean": _float(stats["mean"]),
         "std": _float(stats["std"]),
@@ -228,7 +228,7 @@ def summarize(
     for result in results:
         curves = {}
         for name, values in result.curves.items():
-            stats = describe(values)
+            stats = describe(values, bounds=result.bounds[name])
             curves[name] = {k: [_float(v) for v in stats[k]] for k in ("mean", "low", "high")}
         points.append(
             {
@@ -237,7 +237,7 @@ def summarize(
                 "values": result.values,
                 "engine": result.engine,
                 "seeds": result.seeds,
-                "metrics": {name: _stats(values) for name, values in result.metrics.items()},
+                "metrics": {name: _stats(values, result.bounds[name]) for name, values in result.metrics.items()},
                 "optimal_success_rate": result.optimal_success,
                 "optimal_return": result.optimal_return,
                 "horizon": result.horizon,
@@ -291,7 +291,7 @@ def write_curves(path: Path, grid: dict[str, list[Any]], results: list[PointResu
         for r in results:
             values = [_cell(r.values[k]) for k in grid]
             for name in (c for c in CURVES if c in r.curves):
-                stats = describe(r.curves[name])
+                stats = describe(r.curves[name], bounds=r.bounds[name])
                 for j, episode in enumerate(r.checkpoints):
                     row = [stats[k][j] for k in ("mean", "low", "high", "std")]
                     writer.writerow([r.index, *values, name, int(episode), *row])
