@@ -147,10 +147,11 @@ def _finite(value: Any, key: str, replaced: list[str]) -> Any:
     return value
 
 
-def write_summary(run_dir: Path, summary: dict[str, Any], interrupted: bool = False) -> None:
-    """Write summary.json (strict JSON, with ``status``), then remove the marker: the run is complete."""
+def write_summary(run_dir: Path, summary: dict[str, Any], status: str = "complete") -> None:
+    """Write summary.json (strict JSON, with ``status``: complete, interrupted, or stopped by a limit), then remove
+    the marker: the run's files are whole."""
     replaced: list[str] = []
-    data = _finite({**summary, "status": "interrupted" if interrupted else "complete"}, "", replaced)
+    data = _finite({**summary, "status": status}, "", replaced)
     if replaced:
         data["non_finite"] = {"note": "these values were not finite numbers and are written as null", "keys": replaced}
     with saving(run_dir):

@@ -107,6 +107,7 @@ def test_the_state_cap_saves_the_run_and_exits_2(tmp_path):
     )
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["stopped"].startswith("more than algo.max_states = 50") and summary["states_seen"] <= 50
+    assert summary["status"] == "stopped"
     assert load_model(tmp_path / "run" / "model.zip").state_index.size == 50
 
 

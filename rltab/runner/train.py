@@ -235,7 +235,7 @@ def run_train(
                 summary["recording"] = str(run_dir / "recording.rrd")
                 recorder.log_summary(summary)
                 finish_recording(recorder, run_dir)
-            write_summary(run_dir, summary, interrupted)
+            write_summary(run_dir, summary, "interrupted" if interrupted else "stopped" if capped else "complete")
     except OSError as exc:  # a full disk while training (SB3's CSV log) is reported as while saving
         raise save_error(run_dir, exc) from None
     finally:
