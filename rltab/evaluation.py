@@ -51,7 +51,8 @@ def sample_policy(
     """Run ``episodes`` greedy episodes: the fraction that succeeded, the mean return and the mean length.
 
     Success is reaching a ``goal`` state; without goals (an env without a model), an episode succeeds when it
-    ends by termination with a positive last reward (MiniGrid's success, a won Blackjack hand). With an
+    ends by termination with a positive last reward larger than every reward before it (MiniGrid's success, a won
+    Blackjack hand; not CartPole's fall, rewarded like every other step). With an
     ``index``, observations are turned into the policy's rows; one never seen acts as on an all-zero row of Q
     (action 0). The env is seeded once with ``rng_seed`` and then continues its own random stream. For
     gymnasium's toy-text envs the steps are drawn from their ``P`` table exactly as their ``step`` draws them,
@@ -92,19 +93,20 @@ def _env_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episode:
 
 
 def _indexed_stepper(env: gym.Env, actions: list[int], index: StateIndex | None) -> Episode:
-    """One greedy episode of an env without goals: success is ending by termination with a positive reward."""
+    """One greedy episode of an env without goals: success is ending by termination with a positive reward
+    larger than every earlier one (a reward for arriving, not the reward every step gets)."""
 
     def row(observation: Any) -> int:
         return int(observation) if index is None else index.find(observation)
 
     def episode(observation: Any) -> tuple[bool, float, int]:
-        done, total, length, reached = False, 0.0, 0, False
+        done, total, length, reached, best = False, 0.0, 0, False, 0.0
         while not done:
             state = row(observation)
             observation, reward, terminated, truncated, _ = env.step(actions[state] if state >= 0 else 0)
             total += float(reward)
             length += 1
-            reached = bool(terminated and reward > 0)
+            reached, best = bool(terminated and reward > best), max(best, float(reward))
             done = terminated or truncated
         return reached, total, length
 

@@ -16,7 +16,7 @@ from test_recording import depth_values, entities, rows, tensor, verify
 
 from rltab.algos import load_model
 from rltab.envs import blackjack
-from rltab.evaluation import report
+from rltab.evaluation import report, sample_policy
 from rltab.spaces import RadixIndex, make_index
 from tests.envs import PLAIN_GRID_ID
 
@@ -168,3 +168,15 @@ def test_stick_on_20_is_the_books_reference_policy():
 
 def test_the_example_config_is_in_configs():
     assert (ROOT / "configs" / "plain_grid.yaml").is_file() and (ROOT / "configs" / "blackjack.yaml").is_file()
+
+
+def test_without_goals_success_is_a_reward_for_arriving():
+    """CartPole's pole falls with the +1 every step gets: no success. FrozenLake's goal pays more than any step."""
+    cartpole = gym.make("CartPole-v1")
+    index = make_index(cartpole.observation_space, 10_000)
+    success, mean_return, length = sample_policy(cartpole, np.zeros(10_000, dtype=int), None, 5, 0, index)
+    assert success == 0.0 and mean_return == length > 0  # every step, the last one too, rewarded +1
+    lake = gym.make("FrozenLake-v1", is_slippery=False)
+    path = np.zeros(16, dtype=int)
+    path[[0, 4, 9]], path[[8, 13, 14]] = 1, 2  # down, down, right, down, right, right
+    assert sample_policy(lake, path, None, 5, 0) == (1.0, 1.0, 6.0)
