@@ -11,6 +11,8 @@ import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any, TextIO
 
+import rltab
+
 EXIT_BAD_INPUT = 2  # interrupted: 130 after Ctrl-C (SIGINT), 143 after SIGTERM (rltab.signals)
 
 
@@ -32,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Tabular reinforcement learning: train agents, solve MDPs exactly, record runs for Rerun.",
         epilog="Open a run's recording with: rltab view runs/<run>",
     )
+    parser.add_argument("--version", action="version", version=f"rltab {rltab.__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     def common(sub: argparse.ArgumentParser, records: bool = True) -> None:

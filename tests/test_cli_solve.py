@@ -221,6 +221,13 @@ def test_solve_and_help_do_not_import_torch_or_sb3(tmp_path):
     assert "solve" in helped.stdout and "train" in helped.stdout and "eval" in helped.stdout
 
 
+def test_version_is_the_installed_distributions():
+    from importlib.metadata import version
+
+    result = run_here("--version")
+    assert (result.returncode, result.stdout) == (0, f"rltab {version('rltab')}\n")
+
+
 # --- bad input -----------------------------------------------------------------------------------------------
 
 GRID3 = (CONFIGS / "grid3.yaml").read_text(encoding="utf-8")
