@@ -603,11 +603,7 @@ def read_config_data(path: str | Path, overrides: list[str] | None = None) -> di
     except YAMLLimitError as exc:
         raise ConfigError(source, "", f"refused: the YAML is {exc}") from None
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        problem = getattr(exc, "problem", None)
-        detail = f": {problem}" if problem and "twice" in problem else ""
-        raise ConfigError(source, "", f"not valid YAML{where}{detail}") from None
+        raise ConfigError(source, "", f"not valid YAML{_yaml_problem(exc)}") from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -620,6 +616,16 @@ def read_config_data(path: str | Path, overrides: list[str] | None = None) -> di
     data = apply_overrides(data, overrides or [], source)
     data.setdefault("name", path.stem)
     return data
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """Where and what PyYAML found, on one line: `` at line 3, column 6: expected ',' or ']', but got ':'``."""
+    mark, problem = getattr(exc, "problem_mark", None), getattr(exc, "problem", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+    if not problem:
+        return where
+    hint = " (YAML indents with spaces, not tabs)" if "'\\t'" in problem else ""
+    return f"{where}: {' '.join(problem.split())}{hint}"
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:

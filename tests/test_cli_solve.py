@@ -300,7 +300,7 @@ BAD_INPUT = {
     "invalid-yaml": (
         {"exp.yaml": "env:\n  id: [rltab/GridWorld-v0\nsolve: {gamma: 0.9}\n"},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: not valid YAML at line 3",
+        "rltab: error: exp.yaml: not valid YAML at line 3, column 6: expected ',' or ']', but got ':'",
     ),
     "set-syntax": (
         {"exp.yaml": GRID3},

@@ -247,7 +247,12 @@ def test_file_level_errors(tmp_path):
     missing = tmp_path / "nope.yaml"
     assert error_of(missing) == f"{missing}: no such file"
     bad = write(tmp_path, "env:\n  id: [FrozenLake-v1\n", "bad.yaml")
-    assert error_of(bad) == f"{bad}: not valid YAML at line 3"
+    assert error_of(bad) == f"{bad}: not valid YAML at line 3, column 1: expected ',' or ']', but got '<stream end>'"
+    tab = write(tmp_path, "env:\n\tid: FrozenLake-v1\n", "tab.yaml")
+    assert error_of(tab) == (
+        f"{tab}: not valid YAML at line 2, column 1: found character '\\t' that cannot start any token (YAML indents "
+        "with spaces, not tabs)"
+    )
     listing = write(tmp_path, "- env\n- algo\n", "list.yaml")
     assert error_of(listing) == f"{listing}: the config must be a mapping with sections env, algo, train, eval, solve"
     empty = write(tmp_path, "", "empty.yaml")
