@@ -317,12 +317,12 @@ BAD_INPUT = {
     "set-out-of-range": (
         {"exp.yaml": GRID3},
         ["solve", "exp.yaml", "--set", "algo.learning_rate=0"],
-        "rltab: error: exp.yaml: algo.learning_rate: got 0; allowed: a number in (0, 1]",
+        "rltab: error: exp.yaml: algo.learning_rate: got 0; allowed: a number in (0, 1] (--set algo.learning_rate=0)",
     ),
     "policy-iteration-undiscounted": (
         {"exp.yaml": GRID3},
         ["solve", "exp.yaml", "--set", "solve.method=policy_iteration", "--set", "solve.gamma=1"],
-        "rltab: error: exp.yaml: solve.gamma: got 1.0; policy iteration needs a discount < 1",
+        "rltab: error: exp.yaml: solve.gamma: got 1.0; policy iteration needs a discount < 1 (--set solve.gamma=1)",
     ),
     "unknown-flag": (
         {"exp.yaml": GRID3},

@@ -156,7 +156,12 @@ def test_set_does_not_touch_its_input():
             "--set 'algo..gamma=0.5': expected KEY=VALUE with a dotted key, e.g. algo.learning_rate=0.05",
         ),
         ("algo.gamma=[0.5", "algo.gamma: cannot parse the value '[0.5' of --set algo.gamma as YAML"),
-        ("algo.gamma=1.5", "algo.gamma: got 1.5; allowed: a number in [0, 1]"),
+        ("algo.gamma=1.5", "algo.gamma: got 1.5; allowed: a number in [0, 1] (--set algo.gamma=1.5)"),
+        (  # a section's own check, on a value set inside it
+            "algo.exploration.initial=0.005",
+            "algo.exploration: 'final' (0.01) must not exceed 'initial' (0.005): epsilon only falls "
+            "(--set algo.exploration.initial=0.005)",
+        ),
     ],
 )
 def test_set_errors(tmp_path, override, expected):

@@ -61,7 +61,7 @@ def plan(
     if seeds is not None and not 1 <= seeds <= MAX_SEEDS:
         raise ConfigError("--seeds", "", f"allowed: an integer in [1, {MAX_SEEDS:_}], got {seeds}")
     data = read_config_data(config_path, overrides)
-    base = validate(data, config_path)
+    base = validate(data, config_path, overrides)
     grid = merge_grids(base.sweep.grid, grid_options, config_path)
     for item in overrides:
         key = ".".join(dotted_key(item.partition("=")[0]))  # apply_overrides has checked it
