@@ -41,6 +41,8 @@ def _range(spec: str) -> list[Any] | None:
     parts = spec.strip().split(":")
     log = parts[0].strip() == "log"
     numbers = [_number(part) for part in parts[1:] if log] or [_number(part) for part in parts]
+    if not log and len(parts) > 1 and None not in numbers and len(parts) != 3:  # numbers, but not three
+        raise GridError(f"{spec!r}: a range is START:STOP:COUNT, e.g. 0.1:1.0:10")
     if not log and (len(parts) != 3 or None in numbers):
         return None
     if len(numbers) != 3 or None in numbers:

@@ -59,6 +59,8 @@ def test_grid_values_every_form(spec, values):
         ("1,1", "given twice"),
         ("0.1:1:1", "COUNT must be an integer >= 2"),
         ("0.1:1:2.5", "COUNT must be an integer >= 2"),
+        ("0.1:1.0", "a range is START:STOP:COUNT, e.g. 0.1:1.0:10"),  # the count forgotten
+        ("1:2:3:4", "a range is START:STOP:COUNT"),
         ("log:1:10", "log:START:STOP:COUNT"),
         ("log:a:10:3", "log:START:STOP:COUNT"),
         ("log:0:1:3", "START and STOP > 0"),
