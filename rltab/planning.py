@@ -75,9 +75,15 @@ def greedy(q_values: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     0) count as tied, so that the choice does not depend on the order in which a dense or a sparse product
     happened to add up the same numbers. The TD core (``rltab.engine.core.tie_floor``) uses the same definition.
     """
+    return np.argmax(best_actions(q_values, mask), axis=-1)
+
+
+def best_actions(q_values: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Which allowed actions tie for the best in each state, by ``greedy``'s definition of a tie (bool, like
+    ``q_values``)."""
     q_values = masked(np.asarray(q_values, dtype=float), mask)
     best = q_values.max(axis=-1, keepdims=True)
-    return np.argmax(q_values >= best - TIE_TOLERANCE * np.abs(best), axis=-1)
+    return q_values >= best - TIE_TOLERANCE * np.abs(best)
 
 
 def value_iteration(

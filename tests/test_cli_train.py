@@ -39,6 +39,29 @@ def test_output_into_a_pipe_nobody_reads_still_saves_the_run_whole(tmp_path, com
     assert (out / "model.zip").exists() == (command == "train")
 
 
+def test_the_policy_comparison_counts_actions_the_baseline_rates_just_as_good(chapter_run):
+    """On slippery FrozenLake, ← and → tie in state 6 (both risk one hole): a learned → there is not a mistake."""
+    import gymnasium as gym
+
+    from rltab.config import load_config
+    from rltab.model import from_env
+    from rltab.planning import value_iteration
+
+    result, out = chapter_run
+    summary = json.loads((out / "summary.json").read_text())
+    config = load_config(ROOT / "configs" / "frozenlake.yaml")
+    solution = value_iteration(from_env(gym.make("FrozenLake-v1")), config.baseline_gamma, config.solve.threshold)
+    policy, baseline = np.array(summary["policy"]), np.array(summary["baseline_policy"])
+    assert baseline.tolist() == solution.policy.tolist()
+    gap = solution.values - solution.q_values[np.arange(16), policy]
+    agree, as_good = int((policy == baseline).sum()), int(((policy != baseline) & (gap <= 1e-12)).sum())
+    assert as_good >= 1 and policy[6] == 2 and baseline[6] == 0 and gap[6] <= 1e-12  # state 6: → learned, ← listed
+    assert (
+        f"  ({agree} of 16 states agree with the value-iteration policy; {as_good} more "
+        f"{'takes' if as_good == 1 else 'take'} an action it rates just as good)"
+    ) in result.stdout.splitlines()
+
+
 def test_train_prints_the_chapter_output_shape(chapter_run):
     result, out = chapter_run
     assert result.returncode == 0, result.stderr

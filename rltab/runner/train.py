@@ -399,6 +399,10 @@ def _exact_lines(
         right = display.policy_lines(model, baseline.policy, spaced=False)
         for line in display.side_by_side(left, right):
             print(line)
-    agree = int((policy == baseline.policy).sum())
-    print(f"  ({agree} of {model.n_states} states agree with the value-iteration policy)")
+    agree = policy == baseline.policy
+    as_good = int(
+        (planning.best_actions(baseline.q_values, model.mask)[np.arange(model.n_states), policy] & ~agree).sum()
+    )
+    tied = f"; {as_good} more {'takes' if as_good == 1 else 'take'} an action it rates just as good" if as_good else ""
+    print(f"  ({agree.sum()} of {model.n_states} states agree with the value-iteration policy{tied})")
     print()
