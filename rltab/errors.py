@@ -1,5 +1,7 @@
 """Errors that the command line reports as one line and exit status 2."""
 
+from pathlib import Path
+
 
 class RltabError(ValueError):
     """Bad input from the user: a config, a command-line value, an environment or a model file."""
@@ -15,3 +17,11 @@ class ConfigError(RltabError):
 
 class SaveError(RltabError):
     """A run could not be saved (a full disk, a read-only directory); its directory stays, marked incomplete."""
+
+
+def install_hint(extra: str) -> str:
+    """The command that installs an optional extra: from the source checkout rltab runs from, if it does."""
+    checkout = Path(__file__).resolve().parents[1]
+    if (checkout / "pyproject.toml").is_file():
+        return f"pip install -e '{checkout}[{extra}]'"
+    return f"pip install 'rltab[{extra}]'"

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Protocol, TypeVar
 
-from rltab.errors import RltabError
+from rltab.errors import RltabError, install_hint
 
 T = TypeVar("T")
 CONNECT_TIMEOUT = 5.0  # seconds to reach a Ray head before giving up
@@ -60,7 +60,7 @@ class RayExecutor:
         try:
             import ray
         except ImportError:
-            raise RltabError("--ray needs Ray: pip install 'rltab[ray]'") from None
+            raise RltabError(f"--ray needs Ray: {install_hint('ray')}") from None
         self._ray = ray
         self._started = not ray.is_initialized()
         if self._started and address and address != "auto":

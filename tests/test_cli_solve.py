@@ -422,7 +422,7 @@ def test_bad_input(bad_runs, name, with_out):
     ("args", "expected"),
     [
         (["eval", "nope"], "rltab: error: nope: no such run directory or model file"),
-        (["eval", "nope", "--episodes", "0"], "rltab: error: --episodes: allowed: an integer in [1, 1_000_000], got 0"),
+        (["eval", "nope", "--episodes", "0"], "rltab: error: --episodes: got 0; allowed: an integer in [1, 1_000_000]"),
         (["eval", "configs"], "rltab: error: configs: this run has no model.zip (solve and sweep runs save no model)"),
         (["train", "configs/frozenlake.yaml", "--out", "configs"],
          "rltab: error: --out configs: already exists and is not empty; rltab never overwrites a run"),

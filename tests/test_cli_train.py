@@ -279,6 +279,19 @@ def test_tensorboard_format_without_tensorboard_names_the_extra(tmp_path, monkey
     assert status == 2
     assert capsys.readouterr().err == (
         "rltab: error: configs/frozenlake.yaml: logging.formats: tensorboard is not installed; "
-        "install it with pip install 'rltab[tensorboard]'\n"
+        f"install it with pip install -e '{ROOT}[tensorboard]'\n"  # the checkout these tests run from
     )
     assert not out.exists()
+
+
+def test_an_installed_package_names_the_extra_by_name(tmp_path):
+    import importlib.util
+    import shutil
+
+    copy = tmp_path / "site-packages" / "rltab" / "errors.py"  # no pyproject.toml beside the package: installed
+    copy.parent.mkdir(parents=True)
+    shutil.copy(ROOT / "rltab" / "errors.py", copy)
+    spec = importlib.util.spec_from_file_location("installed_errors", copy)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.install_hint("tensorboard") == "pip install 'rltab[tensorboard]'"

@@ -195,8 +195,12 @@ def rltab_without(blocked: list[str], args: list[str]) -> subprocess.CompletedPr
 @pytest.mark.parametrize(
     "blocked, args, message",
     [
-        (["ray"], ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--ray"], "pip install 'rltab[ray]'"),
-        (["psycopg", "psycopg2"], ["--storage", "postgresql://u@127.0.0.1:9/x"], "pip install 'rltab[postgres]'"),
+        (["ray"], ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--ray"], f"pip install -e '{ROOT}[ray]'"),
+        (
+            ["psycopg", "psycopg2"],
+            ["--storage", "postgresql://u@127.0.0.1:9/x"],
+            f"pip install -e '{ROOT}[postgres]'",
+        ),
     ],
 )
 def test_a_missing_extra_is_one_line_naming_it(tmp_path, blocked, args, message):

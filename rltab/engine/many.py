@@ -64,7 +64,7 @@ def train_many(
     if config.train is None:
         raise ConfigError(source, "train", "missing: train_many needs train.episodes or train.timesteps")
     if workers is not None and workers < 1:
-        raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
+        raise ConfigError("--workers", "", f"got {workers}; allowed: an integer >= 1")
     target = core.BY_NAME[config.algo.name]
     env, model = make_model(config.env, source)
     reason = why_not_simulable([env])

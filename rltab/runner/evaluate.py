@@ -37,9 +37,9 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
     Nothing named inside the files is imported unless ``allow_import`` (``--allow-import``).
     """
     if not 1 <= episodes <= MAX_EVAL_EPISODES:
-        raise RltabError(f"--episodes: allowed: an integer in [1, {MAX_EVAL_EPISODES:_}], got {episodes}")
+        raise RltabError(f"--episodes: got {episodes}; allowed: an integer in [1, {MAX_EVAL_EPISODES:_}]")
     if not 0 <= seed < SEED_LIMIT:
-        raise RltabError(f"--seed: allowed: an integer in [0, {SEED_LIMIT - 1}], got {seed}")
+        raise RltabError(f"--seed: got {seed}; allowed: an integer in [0, {SEED_LIMIT - 1}]")
     path = Path(target)
     run_config = None
     if path.is_dir():

@@ -59,7 +59,7 @@ def plan(
 ) -> tuple[dict[str, Any], dict[str, list[Any]], list[Job], str]:
     """Read, expand and check a sweep without training: (resolved config, grid, jobs, primary metric)."""
     if seeds is not None and not 1 <= seeds <= MAX_SEEDS:
-        raise ConfigError("--seeds", "", f"allowed: an integer in [1, {MAX_SEEDS:_}], got {seeds}")
+        raise ConfigError("--seeds", "", f"got {seeds}; allowed: an integer in [1, {MAX_SEEDS:_}]")
     data = read_config_data(config_path, overrides)
     base = validate(data, config_path, overrides)
     grid = merge_grids(base.sweep.grid, grid_options, config_path)
@@ -120,7 +120,7 @@ def run_sweep(
     ``ray`` runs them as Ray tasks instead (``""``: Ray's default instance, else a cluster's address), with the
     same results."""
     if workers is not None and workers < 1:
-        raise ConfigError("--workers", "", f"must be at least 1, got {workers}")
+        raise ConfigError("--workers", "", f"got {workers}; allowed: an integer >= 1")
     resolved, grid, jobs, primary = plan(config_path, overrides, grid_options or [], seeds, metric)
     cores = workers or os.cpu_count() or 1
     if len(jobs) == 1:  # one point: its seeds share the cores; several points: one point per core

@@ -20,7 +20,7 @@ from rltab import display, planning, signals, startup
 from rltab.config import Config, load_config
 from rltab.envs import blackjack
 from rltab.envs.factory import check_episodes_end, make_env, make_model
-from rltab.errors import ConfigError, RltabError
+from rltab.errors import ConfigError, RltabError, install_hint
 from rltab.evaluation import report
 from rltab.model import TabularModel, action_labels, no_model_reason, time_limit_of
 from rltab.rundir import (
@@ -81,7 +81,7 @@ def check_formats(config: Config, source: str) -> None:
         extra = OPTIONAL_FORMATS.get(name)
         if extra is not None and importlib.util.find_spec(name) is None:
             raise ConfigError(
-                source, "logging.formats", f"{name} is not installed; install it with pip install 'rltab[{extra}]'"
+                source, "logging.formats", f"{name} is not installed; install it with {install_hint(extra)}"
             )
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import yaml
 
 from rltab.config import Config, load_config
-from rltab.errors import ConfigError, RltabError
+from rltab.errors import ConfigError, RltabError, install_hint
 from rltab.rundir import create_run_dir, write_config, write_summary
 from rltab.scaleout import open_executor
 from rltab.tuning import (
@@ -72,7 +72,7 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
                     raise
                 time.sleep(0.5 * (attempt + 1))
     except ImportError as exc:
-        hint = " (pip install 'rltab[postgres]')" if url.startswith("postgres") else ""
+        hint = f" ({install_hint('postgres')})" if url.startswith("postgres") else ""
         raise RltabError(f"--storage {_shown(url)}: missing database driver: {exc}{hint}") from None
     except (SQLAlchemyError, ValueError) as exc:
         detail = str(getattr(exc, "orig", None) or exc).strip().splitlines()
@@ -128,7 +128,7 @@ def run_tune(
     """The whole ``tune`` command; returns whether it was interrupted."""
     for flag, value in (("--trials", trials), ("--jobs", jobs), ("--seeds", n_seeds)):
         if value < 1:
-            raise ConfigError(flag, "", f"must be at least 1, got {value}")
+            raise ConfigError(flag, "", f"got {value}; allowed: an integer >= 1")
     config = load_config(config_path, overrides)
     tune = require_tune(config, config_path)
     if config.train is None:
