@@ -124,6 +124,19 @@ def test_the_web_viewer_opens_on_every_kind_of_address(solve_run: Path, bind: st
         assert _get(data) == (200, (solve_run / "recording.rrd").read_bytes())
 
 
+@pytest.mark.parametrize("which", ["page", "data"])
+def test_a_port_in_use_says_how_to_pick_a_free_one(solve_run: Path, which: str) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = taken.getsockname()[1]
+        ports = (busy, 0) if which == "page" else (0, busy)
+        with pytest.raises(view.ViewError) as caught, serve_web(recording_paths([str(solve_run)]), "127.0.0.1", *ports):
+            pass
+    flag = "--port" if which == "page" else "--data-port"
+    assert str(caught.value).endswith(f"; {flag} 0 picks a free one") and str(busy) in str(caught.value)
+
+
 def test_recordings_with_any_file_name_are_served(solve_run: Path, tmp_path: Path) -> None:
     named = tmp_path / "run 1 · é%.rrd"
     shutil.copyfile(solve_run / "recording.rrd", named)

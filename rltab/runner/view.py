@@ -8,6 +8,7 @@ several recordings of the one ``rltab`` application, so one layout shows each in
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import shutil
@@ -207,7 +208,8 @@ def serve_web(
     try:
         data = _RecordingServer(bind, data_port, paths)
     except OSError as error:
-        raise ViewError(f"cannot serve the recordings on {bind}:{data_port}: {error.strerror or error}") from None
+        busy = "; --data-port 0 picks a free one" if error.errno == errno.EADDRINUSE else ""
+        raise ViewError(f"cannot serve the recordings on {bind}:{data_port}: {error.strerror or error}{busy}") from None
     threading.Thread(target=data.serve_forever, name="rltab-view-data", daemon=True).start()
     urls = data.urls(bind)
     command = web_command(urls, bind, web_port)
@@ -233,7 +235,8 @@ def serve_web(
     if port is None:
         viewer.stop()
         detail = next((line for line in reversed(lines) if "error" in line.lower()), lines[-1] if lines else "")
-        raise ViewError(f"the Rerun web viewer did not start ({detail or 'no output'}): {' '.join(command)}")
+        busy = "; --port 0 picks a free one" if "address already in use" in detail.lower() else ""
+        raise ViewError(f"the Rerun web viewer did not start ({detail or 'no output'}): {' '.join(command)}{busy}")
     viewer.url, viewer.web_port = viewer_url(bind, port, urls), port
     return viewer
 
