@@ -359,7 +359,7 @@ def test_recording_holds_every_curve_and_a_whole_run_blueprint_at_the_end(study)
 
 
 # ----------------------------------------------------------------------------------------------- rltab plot
-def test_plot_compares_two_runs_and_a_sweep(study, tmp_path, capsys):
+def test_plot_compares_two_runs_and_a_sweep(study, tmp_path, capsys, monkeypatch):
     from rltab.runner.train import run_train
 
     for name in ("q", "s"):
@@ -373,6 +373,10 @@ def test_plot_compares_two_runs_and_a_sweep(study, tmp_path, capsys):
     assert main(["plot", str(tmp_path / "q"), "--metric", "train_return", "--out", str(tmp_path / "r.png")]) == 0
     assert main(["plot", str(tmp_path / "q"), "--out", str(out)]) == 2  # never overwrites
     capsys.readouterr()
+    monkeypatch.chdir(tmp_path)
+    assert main(["plot", str(tmp_path / "q")]) == 0  # by default beside the runs, not in the working directory
+    (default,) = (tmp_path / "runs").glob("plot-*.png")
+    assert capsys.readouterr().out.strip().endswith(f"Plot saved to {Path('runs') / default.name}")
     assert main(["plot", str(tmp_path / "q"), str(ROOT / "configs")]) == 2
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "configs: not an rltab run directory" in error
