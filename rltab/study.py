@@ -46,7 +46,7 @@ METRIC_LABELS = {
 # Learning curves: at each checkpoint, the greedy policy judged exactly, and the training episodes since the last.
 CURVES = ("exact_success", "exact_return", "train_return")
 CONFIDENCE = 0.95
-CI_METHOD = "Student t interval of the mean over seeds (95%), clipped to the range the metric can take"
+CI_METHOD = "Student t interval of the mean over seeds (95%), clipped to the metric's range"
 UNBOUNDED = (-np.inf, np.inf)
 
 

@@ -323,6 +323,5 @@ def print_table(summary: dict[str, Any], grid: dict[str, list[Any]]) -> None:
     print(f"Sorted by {primary} ({summary['metrics'][primary]}); mean [{summary['ci']}]")
     if primary.startswith("exact"):
         print(f"Best possible within {first['horizon']} steps: {_short(best)}")
-    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
-    for row in rows:
-        print("  ".join(c.ljust(w) for c, w in zip(row, widths)))
+    for line in (header, *rows):
+        print("  ".join(cell.ljust(width) for cell, width in zip(line, widths)).rstrip())
