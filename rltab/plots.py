@@ -126,10 +126,19 @@ def sweep_series(
         line = Series.of_point(point, curve, prefix + (_values_text(point["values"]) or point["label"]))
         line.color = color
         if x_key is not None and len(grid) > 1:
-            line.group = prefix + ", ".join(_group(point, x_key))
+            line.group = prefix + _group_title(point, x_key)
             line.shade_label, line.shade_title = str(point["values"][x_key]), x_key
         lines.append(line)
     return lines
+
+
+def _group_title(point: dict[str, Any], x_key: str) -> str:
+    """A panel's title: ``sarsa, episodes=100`` (a name as it is, a number with its key's last part)."""
+    return ", ".join(
+        str(v) if isinstance(v, str) else f"{k.rsplit('.', 1)[-1]}={v}"
+        for k, v in point["values"].items()
+        if k != x_key
+    )
 
 
 def _group(point: dict[str, Any], x_key: str) -> tuple[str, ...]:
@@ -249,7 +258,7 @@ def curves_figure(
     margins = {
         "left": 0.95 if panels else 0.8,
         "bottom": 0.7 if panels else 0.55,
-        "top": 0.5 + 0.2 * title.count("\n"),
+        "top": (0.65 if panels else 0.5) + 0.2 * title.count("\n"),  # panels: room for their own titles
     } | ({"right": 2.8} if beside else {})
     figure, axes = _figure(size, rows, columns, **margins)
     axes = np.atleast_1d(axes).ravel()
