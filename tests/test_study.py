@@ -380,3 +380,18 @@ def test_plot_compares_two_runs_and_a_sweep(study, tmp_path, capsys, monkeypatch
     assert main(["plot", str(tmp_path / "q"), str(ROOT / "configs")]) == 2
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "configs: not an rltab run directory" in error
+
+
+def test_curve_panels_are_titled_by_what_their_values_are():
+    from rltab.plots import sweep_series
+
+    grid = {"algo.learning_rate": [0.1, 0.5], "algo.name": ["sarsa"], "train.episodes": [100, 10000]}
+    curve = {"exact_success": {"mean": [0.5], "low": [0.4], "high": [0.6]}}
+    points = [
+        {"values": {"algo.learning_rate": lr, "algo.name": "sarsa", "train.episodes": n}, "label": "", "curves": curve,
+         "curve_episodes": [n]}
+        for n in (100, 10000) for lr in (0.1, 0.5)
+    ]  # fmt: skip
+    lines = sweep_series(points, grid, "exact_success")
+    assert [line.group for line in lines] == ["sarsa, episodes=100"] * 2 + ["sarsa, episodes=10000"] * 2
+    assert [line.shade_label for line in lines] == ["0.1", "0.5"] * 2
