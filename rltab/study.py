@@ -18,13 +18,13 @@ import json
 import os
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from rltab import planning
+from rltab import planning, signals
 from rltab.config import Config, validate
 from rltab.engine.many import ManyResult, judge, train_many
 from rltab.envs.factory import check_episodes_end, make_model
@@ -247,14 +247,36 @@ def run_job(job: Job) -> PointResult:
 MapFn = Callable[[Callable[[Job], PointResult], Sequence[Job]], Iterable[PointResult]]
 
 
-def threaded_map(workers: int | None = None) -> MapFn:
-    """The default ``map_fn``: one thread per core (or ``workers``) over the points."""
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) during the points: ``results`` are those that finished (queued points never start,
+    running ones finish first)."""
+
+    def __init__(self, results: list[PointResult]) -> None:
+        super().__init__()
+        self.results = results
+
+
+Report = Callable[[PointResult, int, int], None]  # (a finished point, how many have finished, of how many)
+
+
+def threaded_map(workers: int | None = None, report: Report | None = None) -> MapFn:
+    """The default ``map_fn``: one thread per core (or ``workers``) over the points, calling ``report`` as each
+    finishes. Interrupted, it raises ``SweepInterrupted`` with the points that finished."""
 
     def map_fn(fn: Callable[[Job], PointResult], jobs: Sequence[Job]) -> list[PointResult]:
         pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
+        futures = [pool.submit(fn, job) for job in jobs]
         try:
-            return list(pool.map(fn, jobs))
-        except BaseException:  # Ctrl-C or a failed point: queued points never start
+            for done, future in enumerate(as_completed(futures), 1):
+                if report is not None:
+                    report(future.result(), done, len(futures))
+            return [future.result() for future in futures]
+        except KeyboardInterrupt:
+            with signals.deferred():  # the running points finish (their threads cannot be stopped): wait for them
+                pool.shutdown(cancel_futures=True)
+            finished = [f.result() for f in futures if f.done() and not f.cancelled() and f.exception() is None]
+            raise SweepInterrupted(finished) from None
+        except BaseException:  # a failed point: queued points never start
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         finally:
@@ -264,8 +286,13 @@ def threaded_map(workers: int | None = None) -> MapFn:
 
 
 def run_jobs(jobs: Sequence[Job], map_fn: MapFn | None = None) -> list[PointResult]:
-    """Run every job through ``map_fn(run_job, jobs)`` (default: ``threaded_map()``); results in job order."""
-    results = list((map_fn or threaded_map())(run_job, jobs))
+    """Run every job through ``map_fn(run_job, jobs)`` (default: ``threaded_map()``); results in job order.
+    Interrupted, ``SweepInterrupted`` holds the points that finished, in job order."""
+    try:
+        results = list((map_fn or threaded_map())(run_job, jobs))
+    except SweepInterrupted as stop:
+        stop.results.sort(key=lambda r: r.index)
+        raise
     return sorted(results, key=lambda r: r.index)
 
 

@@ -4,6 +4,7 @@ values. Every case ends with one line and exit status 2, or a saved run; never a
 from __future__ import annotations
 
 import base64
+import csv
 import json
 import os
 import pickle
@@ -391,6 +392,24 @@ def test_held_signals_reach_their_own_handler_when_the_block_ends():
         assert seen == [signal.SIGINT] and signal.getsignal(signal.SIGINT) is handler
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def test_an_interrupted_sweep_keeps_the_points_that_finished(tmp_path):
+    out = tmp_path / "sweep"
+    labels = [f"algo.learning_rate=0.{i}" for i in range(1, 10)]
+    grid = "algo.learning_rate=" + ",".join(label.partition("=")[2] for label in labels)
+    sweep = ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--grid", grid, "--set", "train.episodes=30000"]
+    status, printed = interrupt([*sweep, "--out", str(out)], "  1/9 algo.learning_rate=", signal.SIGINT)
+    assert status == 130 and "Traceback" not in printed
+    summary = json.loads((out / "summary.json").read_text())
+    kept = [point["label"] for point in summary["points"]]
+    assert summary["status"] == "interrupted" and 1 <= len(kept) < 9 and not (out / "INCOMPLETE").exists()
+    assert sorted(kept + summary["points_not_run"]) == labels and kept == sorted(kept)
+    assert f"Interrupted: saving the {len(kept)} of 9 points that finished." in printed
+    with (out / "results.csv").open(newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert sorted(f"algo.learning_rate={row['algo.learning_rate']}" for row in rows) == sorted(kept * 2)  # 2 seeds
+    assert (out / "study.png").stat().st_size > 0 and (out / "recording.rrd").stat().st_size > 0
 
 
 def test_a_killed_run_is_visibly_incomplete(tmp_path):

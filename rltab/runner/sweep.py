@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -39,6 +40,8 @@ from rltab.study import (
     Job,
     MapFn,
     PointResult,
+    Report,
+    SweepInterrupted,
     describe,
     probe_point,
     run_jobs,
@@ -137,9 +140,20 @@ def run_sweep(
     try:
         write_config(run_dir, resolved)
         started = time.perf_counter()
-        results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores))
+        report = _progress(primary) if len(jobs) > 1 else None
+        try:
+            results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores, report))
+            interrupted = False
+        except SweepInterrupted as stop:  # keep the points that finished; none finished: nothing to save
+            if not stop.results:
+                raise
+            results, interrupted = stop.results, True
+            print(f"\nInterrupted: saving the {len(results)} of {len(jobs)} points that finished.", file=sys.stderr)
         train_seconds = time.perf_counter() - started
         summary = summarize(resolved, grid, results, primary, train_seconds)
+        if interrupted:
+            finished = {r.index for r in results}
+            summary["points_not_run"] = [point_label(job.values) for job in jobs if job.index not in finished]
         with saving(run_dir):
             write_results(run_dir / "results.csv", grid, results)
             write_curves(run_dir / "curves.csv", grid, results)
@@ -156,7 +170,7 @@ def run_sweep(
                 write_pictures(run_dir, resolved, summary)
             summary["plot_seconds"] = time.perf_counter() - started
             print(f"Plots and recording written in {summary['plot_seconds']:.2f} s")
-        write_summary(run_dir, summary)
+        write_summary(run_dir, summary, "interrupted" if interrupted else "complete")
     except SaveError:  # the run stays, marked incomplete, as a train or solve run that could not be saved
         raise
     except BaseException:  # refused or interrupted before the summary: leave no half-written run behind
@@ -167,6 +181,18 @@ def run_sweep(
             executor.close()
     print(f"Run saved to {run_dir}")
     return run_dir
+
+
+def _progress(primary: str) -> Report:
+    """A line as each point finishes, as ``rltab train`` prints its evaluations: ``  3/60 algo.learning_rate=0.3:
+    exact_success 0.7123``."""
+
+    def report(result: PointResult, done: int, total: int) -> None:
+        where = point_label(result.values) or "(no grid)"
+        mean = float(np.mean(result.metrics[primary]))
+        print(f"  {done:{len(str(total))}d}/{total} {where}: {primary} {mean:.4g}", flush=True)
+
+    return report
 
 
 def _seed_chunks(job: Job, parts: int) -> list[Job]:
@@ -194,6 +220,9 @@ def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any
     from rltab.study_recording import record_study
 
     title, n_seeds, grid, primary = config["name"], summary["seeds_per_point"], summary["grid"], summary["metric"]
+    if summary.get("points_not_run"):
+        kept = len(summary["points"])
+        title += f" (interrupted: {kept} of {kept + len(summary['points_not_run'])} points)"
     plots.study_figure(summary["points"], grid, primary, run_dir / "study.png", title, n_seeds)
     curve = curve_metric(primary)
     series = plots.sweep_series(summary["points"], grid, curve)
