@@ -297,6 +297,16 @@ def needs_index(space: spaces.Space) -> bool:
     return not (isinstance(space, spaces.Discrete) and int(space.start) == 0)
 
 
+def is_continuous(space: spaces.Space) -> bool:
+    """Whether observations hold real numbers (a float ``Box``, also inside a ``Tuple`` or ``Dict``): every
+    distinct one becomes its own row, and what is learned in one never carries over to the next."""
+    if isinstance(space, spaces.Box):
+        return bool(np.issubdtype(space.dtype, np.floating))
+    if isinstance(space, (spaces.Tuple, spaces.Dict)):
+        return any(is_continuous(part) for part in (space.spaces.values() if isinstance(space, spaces.Dict) else space))
+    return False
+
+
 def make_index(space: spaces.Space, max_states: int) -> StateIndex:
     """The index for an observation space: exact where its values fit in ``max_states`` rows, else growing."""
     if isinstance(space, spaces.Discrete):

@@ -101,10 +101,12 @@ def test_the_state_cap_saves_the_run_and_exits_2(tmp_path):
     config.write_text("env: {id: CartPole-v1}\nalgo: {max_states: 50}\ntrain: {episodes: 100}\n")
     result = run_here("train", str(config), "--no-rerun", "--out", str(tmp_path / "run"))
     assert result.returncode == 2
-    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
-    assert result.stderr.startswith(
-        f"rltab: error: {config}: algo.max_states: more than algo.max_states = 50 distinct observations"
+    warning, error = result.stderr.splitlines()  # CartPole's observations are floats: said once, up front
+    assert warning == (
+        f"rltab: warning: {config}: CartPole-v1 observes real numbers (a float Box): each distinct observation is "
+        "its own state, so little of what is learned carries over; discretise them first (an ObservationWrapper)"
     )
+    assert error.startswith(f"rltab: error: {config}: algo.max_states: more than algo.max_states = 50 distinct")
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["stopped"].startswith("more than algo.max_states = 50") and summary["states_seen"] <= 50
     assert summary["status"] == "stopped"

@@ -161,3 +161,12 @@ def test_an_index_on_a_space_only_its_env_can_rebuild_saves_without_it():
     with pytest.raises(RltabError, match="load it with its env"):
         index_from_state(None, state)
     assert index_from_state(space, state).n_states == index.n_states
+
+
+def test_continuous_spaces_are_told_apart():
+    from rltab.spaces import is_continuous
+
+    assert is_continuous(spaces.Box(-1.0, 1.0, (2,)))
+    assert is_continuous(spaces.Dict({"image": spaces.Box(0, 255, (2,), np.uint8), "x": spaces.Box(0.0, 1.0)}))
+    assert not is_continuous(spaces.Box(0, 255, (3, 3), np.uint8))  # images: integers, each value its own row
+    assert not is_continuous(spaces.Tuple((spaces.Discrete(32), spaces.Discrete(11), spaces.Discrete(2))))

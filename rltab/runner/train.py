@@ -10,6 +10,7 @@ import importlib.util
 import math
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,7 +36,7 @@ from rltab.rundir import (
     write_summary,
 )
 from rltab.runner.solve import solve_model
-from rltab.spaces import StateCapError, StateIndex, make_index, needs_index
+from rltab.spaces import StateCapError, StateIndex, is_continuous, make_index, needs_index
 
 if TYPE_CHECKING:  # torch, SB3 and numba load only once the config, the env and --out have been checked
     from rltab.algos import TabularAlgorithm
@@ -113,6 +114,12 @@ def run_train(
             raise
     space = eval_env.observation_space
     index = make_index(space, config.algo.max_states) if model is None and needs_index(space) else None
+    if index is not None and is_continuous(space):
+        warnings.warn(
+            f"{config_path}: {config.env.id} observes real numbers (a float Box): each distinct observation is its "
+            "own state, so little of what is learned carries over; discretise them first (an ObservationWrapper)",
+            stacklevel=2,
+        )
     horizon = (model.time_limit if model is not None else time_limit_of(eval_env)) or config.eval.horizon
     if model is None and config.algo.engine == "compiled":
         eval_env.close()
