@@ -258,7 +258,7 @@ def test_eval_of_a_minigrid_run(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     result = run_here("eval", str(out), "--episodes", "10", "--allow-import")
     assert result.returncode == 0, result.stderr
-    assert "=== QLearning on MiniGrid-Empty-5x5-v0" in result.stdout
+    assert result.stdout.startswith(f"=== Q-Learning on MiniGrid Empty 6x6 ({out / 'model.zip'}) ===\n")  # as train
     assert "Exact success and return: not available: MiniGrid-Empty-5x5-v0 has no transition model" in result.stdout
     rate = float(result.stdout.split("Sampled success rate (10 episodes): ")[1].split()[0])
     assert 0.0 <= rate <= 1.0 and Path(summary["model"]).is_file()

@@ -86,7 +86,8 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
     result = report(env, model, policy, episodes, horizon, seed, index)
     optimum = planning.finite_horizon_optimum(model, horizon) if model is not None else None
     env.close()
-    print(f"=== {algorithm.algorithm} on {env_config.id} ({path}) ===")
+    title = run_config.name if run_config is not None else f"{algorithm.algorithm} on {env_config.id}"
+    print(f"=== {title} ({path}) ===")  # a run's own name, as its rltab train printed it
     if model is not None:
         for line in display.policy_lines(model, policy, spaced=False, indent="  "):
             print(line)
