@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from conftest import run_here
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -211,6 +212,8 @@ def test_a_run_never_overwrites_another(tmp_path):
     first = run_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
     second = run_here("train", str(config), "--no-rerun", "--set", "train.episodes=50", cwd=tmp_path)
     assert first.returncode == second.returncode == 0
+    every = yaml.safe_load(config.read_text())["eval"]["every"]
+    assert f"Training: (no evaluation on the way: eval.every = {every} episodes)" in first.stdout.splitlines()
     dirs = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert len(dirs) == 2 and all(d.startswith("grid-") for d in dirs)
     os.sync()

@@ -196,7 +196,10 @@ def run_train(
             else:
                 print(f"States: {n_states}, Actions: {n_actions}")
             print()
-            print("Training:", flush=True)
+            episodes = config.train.episodes
+            unevaluated = episodes is not None and episodes < config.eval.every
+            note = f" (no evaluation on the way: eval.every = {config.eval.every} episodes)" if unevaluated else ""
+            print(f"Training:{note}", flush=True)
             show_bar = config.logging.progress_bar and not quiet and sys.stderr.isatty()
             started = time.perf_counter()
             algorithm.learn(
