@@ -28,6 +28,20 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"rltab: error: {message} (see '{self.prog} --help')\n")
 
 
+def _seed(text: str) -> int:
+    """``--seed``: a seed numpy and gymnasium take (32 bits), refused on the flag the user typed."""
+    from rltab.config import SEED_LIMIT  # the command reads its config next: no import is wasted
+
+    allowed = f"allowed: an integer in [0, {SEED_LIMIT - 1}]"
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"got {text!r}; {allowed}") from None
+    if not 0 <= seed < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"got {seed}; {allowed}")
+    return seed
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="rltab",
@@ -54,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = commands.add_parser("train", help="train a tabular agent and compare it with the exact optimum")
     common(train)
-    train.add_argument("--seed", type=int, metavar="N", help="random seed (overrides train.seed)")
+    train.add_argument("--seed", type=_seed, metavar="N", help="random seed (overrides train.seed)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
 
     solve = commands.add_parser("solve", help="solve the environment exactly (value or policy iteration)")
@@ -74,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(evenly spaced) or log:START:STOP:COUNT, e.g. --grid algo.learning_rate=0.1:1.0:10",
     )
     sweep.add_argument("--seeds", type=int, metavar="N", help="seeds per grid point (default sweep.seeds, 100)")
-    sweep.add_argument("--seed", type=int, metavar="N", help="the first seed (overrides train.seed)")
+    sweep.add_argument("--seed", type=_seed, metavar="N", help="the first seed (overrides train.seed)")
     sweep.add_argument("--workers", type=int, metavar="N", help="parallel workers (default: all cores)")
     sweep.add_argument(
         "--metric",
@@ -107,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser("eval", help="evaluate a trained model by sampling and exactly")
     evaluate.add_argument("run", metavar="RUN_DIR|MODEL.zip", help="a run directory or a saved model")
     evaluate.add_argument("--episodes", type=int, default=1000, metavar="N", help="sampled episodes (default 1000)")
-    evaluate.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the sampled episodes")
+    evaluate.add_argument("--seed", type=_seed, default=0, metavar="N", help="seed of the sampled episodes")
     evaluate.add_argument(
         "--allow-import",
         action="store_true",
@@ -163,9 +177,10 @@ def _each_warning_once() -> Iterator[None]:
         warnings.showwarning = show
 
 
-class _PipeSafeStdout:
-    """``sys.stdout`` during a command: once the reader of a pipe has gone (``rltab train ... | head``), further
-    output is dropped instead of raising, so the run still finishes and is saved whole."""
+class _PipeSafeStream:
+    """``sys.stdout`` or ``sys.stderr`` during a command: once the reader of a pipe has gone (``rltab train ... |
+    head``, also with ``2>&1``), further output is dropped instead of raising, so the run still finishes (or saves
+    what it learned when interrupted) and is saved whole."""
 
     def __init__(self, stream: TextIO) -> None:
         self._stream = stream
@@ -190,7 +205,11 @@ class _PipeSafeStdout:
         """From now on write nowhere, also what the stream still buffers (Python flushes it at exit)."""
         self.reader_gone = True
         with contextlib.suppress(OSError, ValueError):  # a stream without a file descriptor (captured output)
-            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            try:
+                os.dup2(devnull, self._stream.fileno())
+            finally:
+                os.close(devnull)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._stream, name)
@@ -198,13 +217,17 @@ class _PipeSafeStdout:
 
 @contextlib.contextmanager
 def _output_survives_its_reader() -> Iterator[None]:
-    stream, safe = sys.stdout, _PipeSafeStdout(sys.stdout)
-    sys.stdout = safe  # type: ignore[assignment]
+    """Standard output and error as ``_PipeSafeStream`` for the block; what they still buffer is flushed at its
+    end, where a broken pipe is dropped too (at exit it would print a traceback)."""
+    streams = sys.stdout, sys.stderr
+    safe = _PipeSafeStream(sys.stdout), _PipeSafeStream(sys.stderr)
+    sys.stdout, sys.stderr = safe  # type: ignore[assignment]
     try:
         yield
     finally:
-        safe.flush()  # what is still buffered, here: a broken pipe at exit would print a traceback
-        sys.stdout = stream
+        for stream in safe:
+            stream.flush()
+        sys.stdout, sys.stderr = streams
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -222,14 +245,14 @@ def _main(argv: Sequence[str] | None) -> int:
     from rltab import signals
 
     signals.install()
-    try:
-        with _output_survives_its_reader():
+    with _output_survives_its_reader():
+        try:
             args = build_parser().parse_args(argv)
             with _each_warning_once():
                 status = _run(args)
-    except KeyboardInterrupt:  # before a run directory exists (start-up, imports, loading): nothing to save
-        print("rltab: interrupted", file=sys.stderr)
-        return signals.exit_status()
+        except KeyboardInterrupt:  # before a run directory exists (start-up, imports, loading): nothing to save
+            print("rltab: interrupted", file=sys.stderr)
+            return signals.exit_status()
     if args.command == "view":  # Ctrl-C is how a viewer is stopped: a clean exit
         return status
     return signals.exit_status() if signals.received() else status

@@ -564,10 +564,11 @@ def validate(data: Any, source: str, overrides: Sequence[str] = ()) -> Config:
 
 
 def _override_of(key: str, overrides: Sequence[str]) -> str | None:
-    """The last override that set ``key``, a key inside it, or the mapping it is in."""
+    """The last override that set ``key`` or the mapping it is in (not one inside it: a section's own check,
+    such as exploration's final <= initial, is not the fault of whichever of its keys came last)."""
     for item in reversed(overrides):
         set_key = ".".join(dotted_key(item.partition("=")[0]))
-        if key and (key == set_key or key.startswith(set_key + ".") or set_key.startswith(key + ".")):
+        if key and (key == set_key or key.startswith(set_key + ".")):
             return item
     return None
 

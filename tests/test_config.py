@@ -157,10 +157,13 @@ def test_set_does_not_touch_its_input():
         ),
         ("algo.gamma=[0.5", "algo.gamma: cannot parse the value '[0.5' of --set algo.gamma as YAML"),
         ("algo.gamma=1.5", "algo.gamma: got 1.5; allowed: a number in [0, 1] (--set algo.gamma=1.5)"),
-        (  # a section's own check, on a value set inside it
+        (  # a section's own check, after a value set inside it: the section is named, not the override
             "algo.exploration.initial=0.005",
-            "algo.exploration: 'final' (0.01) must not exceed 'initial' (0.005): epsilon only falls "
-            "(--set algo.exploration.initial=0.005)",
+            "algo.exploration: 'final' (0.01) must not exceed 'initial' (0.005): epsilon only falls",
+        ),
+        (  # a mapping set whole is named for a key inside it
+            "algo.exploration={initial: 2}",
+            "algo.exploration.initial: got 2; allowed: a number in [0, 1] (--set algo.exploration={initial: 2})",
         ),
     ],
 )

@@ -267,6 +267,25 @@ def test_a_signal_during_a_run_saves_it_whole(tmp_path, stage, sig, wait_for, ho
     assert printed.rstrip().endswith(f"Run saved to {out}")
 
 
+def test_ctrl_c_after_the_pipe_reader_went_still_saves_the_run(tmp_path):
+    """``rltab train ... 2>&1 | head -1``, then Ctrl-C: both streams go nowhere, and what was learned is saved."""
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rltab", *TRAIN, "--out", str(out)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    assert process.stdout is not None
+    for line in process.stdout:
+        if line.startswith("  Episode "):
+            break
+    process.stdout.close()  # as head exits: every later write to either stream fails with EPIPE
+    process.send_signal(signal.SIGINT)
+    assert process.wait(timeout=TIMEOUT) == 130
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and (out / "model.zip").exists() and not (out / "INCOMPLETE").exists()
+
+
 def test_signals_while_saving_wait_until_the_files_are_whole(tmp_path):
     out = tmp_path / "run"
     args = [*TRAIN, "--out", str(out), "--set", "train.episodes=2000"]
@@ -605,6 +624,13 @@ def test_a_config_that_is_not_a_file_is_refused_at_once(tmp_path, special):
 )
 def test_seeds_outside_32_bits_are_one_line(tmp_path, args):
     assert "seed" in one_line_error(run_here(*args))
+
+
+def test_a_bad_seed_is_refused_on_the_flag_typed():
+    result = run_here("train", "configs/grid3_qlearning.yaml", "--seed", "-3")
+    assert result.stderr == (
+        "rltab: error: argument --seed: got -3; allowed: an integer in [0, 4294967295] (see 'rltab train --help')\n"
+    )
 
 
 @pytest.mark.parametrize(

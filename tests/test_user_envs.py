@@ -148,8 +148,7 @@ def test_module_ids_and_the_working_directory(tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"n": 2.5}, "env.kwargs.n: got 2.5; allowed: an integer"),
-        ({"n": "6"}, "env.kwargs.n: got '6'; allowed: an integer"),
+        ({"n": "6"}, "env.kwargs.n: got '6'; allowed: a number"),
         ({"slip": False}, "env.kwargs.slip: got False; allowed: a number"),
         ({"length": 6}, "env.kwargs.length: rltab_examples/SlipperyChain-v0 takes no such keyword; allowed: n, slip"),
     ],
@@ -160,6 +159,18 @@ def test_kwargs_are_checked_against_the_constructor_of_a_user_env(kwargs, messag
     assert str(caught.value) == f"exp.yaml: {message}"
 
 
-def test_an_integral_number_for_an_integer_keyword_arrives_as_an_integer():
+def test_a_whole_number_for_an_integer_keyword_arrives_as_an_integer():
     env = make_env(EnvConfig(id=SLIPPERY_CHAIN_ID, kwargs={"n": 4.0, "slip": 0}), "exp.yaml")
     assert type(env.unwrapped.n) is int and env.unwrapped.n == 4 and env.unwrapped.slip == 0.0
+
+
+def test_a_fraction_for_an_integer_default_is_left_to_the_env():
+    """MountainCar's ``goal_velocity`` defaults to 0, an int, and takes 0.05: a default's type is only a hint."""
+    env = make_env(EnvConfig(id="MountainCar-v0", kwargs={"goal_velocity": 0.05}), "exp.yaml", check=False)
+    assert env.unwrapped.goal_velocity == 0.05
+
+
+def test_a_render_mode_is_dropped_before_the_keywords_are_checked():
+    with pytest.warns(UserWarning, match="render_mode 'human' is ignored"):
+        env = make_env(EnvConfig(id=SLIPPERY_CHAIN_ID, kwargs={"render_mode": "human"}), "exp.yaml")
+    assert env.unwrapped.n == 6  # SlipperyChain takes no render_mode: it was dropped, not passed

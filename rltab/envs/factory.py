@@ -54,41 +54,34 @@ def import_env_modules(modules: list[str], source: str, key: str, trusted: bool,
             raise ConfigError(source, key, f"cannot import {module!r}{purpose}: {_reason(exc)}") from None
 
 
-def _checked_kwargs(config: EnvConfig, source: str, spec: EnvSpec) -> dict[str, Any]:
-    """``env.kwargs`` checked against the env's constructor: a keyword it does not take, and a value whose type is
-    not that of the keyword's default, are refused: YAML reads ``"false"`` or a typo such as ``flase`` as text,
-    which a flag would silently take as true. A constructor without a readable signature is left to refuse its
-    arguments itself."""
-    kwargs = dict(config.kwargs)
+def _checked_kwargs(kwargs: dict[str, Any], env_id: str, source: str, spec: EnvSpec) -> dict[str, Any]:
+    """``kwargs`` checked against the env's constructor: a keyword it does not take is refused, and so is a value
+    that is not a boolean for a boolean default (YAML reads ``"false"`` or a typo such as ``flase`` as text, which
+    a flag would silently take as true) or not a number for a numeric one. A whole number given for an integer
+    default arrives as an int. A constructor without a readable signature is left to refuse its arguments."""
+    checked = dict(kwargs)
     try:
         creator = load_env_creator(spec.entry_point) if isinstance(spec.entry_point, str) else spec.entry_point
         parameters = inspect.signature(creator).parameters
     except Exception:  # gymnasium.make reports an entry point that does not load
-        return kwargs
+        return checked
     named = [name for name, p in parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
     takes_any = any(p.kind is p.VAR_KEYWORD for p in parameters.values())
-    for name, value in config.kwargs.items():
+    for name, value in kwargs.items():
         key = f"env.kwargs.{name}"
         if name not in named:
             if not takes_any and name not in MAKE_KEYWORDS:
-                raise ConfigError(source, key, f"{config.id} takes no such keyword; allowed: {', '.join(named)}")
+                raise ConfigError(source, key, f"{env_id} takes no such keyword; allowed: {', '.join(named)}")
             continue
         default = spec.kwargs.get(name, parameters[name].default)
-        if isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise ConfigError(source, key, f"got {value!r}; allowed: true or false")
-        elif isinstance(default, (int, float)):
-            kwargs[name] = _number(value, source, key, integer=isinstance(default, int))
-    return kwargs
-
-
-def _number(value: Any, source: str, key: str, integer: bool) -> int | float:
-    """``value`` as a number of the default's kind (an integral float becomes an int for an int default);
-    booleans, text and anything else are refused."""
-    allowed = "an integer" if integer else "a number"
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not float(value).is_integer()):
-        raise ConfigError(source, key, f"got {value!r}; allowed: {allowed}")
-    return int(value) if integer else value
+        if isinstance(default, bool) and not isinstance(value, bool):
+            raise ConfigError(source, key, f"got {value!r}; allowed: true or false")
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(source, key, f"got {value!r}; allowed: a number")
+            if isinstance(default, int) and isinstance(value, float) and value.is_integer():
+                checked[name] = int(value)
+    return checked
 
 
 def make_env(
@@ -108,13 +101,14 @@ def make_env(
         close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         raise ConfigError(source, "env.id", f"unknown environment {config.id!r}{hint}")
-    kwargs = _checked_kwargs(config, source, gym.registry[name])
+    kwargs = dict(config.kwargs)
     if kwargs.get("render_mode") not in TRAINING_RENDER_MODES:
         warnings.warn(
             f"{source}: env.kwargs.render_mode {kwargs.pop('render_mode')!r} is ignored: rltab steps its envs "
             "without rendering (only 'ansi' is kept)",
             stacklevel=2,
         )
+    kwargs = _checked_kwargs(kwargs, config.id, source, gym.registry[name])
     if config.max_episode_steps is not None:
         kwargs["max_episode_steps"] = config.max_episode_steps
     if render_mode is not None:
