@@ -107,7 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="success or return of the greedy policy (exact for sweeps, sampled for train runs), or the return "
         "while training (default: success where the env has goals)",
     )
-    plot.add_argument("--out", metavar="FILE.png", help="where to write the figure (default runs/plot-<time>.png)")
+    plot.add_argument(
+        "--out", metavar="FILE.png", help="where to write the figure (default plot-<time>.png beside the first run)"
+    )
 
     tune = commands.add_parser("tune", help="search the config's tune: space with Optuna, judging trials exactly")
     common(tune, records=False)

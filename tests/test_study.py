@@ -373,10 +373,12 @@ def test_plot_compares_two_runs_and_a_sweep(study, tmp_path, capsys, monkeypatch
     assert main(["plot", str(tmp_path / "q"), "--metric", "train_return", "--out", str(tmp_path / "r.png")]) == 0
     assert main(["plot", str(tmp_path / "q"), "--out", str(out)]) == 2  # never overwrites
     capsys.readouterr()
-    monkeypatch.chdir(tmp_path)
-    assert main(["plot", str(tmp_path / "q")]) == 0  # by default beside the runs, not in the working directory
-    (default,) = (tmp_path / "runs").glob("plot-*.png")
-    assert capsys.readouterr().out.strip().endswith(f"Plot saved to {Path('runs') / default.name}")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert main(["plot", str(tmp_path / "q")]) == 0  # by default beside the run, not in the working directory
+    (default,) = tmp_path.glob("plot-*.png")
+    assert capsys.readouterr().out.strip().endswith(f"Plot saved to {default}")
+    assert not any((tmp_path / "elsewhere").iterdir())
     assert main(["plot", str(tmp_path / "q"), str(ROOT / "configs")]) == 2
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "configs: not an rltab run directory" in error

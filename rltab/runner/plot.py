@@ -18,7 +18,6 @@ import numpy as np
 from rltab.errors import RltabError
 from rltab.rundir import is_incomplete
 
-RUNS = Path("runs")  # where a figure goes by default: beside the runs (the config's default out_dir)
 SWEEP_CURVES = {"success": "exact_success", "return": "exact_return", "train_return": "train_return"}
 TRAIN_KEYS = {"success": "success_rate", "return": "mean_return"}
 LABELS = {
@@ -93,8 +92,8 @@ def run_plot(runs: list[str], metric: str | None, out: str | None) -> Path:
             series.append(
                 Series.of_point(point, SWEEP_CURVES[metric], f"{path.name}: {values}" if values else path.name)
             )
-    target = Path(out) if out is not None else _fresh(RUNS / f"plot-{time.strftime('%Y%m%d-%H%M%S')}.png")
-    target.parent.mkdir(parents=True, exist_ok=True)
+    beside = Path(runs[0]).parent  # by default next to the (first) run, where its runs/ directory is
+    target = Path(out) if out is not None else _fresh(beside / f"plot-{time.strftime('%Y%m%d-%H%M%S')}.png")
     names = ", ".join(p.name for p, _ in summaries)
     kinds = {s["command"] for _, s in summaries}
     mixed = len(kinds) > 1 and metric != "train_return"
