@@ -18,7 +18,7 @@ import json
 import os
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any
 
@@ -248,12 +248,24 @@ MapFn = Callable[[Callable[[Job], PointResult], Sequence[Job]], Iterable[PointRe
 
 
 class SweepInterrupted(KeyboardInterrupt):
-    """Ctrl-C (or SIGTERM) during the points: ``results`` are those that finished (queued points never start,
-    running ones finish first)."""
+    """Ctrl-C (or SIGTERM) during the points: queued points will not start; ``finish()`` waits for the running
+    ones and returns every point that finished."""
 
-    def __init__(self, results: list[PointResult]) -> None:
+    def __init__(self, pool: ThreadPoolExecutor, futures: list[Future[PointResult]]) -> None:
         super().__init__()
-        self.results = results
+        self._pool, self._futures = pool, futures
+        self.running = sum(future.running() for future in futures)
+        self.failed: list[BaseException] = []
+
+    def finish(self) -> list[PointResult]:
+        """Wait for the running points (their threads cannot be stopped; signals wait too), then the points that
+        finished, in job order. A point that failed meanwhile is in ``failed``."""
+        with signals.deferred():
+            self._pool.shutdown()
+        done = [future for future in self._futures if future.done() and not future.cancelled()]
+        self.failed = [error for error in (future.exception() for future in done) if error is not None]
+        results = [future.result() for future in done if future.exception() is None]
+        return sorted(results, key=lambda r: r.index)
 
 
 Report = Callable[[PointResult, int, int], None]  # (a finished point, how many have finished, of how many)
@@ -261,39 +273,32 @@ Report = Callable[[PointResult, int, int], None]  # (a finished point, how many 
 
 def threaded_map(workers: int | None = None, report: Report | None = None) -> MapFn:
     """The default ``map_fn``: one thread per core (or ``workers``) over the points, calling ``report`` as each
-    finishes. Interrupted, it raises ``SweepInterrupted`` with the points that finished."""
+    finishes. Interrupted, it raises ``SweepInterrupted``, from which the finished points can be had."""
 
     def map_fn(fn: Callable[[Job], PointResult], jobs: Sequence[Job]) -> list[PointResult]:
         pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
-        futures = [pool.submit(fn, job) for job in jobs]
+        futures: list[Future[PointResult]] = []
         try:
+            for job in jobs:
+                futures.append(pool.submit(fn, job))
             for done, future in enumerate(as_completed(futures), 1):
                 if report is not None:
-                    report(future.result(), done, len(futures))
-            return [future.result() for future in futures]
+                    report(future.result(), done, len(jobs))
         except KeyboardInterrupt:
-            with signals.deferred():  # the running points finish (their threads cannot be stopped): wait for them
-                pool.shutdown(cancel_futures=True)
-            finished = [f.result() for f in futures if f.done() and not f.cancelled() and f.exception() is None]
-            raise SweepInterrupted(finished) from None
-        except BaseException:  # a failed point: queued points never start
             pool.shutdown(wait=False, cancel_futures=True)
+            raise SweepInterrupted(pool, futures) from None
+        except BaseException:  # a failed point: queued points never start
+            pool.shutdown(cancel_futures=True)
             raise
-        finally:
-            pool.shutdown()
+        pool.shutdown()
+        return [future.result() for future in futures]
 
     return map_fn
 
 
 def run_jobs(jobs: Sequence[Job], map_fn: MapFn | None = None) -> list[PointResult]:
-    """Run every job through ``map_fn(run_job, jobs)`` (default: ``threaded_map()``); results in job order.
-    Interrupted, ``SweepInterrupted`` holds the points that finished, in job order."""
-    try:
-        results = list((map_fn or threaded_map())(run_job, jobs))
-    except SweepInterrupted as stop:
-        stop.results.sort(key=lambda r: r.index)
-        raise
-    return sorted(results, key=lambda r: r.index)
+    """Run every job through ``map_fn(run_job, jobs)`` (default: ``threaded_map()``); results in job order."""
+    return sorted((map_fn or threaded_map())(run_job, jobs), key=lambda r: r.index)
 
 
 @functools.cache

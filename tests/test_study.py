@@ -397,3 +397,40 @@ def test_curve_panels_are_titled_by_what_their_values_are():
     lines = sweep_series(points, grid, "exact_success")
     assert [line.group for line in lines] == ["sarsa, episodes=100"] * 2 + ["sarsa, episodes=10000"] * 2
     assert [line.shade_label for line in lines] == ["0.1", "0.5"] * 2
+
+
+def test_an_interrupted_map_keeps_what_finished_and_what_was_running():
+    """SIGINT while points run: the queued one never starts, the running ones finish, and one that fails
+    meanwhile is reported, not raised."""
+    import os
+    import signal
+    import threading
+    from types import SimpleNamespace
+
+    from rltab.study import SweepInterrupted, threaded_map
+
+    release, second_busy, submitted, started = threading.Event(), threading.Event(), threading.Event(), []
+
+    class Jobs(list):
+        def __iter__(self):  # the map has submitted every job once it has been through them
+            yield from super().__iter__()
+            submitted.set()
+
+    def point(index: int) -> SimpleNamespace:
+        started.append(index)
+        if index == 2:  # on the worker that finished point 0: both workers are busy now, point 3 waits
+            second_busy.set()
+        if index == 1:
+            assert second_busy.wait(60) and submitted.wait(60)
+            os.kill(os.getpid(), signal.SIGINT)  # a real signal: it wakes the main thread's wait
+        if index in (1, 2):
+            assert release.wait(60)
+        if index == 1:
+            raise ValueError("boom")
+        return SimpleNamespace(index=index)
+
+    with pytest.raises(SweepInterrupted) as caught:
+        threaded_map(2)(point, Jobs([0, 1, 2, 3]))
+    release.set()
+    assert [r.index for r in caught.value.finish()] == [0, 2]
+    assert [str(e) for e in caught.value.failed] == ["boom"] and 3 not in started

@@ -145,10 +145,10 @@ def run_sweep(
             results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores, report))
             interrupted = False
         except SweepInterrupted as stop:  # keep the points that finished; none finished: nothing to save
-            if not stop.results:
+            results = _finished_points(stop, len(jobs))
+            interrupted = len(results) < len(jobs)
+            if not results:
                 raise
-            results, interrupted = stop.results, True
-            print(f"\nInterrupted: saving the {len(results)} of {len(jobs)} points that finished.", file=sys.stderr)
         train_seconds = time.perf_counter() - started
         summary = summarize(resolved, grid, results, primary, train_seconds)
         if interrupted:
@@ -183,14 +183,25 @@ def run_sweep(
     return run_dir
 
 
+def _finished_points(stop: SweepInterrupted, total: int) -> list[PointResult]:
+    """The points an interrupted sweep finished, saying what it waits for and what it keeps."""
+    if stop.running:
+        print(f"\nInterrupted: waiting for the {stop.running} running point(s) to finish.", file=sys.stderr, flush=True)
+    results = stop.finish()
+    for error in stop.failed:
+        print(f"rltab: warning: a point failed while the sweep stopped: {error}", file=sys.stderr)
+    if results:
+        print(f"Interrupted: saving the {len(results)} of {total} points that finished.", file=sys.stderr, flush=True)
+    return results
+
+
 def _progress(primary: str) -> Report:
     """A line as each point finishes, as ``rltab train`` prints its evaluations: ``  3/60 algo.learning_rate=0.3:
     exact_success 0.7123``."""
 
     def report(result: PointResult, done: int, total: int) -> None:
-        where = point_label(result.values) or "(no grid)"
         mean = float(np.mean(result.metrics[primary]))
-        print(f"  {done:{len(str(total))}d}/{total} {where}: {primary} {mean:.4g}", flush=True)
+        print(f"  {done:{len(str(total))}d}/{total} {point_label(result.values)}: {primary} {mean:.4g}", flush=True)
 
     return report
 
