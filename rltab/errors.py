@@ -1,5 +1,6 @@
 """Errors that the command line reports as one line and exit status 2."""
 
+import shlex
 from pathlib import Path
 
 
@@ -23,5 +24,5 @@ def install_hint(extra: str) -> str:
     """The command that installs an optional extra: from the source checkout rltab runs from, if it does."""
     checkout = Path(__file__).resolve().parents[1]
     if (checkout / "pyproject.toml").is_file():
-        return f"pip install -e '{checkout}[{extra}]'"
-    return f"pip install 'rltab[{extra}]'"
+        return f"pip install -e {shlex.quote(f'{checkout}[{extra}]')}"
+    return f"pip install {shlex.quote(f'rltab[{extra}]')}"

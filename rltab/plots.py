@@ -133,12 +133,12 @@ def sweep_series(
 
 
 def _group_title(point: dict[str, Any], x_key: str) -> str:
-    """A panel's title: ``sarsa, episodes=100`` (a name as it is, a number with its key's last part)."""
-    return ", ".join(
-        str(v) if isinstance(v, str) else f"{k.rsplit('.', 1)[-1]}={v}"
-        for k, v in point["values"].items()
-        if k != x_key
-    )
+    """A panel's title: ``sarsa, episodes=100`` (a name as it is, a number with its key's last part, or the
+    whole key where two keys end alike, as train.episodes and eval.episodes)."""
+    values = {key: value for key, value in point["values"].items() if key != x_key}
+    last = [key.rsplit(".", 1)[-1] for key in values]
+    shown = {key: short if last.count(short) == 1 else key for key, short in zip(values, last)}
+    return ", ".join(str(v) if isinstance(v, str) else f"{shown[k]}={v}" for k, v in values.items())
 
 
 def _group(point: dict[str, Any], x_key: str) -> tuple[str, ...]:

@@ -2,8 +2,8 @@
 
 A run directory is claimed by creating its ``INCOMPLETE`` marker exclusively, so exactly one process wins it.
 Every file is written under a temporary name and renamed; the marker is removed last, after summary.json (whose
-``status`` is ``complete`` or ``interrupted``). A directory that still holds the marker was killed, ran out of
-disk or is still running.
+``status`` is ``complete``, ``interrupted`` or ``stopped``). A directory that still holds the marker was killed,
+ran out of disk or is still running.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 
@@ -100,6 +100,9 @@ def remove_run_dir(run_dir: Path) -> None:
     shutil.rmtree(run_dir, ignore_errors=True)
 
 
+Status = Literal["complete", "interrupted", "stopped"]  # stopped: by a limit (algo.max_states)
+
+
 def is_incomplete(run_dir: Path) -> bool:
     return (run_dir / INCOMPLETE).exists()
 
@@ -131,8 +134,13 @@ def saving(run_dir: Path) -> Iterator[None]:
 
 
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:
-    with saving(run_dir):
-        _write(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False, allow_unicode=True))
+    write_yaml(run_dir / "config.yaml", config)
+
+
+def write_yaml(path: Path, data: dict[str, Any]) -> None:
+    """A YAML file of the run, written whole (signals wait, temporary name, then renamed)."""
+    with saving(path.parent):
+        _write(path, yaml.safe_dump(data, sort_keys=False, allow_unicode=True))
 
 
 def _finite(value: Any, key: str, replaced: list[str]) -> Any:
@@ -147,7 +155,7 @@ def _finite(value: Any, key: str, replaced: list[str]) -> Any:
     return value
 
 
-def write_summary(run_dir: Path, summary: dict[str, Any], status: str = "complete") -> None:
+def write_summary(run_dir: Path, summary: dict[str, Any], status: Status = "complete") -> None:
     """Write summary.json (strict JSON, with ``status``: complete, interrupted, or stopped by a limit), then remove
     the marker: the run's files are whole."""
     replaced: list[str] = []

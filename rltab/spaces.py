@@ -298,12 +298,14 @@ def needs_index(space: spaces.Space) -> bool:
 
 
 def is_continuous(space: spaces.Space) -> bool:
-    """Whether observations hold real numbers (a float ``Box``, also inside a ``Tuple`` or ``Dict``): every
-    distinct one becomes its own row, and what is learned in one never carries over to the next."""
+    """Whether observations hold real numbers (a float ``Box``, also inside a ``Tuple``, ``Dict`` or
+    ``Sequence``): every distinct one becomes its own row, and what is learned in one never carries over."""
     if isinstance(space, spaces.Box):
         return bool(np.issubdtype(space.dtype, np.floating))
     if isinstance(space, (spaces.Tuple, spaces.Dict)):
         return any(is_continuous(part) for part in (space.spaces.values() if isinstance(space, spaces.Dict) else space))
+    if isinstance(space, spaces.Sequence):
+        return is_continuous(space.feature_space)
     return False
 
 

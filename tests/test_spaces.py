@@ -170,3 +170,6 @@ def test_continuous_spaces_are_told_apart():
     assert is_continuous(spaces.Dict({"image": spaces.Box(0, 255, (2,), np.uint8), "x": spaces.Box(0.0, 1.0)}))
     assert not is_continuous(spaces.Box(0, 255, (3, 3), np.uint8))  # images: integers, each value its own row
     assert not is_continuous(spaces.Tuple((spaces.Discrete(32), spaces.Discrete(11), spaces.Discrete(2))))
+    assert is_continuous(spaces.Sequence(spaces.Box(0.0, 1.0))) and not is_continuous(
+        spaces.Sequence(spaces.Discrete(3))
+    )

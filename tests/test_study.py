@@ -397,6 +397,9 @@ def test_curve_panels_are_titled_by_what_their_values_are():
     lines = sweep_series(points, grid, "exact_success")
     assert [line.group for line in lines] == ["sarsa, episodes=100"] * 2 + ["sarsa, episodes=10000"] * 2
     assert [line.shade_label for line in lines] == ["0.1", "0.5"] * 2
+    twice = {"algo.learning_rate": [0.1], "train.episodes": [100], "eval.episodes": [10]}
+    point = {**points[0], "values": {"algo.learning_rate": 0.1, "train.episodes": 100, "eval.episodes": 10}}
+    assert sweep_series([point], twice, "exact_success")[0].group == "train.episodes=100, eval.episodes=10"
 
 
 def test_an_interrupted_map_keeps_what_finished_and_what_was_running():

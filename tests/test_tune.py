@@ -245,7 +245,8 @@ def test_ctrl_c_finishes_the_running_trial_keeps_the_study_and_exits_130(tmp_pat
     assert process.returncode == 130, stderr
     assert "Best so far: trial " in stdout
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["interrupted"] is True and summary["default_value"] is None
+    assert summary["interrupted"] is True and summary["default_value"] is None and summary["status"] == "interrupted"
+    assert (run / "best.yaml").is_file() and not (run / "INCOMPLETE").exists()
     study = optuna.load_study(study_name="tune", storage=f"sqlite:///{run / 'study.db'}")
     states = {t.state for t in study.trials}
     assert states <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}  # none left running

@@ -70,15 +70,15 @@ def plan(
         key = ".".join(dotted_key(item.partition("=")[0]))  # apply_overrides has checked it
         if key in grid:
             raise ConfigError("--set", key, f"is a grid key too; give its one value as --grid {key}=VALUE")
+    if base.train is None and base.solve.sweep is not None and not grid:
+        raise ConfigError(
+            config_path, "train", f"missing: rltab sweep trains; solve.sweep runs with rltab solve {config_path}"
+        )
     n_seeds = seeds or base.sweep.seeds
     probes: dict[str, tuple[str, bool]] = {}
     jobs = []
     for index, (values, config) in enumerate(point_configs(data, grid, config_path)):
         where = f" (grid point {point_label(values)})" if values else ""
-        if config.train is None and config.solve is not None and config.solve.sweep is not None:
-            raise ConfigError(
-                config_path, "train", f"missing: rltab sweep trains; solve.sweep runs with rltab solve {config_path}"
-            )
         if config.train is None or config.train.episodes is None:
             raise ConfigError(config_path, "train.episodes", f"missing: rltab sweep needs an episode budget{where}")
         if config.train.timesteps is not None:

@@ -11,11 +11,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import yaml
 
 from rltab.config import Config, load_config
 from rltab.errors import ConfigError, RltabError, install_hint
-from rltab.rundir import create_run_dir, write_config, write_summary
+from rltab.rundir import create_run_dir, write_config, write_summary, write_yaml
 from rltab.scaleout import open_executor
 from rltab.tuning import (
     FAIL_REASON,
@@ -265,15 +264,15 @@ def _write_outputs(
         "optuna_share": progress.optuna_seconds / max(progress.wall_seconds, 1e-9),
         "training_seconds": progress.job_seconds,
     }
-    write_summary(run_dir, summary)
     if best is not None:
         best_config = with_params(config_data(config), best.params, source)
         data = best_config.to_dict()
         data.pop("tune", None)
         data["name"] = f"{config.name}, tuned (trial {best.number})"
-        (run_dir / "best.yaml").write_text(yaml.safe_dump(data, sort_keys=False, allow_unicode=True), encoding="utf-8")
+        write_yaml(run_dir / "best.yaml", data)
     plots = _plot(study, run_dir)
     _record(run_dir / "recording.rrd", study.study_name, trials, keys)
+    write_summary(run_dir, summary, "interrupted" if progress.interrupted else "complete")  # last: the run is whole
     what = "exact success" if metric == "success" else "exact return"
     share = summary["optuna_share"]
     print(f"{len(progress.told)} trials in {progress.wall_seconds:.1f} s; Optuna's share of the time {share:.1%}")
