@@ -402,38 +402,32 @@ def test_curve_panels_are_titled_by_what_their_values_are():
     assert sweep_series([point], twice, "exact_success")[0].group == "train.episodes=100, eval.episodes=10"
 
 
-def test_an_interrupted_map_keeps_what_finished_and_what_was_running():
-    """SIGINT while points run: the queued one never starts, the running ones finish, and one that fails
-    meanwhile is reported, not raised."""
-    import os
-    import signal
+def test_an_interrupted_sweep_waits_for_running_points_and_keeps_what_finished():
+    """What ``threaded_map`` hands on when interrupted (the signal itself: test_hardening, in a real process): a
+    point done before, one still running, one that fails meanwhile and one cancelled while queued."""
     import threading
+    from concurrent.futures import ThreadPoolExecutor
     from types import SimpleNamespace
 
-    from rltab.study import SweepInterrupted, threaded_map
+    from rltab.study import SweepInterrupted
 
-    release, second_busy, submitted, started = threading.Event(), threading.Event(), threading.Event(), []
-
-    class Jobs(list):
-        def __iter__(self):  # the map has submitted every job once it has been through them
-            yield from super().__iter__()
-            submitted.set()
+    release, both_running = threading.Event(), threading.Barrier(3, timeout=60)  # points 1, 2 and this test
 
     def point(index: int) -> SimpleNamespace:
-        started.append(index)
-        if index == 2:  # on the worker that finished point 0: both workers are busy now, point 3 waits
-            second_busy.set()
-        if index == 1:
-            assert second_busy.wait(60) and submitted.wait(60)
-            os.kill(os.getpid(), signal.SIGINT)  # a real signal: it wakes the main thread's wait
         if index in (1, 2):
+            both_running.wait()
             assert release.wait(60)
-        if index == 1:
+        if index == 2:
             raise ValueError("boom")
         return SimpleNamespace(index=index)
 
-    with pytest.raises(SweepInterrupted) as caught:
-        threaded_map(2)(point, Jobs([0, 1, 2, 3]))
+    pool = ThreadPoolExecutor(max_workers=2)
+    futures = [pool.submit(point, 0)]
+    futures[0].result()
+    futures += [pool.submit(point, i) for i in (1, 2, 3)]  # 1 and 2 take both workers; 3 waits in the queue
+    both_running.wait()
+    pool.shutdown(wait=False, cancel_futures=True)  # as the map does on Ctrl-C
+    stop = SweepInterrupted(pool, futures)
     release.set()
-    assert [r.index for r in caught.value.finish()] == [0, 2]
-    assert [str(e) for e in caught.value.failed] == ["boom"] and 3 not in started
+    assert [r.index for r in stop.finish()] == [0, 1] and futures[3].cancelled()
+    assert [str(e) for e in stop.failed] == ["boom"]
