@@ -154,3 +154,26 @@ def test_sb3_callbacks_get_one_call_per_step_and_every_episode_end_once():
     stop = StopTrainingOnMaxEpisodes(max_episodes=25)
     model.learn(UNLIMITED, callback=stop, reset_num_timesteps=False)
     assert stop.n_episodes == model._episode_num - 77 >= 25  # SB3's callback stops after the step reaching 25
+
+
+class EpisodeCounts(BaseCallback):
+    """A chunk-safe callback: the episode count at each call."""
+
+    chunk_safe = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counts: list[int] = []
+
+    def _on_step(self) -> bool:
+        self.counts.append(self.model._episode_num)
+        return True
+
+
+def test_chunk_safe_callbacks_are_called_where_episodes_end_not_after_every_step():
+    """They read the episode counters (rltab's recording, evaluation and progress bar): a call per step only
+    cost time, about 8% of a python-engine run with a callback that does nothing."""
+    model = QLearning("TabularPolicy", vec(1), seed=0, engine="python")
+    counts = EpisodeCounts()
+    model.learn(UNLIMITED, max_episodes=50, callback=counts)
+    assert counts.counts == list(range(1, 51)) and model.num_timesteps > 50

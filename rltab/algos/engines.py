@@ -94,6 +94,9 @@ class PythonEngine:
         # Callbacks content with chunks (rltab's) are also called where the compiled engine would end a chunk.
         cut_every = model.chunk_episodes if n_envs > 1 and is_chunk_safe(callback) else 0
         silent = is_empty(callback)  # no callback at all: nobody to call after each step
+        # Chunk-safe callbacks (rltab's) read the episode counters: they are called where an episode ends, not after
+        # every step (a call per step cost a recorded run more than its recording).
+        every_step = not silent and not is_chunk_safe(callback)
         steps = episodes = 0
         try:
             while model.num_timesteps < total_timesteps and model._episode_num < episode_limit:
@@ -157,7 +160,7 @@ class PythonEngine:
                 model._current_progress_remaining = 1.0 - done
                 model.exploration_rate = epsilon
                 model._last_obs = new_obs
-                if not silent:
+                if every_step or (any_done and not silent):
                     whole = end - first == n_envs
                     shown = (rewards, dones, infos) if whole else _part(first, end, rewards, dones, infos)
                     # The names SB3's own loops expose to callbacks (``self.locals``), without copying every local.

@@ -33,6 +33,10 @@ class TabularProgressBar(ProgressBarCallback):
             self._seen = now
         return True
 
+    def _on_training_end(self) -> None:
+        self._on_step()  # the steps of an episode still running: chunk-safe callbacks are called at episode ends
+        super()._on_training_end()
+
 
 def _flatten(callback: BaseCallback) -> Iterator[BaseCallback]:
     if isinstance(callback, CallbackList):
