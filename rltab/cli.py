@@ -266,6 +266,18 @@ def _overrides(args: argparse.Namespace) -> list[str]:
     return args.overrides + ([f"train.seed={seed}"] if seed is not None else [])
 
 
+def _set_by(error: Exception, overrides: list[str]) -> str:
+    """`` (--set KEY=VALUE)`` when that override gave the key a config error names (the config's own checks,
+    an env's keyword arguments, a sweep's points alike), else nothing."""
+    from rltab.config import override_of
+    from rltab.errors import ConfigError
+
+    if not isinstance(error, ConfigError) or "(--set " in error.message:
+        return ""
+    item = override_of(error.key, overrides)
+    return f" (--set {item})" if item else ""
+
+
 def _run(args: argparse.Namespace) -> int:
     """One command; bad input is one line and exit status 2."""
     from rltab import signals, startup
@@ -325,7 +337,7 @@ def _run(args: argparse.Namespace) -> int:
 
             run_eval(args.run, args.episodes, args.seed, allow_import=args.allow_import)
     except RltabError as exc:
-        print(f"rltab: error: {exc}", file=sys.stderr)
+        print(f"rltab: error: {exc}{_set_by(exc, getattr(args, 'overrides', []))}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return 0
 

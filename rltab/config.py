@@ -551,21 +551,9 @@ def _describe(error: dict[str, Any]) -> tuple[str, str]:
     return key, f"{got}{message}"
 
 
-def validate(data: Any, source: str, overrides: Sequence[str] = ()) -> Config:
-    """Check a raw mapping against the schema; raise a one-line ``ConfigError`` naming file and key, and the
-    ``--set`` override that gave the refused value, if one did."""
-    try:
-        return _validate(data, source)
-    except ConfigError as exc:
-        item = _override_of(exc.key, overrides)
-        if item is None:
-            raise
-        raise ConfigError(exc.source, exc.key, f"{exc.message} (--set {item})") from None
-
-
-def _override_of(key: str, overrides: Sequence[str]) -> str | None:
-    """The last override that set ``key`` or the mapping it is in (not one inside it: a section's own check,
-    such as exploration's final <= initial, is not the fault of whichever of its keys came last)."""
+def override_of(key: str, overrides: Sequence[str]) -> str | None:
+    """The last ``--set`` override that set ``key`` or the mapping it is in (not one inside it: a section's own
+    check, such as exploration's final <= initial, is not the fault of whichever of its keys came last)."""
     for item in reversed(overrides):
         set_key = ".".join(dotted_key(item.partition("=")[0]))
         if key and (key == set_key or key.startswith(set_key + ".")):
@@ -573,7 +561,8 @@ def _override_of(key: str, overrides: Sequence[str]) -> str | None:
     return None
 
 
-def _validate(data: Any, source: str) -> Config:
+def validate(data: Any, source: str) -> Config:
+    """Check a raw mapping against the schema; raise a one-line ``ConfigError`` naming file and key."""
     if not isinstance(data, dict):
         raise ConfigError(source, "", "the config must be a mapping with sections env, algo, train, eval, solve")
     try:
@@ -652,4 +641,4 @@ def _yaml_problem(exc: yaml.YAMLError) -> str:
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     """Read a YAML config file, apply ``--set`` overrides and validate every key."""
-    return validate(read_config_data(path, overrides), str(path), overrides or ())
+    return validate(read_config_data(path, overrides), str(path))

@@ -289,7 +289,8 @@ BAD_INPUT = {
     "kwarg-flag-typo": (  # YAML reads the typo as text, which the env would take as true
         {"exp.yaml": "env:\n  id: FrozenLake-v1\n"},
         ["solve", "exp.yaml", "--set", "env.kwargs.is_slippery=flase"],
-        "rltab: error: exp.yaml: env.kwargs.is_slippery: got 'flase'; allowed: true or false",
+        "rltab: error: exp.yaml: env.kwargs.is_slippery: got 'flase'; allowed: true or false "
+        "(--set env.kwargs.is_slippery=flase)",
     ),
     "kwarg-bad-map": (
         {"exp.yaml": "env:\n  id: FrozenLake-v1\n  kwargs: {map_name: 5x5}\n"},

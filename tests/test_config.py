@@ -156,15 +156,7 @@ def test_set_does_not_touch_its_input():
             "--set 'algo..gamma=0.5': expected KEY=VALUE with a dotted key, e.g. algo.learning_rate=0.05",
         ),
         ("algo.gamma=[0.5", "algo.gamma: cannot parse the value '[0.5' of --set algo.gamma as YAML"),
-        ("algo.gamma=1.5", "algo.gamma: got 1.5; allowed: a number in [0, 1] (--set algo.gamma=1.5)"),
-        (  # a section's own check, after a value set inside it: the section is named, not the override
-            "algo.exploration.initial=0.005",
-            "algo.exploration: 'final' (0.01) must not exceed 'initial' (0.005): epsilon only falls",
-        ),
-        (  # a mapping set whole is named for a key inside it
-            "algo.exploration={initial: 2}",
-            "algo.exploration.initial: got 2; allowed: a number in [0, 1] (--set algo.exploration={initial: 2})",
-        ),
+        ("algo.gamma=1.5", "algo.gamma: got 1.5; allowed: a number in [0, 1]"),
     ],
 )
 def test_set_errors(tmp_path, override, expected):
@@ -330,3 +322,29 @@ def test_yaml_merge_keys_work_and_duplicate_keys_are_refused(tmp_path):
 def test_exploration_final_above_initial_is_refused():
     message = error_of(Path("configs/frozenlake.yaml"), ["algo.exploration.initial=0.1", "algo.exploration.final=0.5"])
     assert "algo.exploration" in message and "must not exceed 'initial'" in message
+
+
+@pytest.mark.parametrize(
+    ("override", "expected"),
+    [
+        ("algo.gamma=1.5", "algo.gamma: got 1.5; allowed: a number in [0, 1] (--set algo.gamma=1.5)"),
+        (  # a mapping set whole is named for a key inside it
+            "algo.exploration={initial: 2}",
+            "algo.exploration.initial: got 2; allowed: a number in [0, 1] (--set algo.exploration={initial: 2})",
+        ),
+        (  # a section's own check after a value set inside it: the section is named, not the override
+            "algo.exploration.initial=0.005",
+            "algo.exploration: 'final' (0.01) must not exceed 'initial' (0.005): epsilon only falls",
+        ),
+        (  # found once the env is made, not by the schema: named all the same
+            "env.kwargs.is_slippery=flase",
+            "env.kwargs.is_slippery: got 'flase'; allowed: true or false (--set env.kwargs.is_slippery=flase)",
+        ),
+    ],
+)
+def test_the_command_line_names_the_override_a_refused_value_came_from(tmp_path, override, expected):
+    from conftest import run_here
+
+    path = write(tmp_path, MINIMAL)
+    result = run_here("solve", str(path), "--set", override, "--out", str(tmp_path / "never"))
+    assert result.stderr == f"rltab: error: {path}: {expected}\n" and not (tmp_path / "never").exists()

@@ -64,7 +64,7 @@ def plan(
     if seeds is not None and not 1 <= seeds <= MAX_SEEDS:
         raise ConfigError("--seeds", "", f"got {seeds}; allowed: an integer in [1, {MAX_SEEDS:_}]")
     data = read_config_data(config_path, overrides)
-    base = validate(data, config_path, overrides)
+    base = validate(data, config_path)
     grid = merge_grids(base.sweep.grid, grid_options, config_path)
     for item in overrides:
         key = ".".join(dotted_key(item.partition("=")[0]))  # apply_overrides has checked it
