@@ -282,7 +282,7 @@ def test_tensorboard_format_without_tensorboard_names_the_extra(tmp_path, monkey
     assert status == 2
     assert capsys.readouterr().err == (
         "rltab: error: configs/frozenlake.yaml: logging.formats: tensorboard is not installed; "
-        f"install it with pip install -e '{ROOT}[tensorboard]'\n"  # the checkout these tests run from
+        f"install it with pip install -e '{ROOT}[tensorboard]' (--set logging.formats=[csv,tensorboard])\n"
     )
     assert not out.exists()
 
