@@ -92,7 +92,7 @@ def test_compiled_engine_is_refused_in_one_line(tmp_path):
     assert result.returncode == 2 and not (tmp_path / "r").exists()
     assert result.stderr == (
         "rltab: error: configs/plain_grid.yaml: algo.engine: engine 'compiled' cannot be used: "
-        f"{PLAIN_GRID_ID} has no transition model to simulate; use python or auto\n"
+        f"{PLAIN_GRID_ID} has no transition model to simulate; use python or auto (--set algo.engine=compiled)\n"
     )
 
 
