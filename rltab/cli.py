@@ -266,16 +266,22 @@ def _overrides(args: argparse.Namespace) -> list[str]:
     return args.overrides + ([f"train.seed={seed}"] if seed is not None else [])
 
 
-def _set_by(error: Exception, overrides: list[str]) -> str:
-    """`` (--set KEY=VALUE)`` when that override gave the key a config error names (the config's own checks,
-    an env's keyword arguments, a sweep's points alike), else nothing."""
+def _set_by(error: Exception, args: argparse.Namespace) -> str:
+    """`` (--set KEY=VALUE)`` (or ``(--seed N)``) when that flag gave the key a config error names: the config's
+    own checks and an env's keyword arguments alike. Not for an error that already names its flag, a sweep's
+    grid point, or a flag's own refusal."""
     from rltab.config import override_of
     from rltab.errors import ConfigError
 
-    if not isinstance(error, ConfigError) or "(--set " in error.message:
+    if not isinstance(error, ConfigError) or error.source.startswith("--"):
         return ""
-    item = override_of(error.key, overrides)
-    return f" (--set {item})" if item else ""
+    if any(told in error.message for told in ("--set ", "(grid point ")):
+        return ""
+    shown = {item: f"--set {item}" for item in getattr(args, "overrides", None) or []}
+    if getattr(args, "seed", None) is not None and "overrides" in args:
+        shown[f"train.seed={args.seed}"] = f"--seed {args.seed}"  # applied last, as _overrides does
+    item = override_of(error.key, list(shown))
+    return f" ({shown[item]})" if item else ""
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -337,7 +343,7 @@ def _run(args: argparse.Namespace) -> int:
 
             run_eval(args.run, args.episodes, args.seed, allow_import=args.allow_import)
     except RltabError as exc:
-        print(f"rltab: error: {exc}{_set_by(exc, getattr(args, 'overrides', []))}", file=sys.stderr)
+        print(f"rltab: error: {exc}{_set_by(exc, args)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return 0
 

@@ -177,3 +177,16 @@ def test_chunk_safe_callbacks_are_called_where_episodes_end_not_after_every_step
     counts = EpisodeCounts()
     model.learn(UNLIMITED, max_episodes=50, callback=counts)
     assert counts.counts == list(range(1, 51)) and model.num_timesteps > 50
+
+
+@pytest.mark.filterwarnings("ignore:rich is experimental")  # tqdm.rich says so, as SB3's own bar does
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_progress_bar_ends_at_the_step_budget(engine):
+    """The last steps of a budget that ends mid-episode reach the bar at the end of training (a chunk-safe
+    callback is otherwise called where episodes end)."""
+    from rltab.algos.progress import TabularProgressBar
+
+    bar = TabularProgressBar()
+    model = QLearning("TabularPolicy", vec(3), seed=0, engine=engine)
+    model.learn(1001, callback=bar)
+    assert model.num_timesteps == 1001 and bar.pbar.n == 1001

@@ -431,3 +431,29 @@ def test_an_interrupted_sweep_waits_for_running_points_and_keeps_what_finished()
     release.set()
     assert [r.index for r in stop.finish()] == [0, 1] and futures[3].cancelled()
     assert [str(e) for e in stop.failed] == ["boom"]
+
+
+@pytest.mark.parametrize(
+    ("args", "tail"),
+    [
+        (  # the grid replaced the mapping the --set was in: the grid point is named, not the override
+            ["--set", "env.kwargs.is_slippery=true", "--grid", "env.kwargs={is_slippery: flase}"],
+            "env.kwargs.is_slippery: got 'flase'; allowed: true or false "
+            "(grid point env.kwargs={'is_slippery': 'flase'})",
+        ),
+        (["--set", "algo.gamma=0.5", "--grid", "algo.gamma=0.1", "--grid", "algo.gamma=0.2"], None),  # a --grid error
+        (  # --seed is applied after --set train.seed, and named as typed
+            ["--set", "train.seed=0", "--seed", "4294967290", "--seeds", "100"],
+            "train.seed: the seeds 4294967290..4294967389 pass 4294967295 (--seed 4294967290)",
+        ),
+    ],
+)
+def test_a_sweep_error_blames_no_override_that_did_not_give_the_value(args, tail):
+    from conftest import run_here
+
+    result = run_here("sweep", "configs/frozenlake.yaml", *args, "--no-plots")
+    assert result.returncode == 2 and result.stderr.count("\n") == 1
+    if tail is None:
+        assert result.stderr == "rltab: error: --grid: algo.gamma: given twice (--grid algo.gamma=0.2)\n"
+    else:
+        assert result.stderr == f"rltab: error: configs/frozenlake.yaml: {tail}\n"

@@ -43,7 +43,8 @@ def _part(first: int, end: int, rewards: np.ndarray, dones: np.ndarray, infos: l
 
 
 class PythonEngine:
-    """SB3's standard loop over a VecEnv: one ``env.step`` of all envs, the core's update per env, one callback call.
+    """SB3's standard loop over a VecEnv: one ``env.step`` of all envs, the core's update per env, one callback call
+    (chunk-safe callbacks only: one call after each step where an episode ends).
 
     The core runs on nested lists (plain Python indexes them fastest): a copy of the tables taken when ``run``
     starts, each update written through to the live tables the callbacks see.
