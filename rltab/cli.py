@@ -233,7 +233,6 @@ def _output_survives_its_reader() -> Iterator[None]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import rltab
     from rltab import signals
 
     status = _main(argv)

@@ -282,8 +282,9 @@ def threaded_map(workers: int | None = None, report: Report | None = None) -> Ma
             for job in jobs:
                 futures.append(pool.submit(fn, job))
             for done, future in enumerate(as_completed(futures), 1):
+                result = future.result()  # a failed point stops the map here
                 if report is not None:
-                    report(future.result(), done, len(jobs))
+                    report(result, done, len(jobs))
         except KeyboardInterrupt:
             pool.shutdown(wait=False, cancel_futures=True)
             raise SweepInterrupted(pool, futures) from None

@@ -53,10 +53,9 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
         if (path / "config.yaml").is_file():
             run_config = load_config(path / "config.yaml")
         path = path / "model.zip"
-        if not path.is_file() and incomplete:
-            raise RltabError(f"{target}: this run has no model.zip: it stopped before saving one")
         if not path.is_file():
-            raise RltabError(f"{target}: this run has no model.zip (solve and sweep runs save no model)")
+            reason = ": it stopped before saving one" if incomplete else " (solve and sweep runs save no model)"
+            raise RltabError(f"{target}: this run has no model.zip{reason}")
     elif not path.is_file():
         raise RltabError(f"{target}: no such run directory or model file")
     from rltab.algos import load_model, saved_env  # torch and SB3: only once the arguments are known to be good
