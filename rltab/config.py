@@ -1,28 +1,25 @@
-"""Experiment configs: the schema, YAML loading, ``--set`` overrides and one-line validation errors."""
+"""Experiment configs: the schema, YAML loading, ``--set`` overrides and one-line validation errors.
+
+The schema is a tree of msgspec ``Struct`` sections: msgspec checks types and ranges in C, so a bad config is
+reported before anything heavy is imported. Each section's ``__post_init__`` adds the checks that span keys.
+"""
 
 from __future__ import annotations
 
 import copy
-import inspect
+import functools
 import os
 import re
 import stat
+import types
 import typing
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+import msgspec
 import yaml
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    ValidationError,
-    ValidationInfo,
-    field_validator,
-    model_validator,
-)
-from pydantic.fields import FieldInfo
+from msgspec import UNSET, Meta, Struct, UnsetType, field
 
 from rltab.errors import ConfigError
 
@@ -33,114 +30,111 @@ MAX_HORIZON = 100_000  # steps per episode, or of an exact evaluation
 MAX_COUNT = 10**9  # episodes, timesteps and evaluation periods
 MAX_EVAL_EPISODES = 1_000_000  # sampled episodes per evaluation
 MAX_SEEDS = 100_000  # seeds of one sweep point
+DEFAULT_DECAY = 0.999  # the chapter's per-episode epsilon factor
+
+Fraction = Annotated[float, Meta(ge=0.0, le=1.0)]
+Positive = Annotated[int, Meta(ge=1, le=MAX_COUNT)]
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_default=True)
+class _Section(Struct, kw_only=True, forbid_unknown_fields=True):
+    """A config section: an unknown key is an error, and every key is passed by name."""
 
-    @field_validator("*", mode="before")
-    @classmethod
-    def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
-        """YAML reads ``yes``/``true`` as a boolean, which pydantic would otherwise take as the number 1."""
-        if isinstance(value, bool) and info.field_name is not None:
-            field = cls.model_fields[info.field_name]
-            args = typing.get_args(field.annotation) or (field.annotation,)
-            if bool not in args and (int in args or float in args):
-                raise ValueError(f"allowed: {_allowed(field, 'a number')}")
-        return value
+
+SectionT = typing.TypeVar("SectionT", bound=_Section)
+
+
+class _Invalid(ValueError):
+    """A section's own check failed, at its key ``key`` (or at the section as a whole where ``key`` is empty)."""
+
+    def __init__(self, message: str, key: str = "") -> None:
+        super().__init__(message)
+        self.key = key
 
 
 class EnvConfig(_Section):
     """Which gymnasium environment to build and how."""
 
-    id: str = Field(min_length=1)
-    kwargs: dict[str, Any] = Field(default_factory=dict)
-    n_envs: int = Field(default=1, ge=1, le=256)
-    max_episode_steps: int | None = Field(default=None, ge=1, le=MAX_HORIZON)
-    modules: list[str] = Field(default_factory=list, alias="import", max_length=100)  # imported before gymnasium.make
-    max_memory_mb: int = Field(default=4096, ge=1, le=10**7)
+    id: Annotated[str, Meta(min_length=1)]
+    kwargs: dict[str, Any] = {}
+    n_envs: Annotated[int, Meta(ge=1, le=256)] = 1
+    max_episode_steps: Annotated[int, Meta(ge=1, le=MAX_HORIZON)] | None = None
+    # imported before gymnasium.make
+    modules: Annotated[list[str], Meta(max_length=100)] = field(default_factory=list, name="import")
+    max_memory_mb: Annotated[int, Meta(ge=1, le=10**7)] = 4096
     # which actions each state allows (rltab.model.MASK_SOURCES): the env's own mask, also info["action_mask"], none
     action_mask: Literal["auto", "info", "none"] = "auto"
 
-    @field_validator("modules")
-    @classmethod
-    def _module_names(cls, values: list[str]) -> list[str]:
-        for name in values:
+    def __post_init__(self) -> None:
+        for name in self.modules:
             if not MODULE_NAME.match(name):
-                raise ValueError(f"{name!r} is not a module name; allowed: a list of them, e.g. [my_package.envs]")
-        return values
+                message = f"{name!r} is not a module name; allowed: a list of them, e.g. [my_package.envs]"
+                raise _Invalid(message, "import")
 
 
 class ExplorationConfig(_Section):
     """Epsilon-greedy schedule: per-episode multiplicative ``decay`` (the chapter's) or a linear ``fraction``."""
 
-    initial: float = Field(default=1.0, ge=0.0, le=1.0)
-    final: float = Field(default=0.01, ge=0.0, le=1.0)
-    decay: float | None = Field(default=0.999, gt=0.0, le=1.0)
-    fraction: float | None = Field(default=None, gt=0.0, le=1.0)
+    initial: Fraction = 1.0
+    final: Fraction = 0.01
+    decay: Annotated[float, Meta(gt=0.0, le=1.0)] | None | UnsetType = UNSET  # DEFAULT_DECAY unless fraction
+    fraction: Annotated[float, Meta(gt=0.0, le=1.0)] | None = None
 
-    @model_validator(mode="after")
-    def _one_schedule(self) -> ExplorationConfig:
-        if self.fraction is not None and "decay" not in self.model_fields_set:
-            self.decay = None
+    def __post_init__(self) -> None:
+        if self.decay is UNSET:
+            self.decay = DEFAULT_DECAY if self.fraction is None else None
         if (self.decay is None) == (self.fraction is None):
-            raise ValueError("give exactly one of 'decay' (per-episode factor) or 'fraction' (linear)")
+            raise _Invalid("give exactly one of 'decay' (per-episode factor) or 'fraction' (linear)")
         if self.final > self.initial:
-            raise ValueError(f"'final' ({self.final}) must not exceed 'initial' ({self.initial}): epsilon only falls")
-        return self
+            raise _Invalid(f"'final' ({self.final}) must not exceed 'initial' ({self.initial}): epsilon only falls")
 
 
 class AlgoConfig(_Section):
     """The learning algorithm and its hyper-parameters."""
 
     name: Literal["q_learning", "sarsa", "double_q", "expected_sarsa"] = "q_learning"
-    learning_rate: float = Field(default=0.1, gt=0.0, le=1.0)
-    gamma: float = Field(default=0.99, ge=0.0, le=1.0)
-    exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
+    learning_rate: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.1
+    gamma: Fraction = 0.99
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     engine: Literal["auto", "python", "compiled"] = "auto"
-    max_states: int = Field(default=100_000, ge=1, le=10**7)  # cap of the growing state index (non-finite observations)
+    # cap of the growing state index (non-finite observations)
+    max_states: Annotated[int, Meta(ge=1, le=10**7)] = 100_000
 
 
 class TrainConfig(_Section):
     """How long to train: a number of episodes, of timesteps, or both (whichever ends first)."""
 
-    episodes: int | None = Field(default=None, ge=1, le=MAX_COUNT)
-    timesteps: int | None = Field(default=None, ge=1, le=MAX_COUNT * 1000)
-    seed: int = Field(default=0, ge=0, lt=SEED_LIMIT)
+    episodes: Positive | None = None
+    timesteps: Annotated[int, Meta(ge=1, le=MAX_COUNT * 1000)] | None = None
+    seed: Annotated[int, Meta(ge=0, lt=SEED_LIMIT)] = 0
 
-    @model_validator(mode="after")
-    def _some_budget(self) -> TrainConfig:
+    def __post_init__(self) -> None:
         if self.episodes is None and self.timesteps is None:
-            raise ValueError("give 'episodes' or 'timesteps'")
-        return self
+            raise _Invalid("give 'episodes' or 'timesteps'")
 
 
 class EvalConfig(_Section):
     """Greedy evaluation during and after training."""
 
-    every: int = Field(default=1000, ge=1, le=MAX_COUNT)
-    episodes: int = Field(default=100, ge=1, le=MAX_EVAL_EPISODES)
-    final_episodes: int = Field(default=1000, ge=1, le=MAX_EVAL_EPISODES)
-    horizon: int = Field(default=1000, ge=1, le=MAX_HORIZON)
+    every: Positive = 1000
+    episodes: Annotated[int, Meta(ge=1, le=MAX_EVAL_EPISODES)] = 100
+    final_episodes: Annotated[int, Meta(ge=1, le=MAX_EVAL_EPISODES)] = 1000
+    horizon: Annotated[int, Meta(ge=1, le=MAX_HORIZON)] = 1000
 
 
 class SolveConfig(_Section):
     """Exact planning: the ``solve`` command, and the baseline of ``train``."""
 
     method: Literal["value_iteration", "policy_iteration"] = "value_iteration"
-    gamma: float | None = Field(default=None, ge=0.0, le=1.0)
-    threshold: float = Field(default=1e-6, gt=0.0)
-    max_iterations: int = Field(default=100_000, ge=1, le=10_000_000)
-    sweep: list[float] | None = Field(default=None, max_length=1000)
+    gamma: Fraction | None = None
+    threshold: Annotated[float, Meta(gt=0.0)] = 1e-6
+    max_iterations: Annotated[int, Meta(ge=1, le=10_000_000)] = 100_000
+    sweep: Annotated[list[float], Meta(max_length=1000)] | None = None
     # also the discounted finite-horizon solution over N steps
-    horizon: int | None = Field(default=None, ge=1, le=MAX_HORIZON)
+    horizon: Annotated[int, Meta(ge=1, le=MAX_HORIZON)] | None = None
 
-    @field_validator("sweep")
-    @classmethod
-    def _gammas_in_range(cls, values: list[float] | None) -> list[float] | None:
-        if values is not None and (not values or any(not 0.0 <= g <= 1.0 for g in values)):
-            raise ValueError("allowed: a non-empty list of discount factors in [0, 1]")
-        return values
+    def __post_init__(self) -> None:
+        if self.sweep is not None and (not self.sweep or any(not 0.0 <= g <= 1.0 for g in self.sweep)):
+            raise _Invalid("allowed: a non-empty list of discount factors in [0, 1]", "sweep")
 
 
 class LoggingConfig(_Section):
@@ -148,12 +142,12 @@ class LoggingConfig(_Section):
 
     rerun: bool = True
     spawn: bool = False
-    every: int = Field(default=100, ge=1, le=MAX_COUNT)
-    formats: list[Literal["stdout", "csv", "tensorboard", "log", "json"]] = Field(default_factory=lambda: ["csv"])
+    every: Positive = 100
+    formats: list[Literal["stdout", "csv", "tensorboard", "log", "json"]] = field(default_factory=lambda: ["csv"])
     progress_bar: bool = True
 
 
-class ParamSpec(_Section):
+class ParamSpec(_Section, omit_defaults=True):
     """One dimension of a search space: a range (``low``, ``high``, optionally ``log``) or a list of ``choices``."""
 
     low: int | float | None = None
@@ -161,29 +155,19 @@ class ParamSpec(_Section):
     log: bool = False
     choices: list[bool | int | float | str] | None = None
 
-    @model_validator(mode="before")
-    @classmethod
-    def _known_keys(cls, data: Any) -> Any:
-        unknown = [key for key in data if key not in cls.model_fields] if isinstance(data, dict) else []
-        if unknown:
-            raise ValueError(f"unknown key {unknown[0]!r}; allowed: {', '.join(cls.model_fields)}")
-        return data
-
-    @model_validator(mode="after")
-    def _range_or_choices(self) -> ParamSpec:
+    def __post_init__(self) -> None:
         ranged = self.low is not None or self.high is not None
         if ranged == (self.choices is not None):
-            raise ValueError("allowed: {low, high} with an optional log, or {choices: [...]}")
+            raise _Invalid("allowed: {low, high} with an optional log, or {choices: [...]}")
         if self.choices is not None:
             if not self.choices or len(set(map(repr, self.choices))) < len(self.choices):
-                raise ValueError("choices: allowed: a non-empty list of distinct values")
+                raise _Invalid("choices: allowed: a non-empty list of distinct values")
             if self.log:
-                raise ValueError("log: allowed only with a range {low, high}")
+                raise _Invalid("log: allowed only with a range {low, high}")
         elif self.low is None or self.high is None or not self.low < self.high:
-            raise ValueError(f"got low {self.low!r}, high {self.high!r}; allowed: both, with low < high")
+            raise _Invalid(f"got low {self.low!r}, high {self.high!r}; allowed: both, with low < high")
         elif self.log and self.low <= 0:
-            raise ValueError(f"got low {self.low!r}; a log range needs low > 0")
-        return self
+            raise _Invalid(f"got low {self.low!r}; a log range needs low > 0")
 
 
 class TuneConfig(_Section):
@@ -192,70 +176,65 @@ class TuneConfig(_Section):
     space: dict[str, ParamSpec]
     metric: Literal["auto", "success", "return"] = "auto"
     pruner: Literal["successive_halving", "median", "none"] = "successive_halving"
-    rungs: int = Field(default=4, ge=1, le=10)
-    reduction_factor: int = Field(default=3, ge=2, le=10)
-    seed: int | None = Field(default=None, ge=0)
+    rungs: Annotated[int, Meta(ge=1, le=10)] = 4
+    reduction_factor: Annotated[int, Meta(ge=2, le=10)] = 3
+    seed: Annotated[int, Meta(ge=0)] | None = None
 
-    @field_validator("space")
-    @classmethod
-    def _known_leaves(cls, space: dict[str, ParamSpec]) -> dict[str, ParamSpec]:
-        if not space:
-            raise ValueError("allowed: a mapping of dotted config keys to {low, high[, log]} or {choices: [...]}")
-        for key in space:
+    def __post_init__(self) -> None:
+        if not self.space:
+            allowed = "allowed: a mapping of dotted config keys to {low, high[, log]} or {choices: [...]}"
+            raise _Invalid(allowed, "space")
+        for key in self.space:
             parts = [SECTION_ALIASES.get(p, p) if i == 0 else p for i, p in enumerate(key.split("."))]
             if parts[0] in ("tune", "name", "out_dir", "logging") or not all(parts):
-                raise ValueError(f"{key}: allowed: a key of env, algo, train, eval or solve")
+                raise _Invalid(f"{key}: allowed: a key of env, algo, train, eval or solve", "space")
             try:
                 section = _section_at(parts[:-1])
             except _KeyProblem as problem:
-                raise ValueError(f"{key}: {problem.message}") from None
+                raise _Invalid(f"{key}: {problem.message}", "space") from None
             if section is not None:
-                field = section.model_fields.get(parts[-1])
-                if field is None:
-                    raise ValueError(f"{key}: unknown key {parts[-1]!r}; allowed: {', '.join(section.model_fields)}")
-                if _submodel(field.annotation) is not None or _is_mapping(field.annotation):
-                    raise ValueError(f"{key}: is a section; give one of its keys")
-        return space
+                fields = _fields(section)
+                if parts[-1] not in fields:
+                    raise _Invalid(f"{key}: unknown key {parts[-1]!r}; allowed: {', '.join(fields)}", "space")
+                if _section_of(fields[parts[-1]].type) is not None or _is_mapping(fields[parts[-1]].type):
+                    raise _Invalid(f"{key}: is a section; give one of its keys", "space")
 
 
 class SweepConfig(_Section):
     """``rltab sweep``: a grid of config values (dotted key -> values) and the seeds trained at each point."""
 
     grid: dict[str, Any] | None = None
-    seeds: int = Field(default=100, ge=1, le=MAX_SEEDS)
+    seeds: Annotated[int, Meta(ge=1, le=MAX_SEEDS)] = 100
     metric: Literal["exact_success", "exact_return", "train_return", "train_return_last100"] | None = None
 
-    @field_validator("grid")
-    @classmethod
-    def _grid_is_well_formed(cls, grid: dict[str, Any] | None) -> dict[str, Any] | None:
+    def __post_init__(self) -> None:
         from rltab.grid import GridError, parse_values
 
-        if grid is None:
-            return None
-        if not grid:
-            raise ValueError("an empty grid; give at least one key (or leave 'grid' out for a single point)")
-        for key, values in grid.items():
+        if self.grid is None:
+            return
+        if not self.grid:
+            raise _Invalid("an empty grid; give at least one key (or leave 'grid' out for a single point)", "grid")
+        for key, values in self.grid.items():
             try:
                 dotted_key(str(key))
                 parse_values(values)
             except KeyError as problem:
-                raise ValueError(": ".join(problem.args)) from None
+                raise _Invalid(": ".join(problem.args), "grid") from None
             except GridError as exc:
-                raise ValueError(f"{key}: {exc}") from None
-        return grid
+                raise _Invalid(f"{key}: {exc}", "grid") from None
 
 
-class Config(_Section):
+class Config(_Section, kw_only=True):  # kw_only is per class: name (optional) comes before env
     """One experiment."""
 
     name: str = ""
     env: EnvConfig
-    algo: AlgoConfig = Field(default_factory=AlgoConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
     train: TrainConfig | None = None
-    eval: EvalConfig = Field(default_factory=EvalConfig)
-    solve: SolveConfig = Field(default_factory=SolveConfig)
-    logging: LoggingConfig = Field(default_factory=LoggingConfig)
-    sweep: SweepConfig = Field(default_factory=SweepConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    solve: SolveConfig = field(default_factory=SolveConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
     out_dir: str = "runs"
     tune: TuneConfig | None = None
 
@@ -265,7 +244,8 @@ class Config(_Section):
         return self.algo.gamma if self.solve.gamma is None else self.solve.gamma
 
     def to_dict(self) -> dict[str, Any]:
-        return self.model_dump(mode="json", by_alias=True)
+        """The config as plain YAML-ready data, keys as a config file spells them."""
+        return msgspec.to_builtins(self)
 
 
 class _Loader(yaml.SafeLoader):
@@ -358,23 +338,52 @@ def parse_yaml(text: str) -> Any:
         loader.dispose()
 
 
-def _submodel(annotation: Any) -> type[BaseModel] | None:
+def _members(annotation: Any) -> list[Any]:
+    """The types an annotation allows, constraints peeled off: ``Annotated[int, Meta(ge=1)] | None`` is
+    ``[int, NoneType]``."""
+    while typing.get_origin(annotation) is Annotated:
+        annotation = typing.get_args(annotation)[0]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return [member for arg in typing.get_args(annotation) for member in _members(arg)]
+    return [annotation]
+
+
+def _metas(annotation: Any) -> list[Meta]:
+    """The msgspec constraints on an annotation and on its union's members."""
+    metas: list[Meta] = []
+    while typing.get_origin(annotation) is Annotated:
+        annotation, *extras = typing.get_args(annotation)
+        metas += [extra for extra in extras if isinstance(extra, Meta)]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        metas += [meta for arg in typing.get_args(annotation) for meta in _metas(arg)]
+    return metas
+
+
+def _section_of(annotation: Any) -> type[_Section] | None:
     """The config section class an annotation stands for (``AlgoConfig``, ``TrainConfig | None``), if any."""
-    if _is_mapping(annotation):  # a mapping of free keys (env.kwargs, tune.space), not a section
-        return None
-    for candidate in typing.get_args(annotation) or (annotation,):
-        if inspect.isclass(candidate) and not typing.get_args(candidate) and issubclass(candidate, BaseModel):
-            return candidate
+    for member in _members(annotation):
+        if isinstance(member, type) and issubclass(member, _Section):
+            return member
     return None
 
 
-def _fields(model: type[BaseModel]) -> dict[str, FieldInfo]:
-    """A section's fields by their YAML key (``import`` for ``EnvConfig.modules``)."""
-    return {info.alias or name: info for name, info in model.model_fields.items()}
-
-
 def _is_mapping(annotation: Any) -> bool:
-    return any(c is dict or typing.get_origin(c) is dict for c in (annotation, *typing.get_args(annotation)))
+    """A mapping of free keys (env.kwargs, tune.space), not a section."""
+    return any(member is dict or typing.get_origin(member) is dict for member in _members(annotation))
+
+
+def _item_type(annotation: Any) -> Any:
+    """The values' type of a mapping or the items' type of a list (``Any`` where the annotation has none)."""
+    for member in _members(annotation):
+        if typing.get_origin(member) in (dict, list):
+            return typing.get_args(member)[-1]
+    return Any
+
+
+@functools.cache
+def _fields(section: type[_Section]) -> dict[str, msgspec.structs.FieldInfo]:
+    """A section's fields by their YAML key (``import`` for ``EnvConfig.modules``)."""
+    return {info.encode_name: info for info in msgspec.structs.fields(section)}
 
 
 class _KeyProblem(Exception):
@@ -383,22 +392,35 @@ class _KeyProblem(Exception):
         self.key, self.message = key, message
 
 
-def _section_at(parts: list[str]) -> type[BaseModel] | None:
+def _section_at(parts: list[str]) -> type[_Section] | None:
     """The schema class at a dotted path, or None where the path leads into free-form data (env.kwargs)."""
-    model: type[BaseModel] = Config
+    section: type[_Section] = Config
     for depth, part in enumerate(parts):
         key = ".".join(parts[: depth + 1])
-        field = _fields(model).get(part)
-        if field is None:
-            raise _KeyProblem(key, f"unknown key {part!r}; allowed: {', '.join(_fields(model))}")
-        sub = _submodel(field.annotation)
+        info = _fields(section).get(part)
+        if info is None:
+            raise _KeyProblem(key, f"unknown key {part!r}; allowed: {', '.join(_fields(section))}")
+        sub = _section_of(info.type)
         if sub is not None:
-            model = sub
-        elif _is_mapping(field.annotation):
+            section = sub
+        elif _is_mapping(info.type):
             return None
         else:
             raise _KeyProblem(key, "takes a single value, not sub-keys")
-    return model
+    return section
+
+
+def integer_key(key: str) -> bool | None:
+    """Whether the schema key ``key`` (dotted) takes integers only; None for free-form keys (env.kwargs)."""
+    parts = key.split(".")
+    try:
+        section = _section_at(parts[:-1])
+    except _KeyProblem:
+        return None
+    info = _fields(section).get(parts[-1]) if section is not None else None
+    if info is None:
+        return None
+    return [member for member in _members(info.type) if member is not type(None)] == [int]
 
 
 def dotted_key(key: str) -> list[str]:
@@ -453,61 +475,52 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
     return data
 
 
-_KINDS = {
-    "float": "a number",
-    "int": "an integer",
-    "bool": "true or false",
-    "string": "a string",
-    "dict": "a mapping",
-    "model": "a mapping",
-    "list": "a list",
-}
-_RANGE_ERRORS = ("greater_than", "greater_than_equal", "less_than", "less_than_equal")
-
-
-def _field_at(loc: tuple[Any, ...]) -> FieldInfo | None:
-    """The schema field at an error location, if the location is a plain key path."""
-    model: type[BaseModel] | None = Config
-    info = None
-    for part in loc:
-        if model is None or not isinstance(part, str):
-            return None
-        info = _fields(model).get(part)
-        if info is None:
-            return None
-        model = _submodel(info.annotation)
-    return info
+_AT = re.compile(r"^(?P<message>.*?)(?: - at (?P<in_key>`key` in )?`\$(?P<path>[^`]*)`)?$", re.DOTALL)
+_PATH_PART = re.compile(r"\.([^.\[]+)|\[(\d+|\.\.\.)\]")
+_UNKNOWN = re.compile(r"^Object contains unknown field `(.*)`$")
+_MISSING = re.compile(r"^Object missing required field `(.*)`$")
+_LONGEST = re.compile(r"^Expected `array` of length <= (\d+)$")
 
 
 def _number(value: float) -> str:
     return f"{value:_}" if isinstance(value, int) else f"{value:g}"
 
 
-def _allowed(info: FieldInfo | None, kind: str) -> str:
-    """What a field accepts, e.g. ``a number in (0, 1]`` or ``an integer >= 1``."""
-    if info is None:
-        return kind
-    args = typing.get_args(info.annotation) or (info.annotation,)
-    if int in args and float not in args:
-        kind = "an integer"
-    elif float in args:
-        kind = "a number"
+def _one_of(values: Sequence[Any]) -> str:
+    """``'a', 'b' or 'c'``."""
+    names = [repr(value) for value in values]
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+def _allowed(annotation: Any) -> str:
+    """What a key accepts, read off its schema type: ``a number in (0, 1]``, ``an integer >= 1``, ``'a' or 'b'``."""
+    members = [member for member in _members(annotation) if member not in (type(None), UnsetType)]
+    literals = [value for member in members if typing.get_origin(member) is Literal for value in member.__args__]
+    if literals:
+        return _one_of(literals)
+    section = _section_of(annotation)
+    if section is not None:
+        return f"a mapping with keys {', '.join(_fields(section))}"
+    if _is_mapping(annotation):
+        return "a mapping"
+    metas = _metas(annotation)
+    if any(member is list or typing.get_origin(member) is list for member in members):
+        return "a list"
+    if str in members:
+        return "a non-empty string" if any(meta.min_length for meta in metas) else "a string"
+    if members == [bool]:
+        return "true or false"
+    if float not in members and int not in members:
+        return "a value"
+    kind = "a number" if float in members else "an integer"
     low = high = None
-    for item in info.metadata:
-        if getattr(item, "gt", None) is not None:
-            low = ("(", ">", item.gt)
-        if getattr(item, "ge", None) is not None:
-            low = ("[", ">=", item.ge)
-        if getattr(item, "lt", None) is not None:
-            high = (")", "<", item.lt)
-        if getattr(item, "le", None) is not None:
-            high = ("]", "<=", item.le)
+    for meta in metas:
+        low = ("(", ">", meta.gt) if meta.gt is not None else ("[", ">=", meta.ge) if meta.ge is not None else low
+        high = (")", "<", meta.lt) if meta.lt is not None else ("]", "<=", meta.le) if meta.le is not None else high
     if low and high:
-        kind += f" in {low[0]}{_number(low[2])}, {_number(high[2])}{high[0]}"
-    elif low:
-        kind += f" {low[1]} {_number(low[2])}"
-    elif high:
-        kind += f" {high[1]} {_number(high[2])}"
+        return f"{kind} in {low[0]}{_number(low[2])}, {_number(high[2])}{high[0]}"
+    if low or high:
+        return f"{kind} {(low or high)[1]} {_number((low or high)[2])}"  # type: ignore[index]
     return kind
 
 
@@ -519,36 +532,69 @@ def _short(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _describe(error: dict[str, Any]) -> tuple[str, str]:
-    """The key path and a one-line message for the first pydantic error."""
-    loc = tuple(p for p in error["loc"] if not str(p).startswith("function-"))
-    key = ".".join(str(p) for p in loc)
-    kind, message = error["type"], error["msg"]
-    got = f"got {_short(error['input'])}; " if "input" in error and not isinstance(error["input"], dict) else ""
-    if kind == "extra_forbidden":
+def _failing_key(mapping: Any, value_type: Any) -> Any:
+    """The first key of ``mapping`` whose value ``value_type`` refuses (msgspec names a mapping's value ``[...]``)."""
+    for key, value in mapping.items() if isinstance(mapping, dict) else ():
         try:
-            parent = _section_at([str(p) for p in loc[:-1]]) or Config
-        except _KeyProblem:
-            parent = Config
-        return key, "unknown key; allowed: " + ", ".join(_fields(parent))
-    if kind == "missing":
-        return key, "required key is missing"
-    if kind == "string_too_short":
-        return key, f"{got}allowed: a non-empty string"
-    if kind == "literal_error":
-        expected = error.get("ctx", {}).get("expected", "")
-        return key, f"{got}allowed: {expected}"
-    if kind in _RANGE_ERRORS:
-        return key, f"{got}allowed: {_allowed(_field_at(loc), 'a number')}"
-    base = kind.split("_")[0]
-    if base in _KINDS and kind.endswith(("_type", "_parsing", "_from_float")):
-        info = _field_at(loc)
-        if base == "model" and info is not None and _submodel(info.annotation) is not None:
-            fields = ", ".join(_fields(_submodel(info.annotation)))  # type: ignore[arg-type]
-            return key, f"{got}allowed: a mapping with keys {fields}"
-        return key, f"{got}allowed: {_allowed(info, _KINDS[base])}"
-    message = message.removeprefix("Value error, ")
-    return key, f"{got}{message}"
+            msgspec.convert(value, value_type, strict=False)
+        except msgspec.ValidationError:
+            return key
+    return "..."
+
+
+def _locate(path: str, data: Any, root: type[_Section]) -> tuple[list[str], Any, Any]:
+    """Follow an error's path (msgspec's ``.algo.gamma``, ``.logging.formats[1]``) through the schema and the raw
+    data: the key's parts as a config spells them, the schema type there, and the value the config gave there."""
+    keys: list[str] = []
+    annotation: Any = root
+    value = data
+    for name, index in _PATH_PART.findall(path):
+        section = _section_of(annotation)
+        if section is not None:
+            info = _fields(section).get(name)
+            annotation = info.type if info is not None else Any
+            part: Any = name
+        else:
+            value_type = _item_type(annotation)
+            part = _failing_key(value, value_type) if index == "..." else int(index) if index else name
+            annotation = value_type
+        try:
+            value = value[part]
+        except (KeyError, IndexError, TypeError):
+            value = None
+        keys.append(str(part))
+    return keys, annotation, value
+
+
+def _describe(error: msgspec.ValidationError, data: Any, root: type[_Section]) -> tuple[str, str]:
+    """The key and a one-line message for msgspec's error: where from msgspec, what is allowed from the schema."""
+    match = _AT.match(str(error))
+    assert match is not None  # the pattern matches any text
+    message = match["message"]
+    keys, annotation, value = _locate(match["path"] or "", data, root)
+    cause = error.__cause__
+    if isinstance(cause, _Invalid):  # a section's own check
+        if cause.key:
+            keys.append(cause.key)
+            value = value.get(cause.key) if isinstance(value, dict) else None
+        got = f"got {_short(value)}; " if value is not None and not isinstance(value, dict) else ""
+        return ".".join(keys), f"{got}{cause}"
+    if match["in_key"]:
+        bad = next((k for k in value if not isinstance(k, str)), None) if isinstance(value, dict) else None
+        return ".".join(keys), f"got the key {_short(bad)}; allowed: a mapping with string keys"
+    if unknown := _UNKNOWN.match(message):
+        allowed = ", ".join(_fields(_section_of(annotation) or root))
+        if any("." in key for key in keys):  # a section under a dotted key (tune.space.algo.gamma): name it apart
+            return ".".join(keys), f"unknown key {unknown[1]!r}; allowed: {allowed}"
+        return ".".join([*keys, unknown[1]]), f"unknown key; allowed: {allowed}"
+    if missing := _MISSING.match(message):
+        return ".".join([*keys, missing[1]]), "required key is missing"
+    if annotation is Any:
+        return ".".join(keys), message
+    allowed = _allowed(annotation)
+    if allowed == "a list" and (longest := _LONGEST.search(message)):
+        allowed += f" of at most {longest[1]} items"
+    return ".".join(keys), f"got {_short(value)}; allowed: {allowed}"
 
 
 def override_of(key: str, overrides: Sequence[str]) -> str | None:
@@ -561,15 +607,21 @@ def override_of(key: str, overrides: Sequence[str]) -> str | None:
     return None
 
 
+def check(data: Any, section: type[SectionT], source: str) -> SectionT:
+    """``data`` read as a ``section`` (msgspec's lax mode: ``"0.5"`` is a number, ``1e3`` an integer, but no
+    boolean is a number); a one-line ``ConfigError`` naming file and key if the schema refuses it."""
+    try:
+        return msgspec.convert(data, section, strict=False)
+    except msgspec.ValidationError as exc:
+        key, message = _describe(exc, data, section)
+        raise ConfigError(source, key, message) from None
+
+
 def validate(data: Any, source: str) -> Config:
     """Check a raw mapping against the schema; raise a one-line ``ConfigError`` naming file and key."""
     if not isinstance(data, dict):
         raise ConfigError(source, "", "the config must be a mapping with sections env, algo, train, eval, solve")
-    try:
-        config = Config.model_validate(data)
-    except ValidationError as exc:
-        key, message = _describe(exc.errors()[0])
-        raise ConfigError(source, key, message) from None
+    config = check(data, Config, source)
     if config.solve.method == "policy_iteration":
         if config.baseline_gamma >= 1.0:
             key = "algo.gamma" if config.solve.gamma is None else "solve.gamma"

@@ -27,7 +27,9 @@ from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from rltab.config import SECTION_ALIASES, Config, ParamSpec, TuneConfig, _field_at, validate
+import msgspec
+
+from rltab.config import SECTION_ALIASES, Config, ParamSpec, TuneConfig, integer_key, validate
 from rltab.errors import ConfigError
 from rltab.scaleout import Executor
 
@@ -62,9 +64,9 @@ def with_params(data: dict[str, Any], params: dict[str, Any], source: str) -> Co
 
 def _is_int(key: str, spec: ParamSpec) -> bool:
     """Integer range: the schema field is an integer, or (free-form env.kwargs) both bounds are."""
-    info = _field_at(tuple(key.split(".")))
-    if info is not None:
-        return info.annotation in (int, int | None)
+    integer = integer_key(key)
+    if integer is not None:
+        return integer
     return isinstance(spec.low, int) and isinstance(spec.high, int)
 
 
@@ -133,9 +135,10 @@ def at_episodes(config: Config, episodes: int) -> Config:
     exploration = config.algo.exploration
     if exploration.fraction is not None:  # linear over a fraction of the run: stretch it (may exceed 1 here)
         stretched = exploration.fraction * config.train.episodes / episodes
-        exploration = exploration.model_copy(update={"fraction": stretched})
-    algo = config.algo.model_copy(update={"exploration": exploration})
-    return config.model_copy(update={"algo": algo, "train": config.train.model_copy(update={"episodes": episodes})})
+        exploration = msgspec.structs.replace(exploration, fraction=stretched)
+    algo = msgspec.structs.replace(config.algo, exploration=exploration)
+    train = msgspec.structs.replace(config.train, episodes=episodes)
+    return msgspec.structs.replace(config, algo=algo, train=train)
 
 
 def score(config: Config, seeds: list[int], threads: int, metric: str, source: str) -> tuple[float, float]:

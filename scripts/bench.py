@@ -631,11 +631,18 @@ def rltab_command() -> list[str]:
     return [found] if found else [sys.executable, "-m", "rltab"]
 
 
+# Commands are timed as they run on a user's machine, where Python caches each module's compiled bytecode on the
+# first run (the warm-up run here) and reads it after: without PYTHONDONTWRITEBYTECODE, which some CI machines set.
+COMMAND_ENV = {name: value for name, value in os.environ.items() if name != "PYTHONDONTWRITEBYTECODE"}
+
+
 def wall(command: list[str], check: bool = True) -> tuple[float, float]:
-    """(wall seconds, CPU seconds of the child process) of running ``command``."""
+    """(wall seconds, CPU seconds of the child process) of running ``command``, with bytecode caching on."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    subprocess.run(command, cwd=ROOT, check=check, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(
+        command, cwd=ROOT, env=COMMAND_ENV, check=check, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     elapsed = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return elapsed, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
@@ -643,6 +650,8 @@ def wall(command: list[str], check: bool = True) -> tuple[float, float]:
 
 def bench_startup(report: Report, repeats: int, quick: bool) -> None:
     rltab = rltab_command()
+    if "PYTHONDONTWRITEBYTECODE" in os.environ:
+        report.notes.append("PYTHONDONTWRITEBYTECODE is set here; rows 8 and 10 run their commands without it")
     log(f"row 8: start-up of {' '.join(rltab)}, {repeats} repeats")
     with tempfile.TemporaryDirectory(prefix="rltab-bench-") as tmp:
         counter = iter(range(10**9))
@@ -659,6 +668,7 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
             "recording": lambda: wall(solve()),
             "gymnasium": lambda: wall([sys.executable, "-c", "import gymnasium"]),
             "rerun": lambda: wall([sys.executable, "-c", "import gymnasium, rerun"]),
+            "reader": lambda: wall([sys.executable, "-c", "import yaml, msgspec"]),
         }
         on_path = shutil.which("rltab")
         if on_path and Path(on_path).resolve() != Path(rltab[0]).resolve():
@@ -680,6 +690,9 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
     report.row("8f", 'python -c "import gymnasium"', seconds(t_gym), t_gym / base, "row 8", c_gym / c_base)
     report.row("8g", 'python -c "import gymnasium, rerun" (rerun-sdk\'s import: the least a recording adds)',
                seconds(t_import), t_import / t_gym, "row 8f", c_import / c_gym)  # fmt: skip
+    t_reader, c_reader = (median([r[i] for r in runs["reader"]]) for i in (0, 1))
+    report.row("8h", 'python -c "import yaml, msgspec" (the config\'s parser and validator)', seconds(t_reader),
+               t_reader / base, "row 8", c_reader / c_base)  # fmt: skip
     if "path" in runs:
         t_path = median([r[0] for r in runs["path"]])
         report.row("8d", f"rltab --help through PATH ({on_path})", seconds(t_path), t_path / t_help, "row 8a")
@@ -687,8 +700,9 @@ def bench_startup(report: Report, repeats: int, quick: bool) -> None:
     report.goal("rltab solve grid3 --no-rerun < 0.5 s", seconds(t_plain), t_plain < 0.5)
     floor = f"; row 8b + rerun's import (8g − 8f): {seconds(t_plain + t_import - t_gym)}"
     report.goal("rltab solve grid3 with its recording ≤ 0.6 s", seconds(t_rerun) + floor, t_rerun <= 0.6)
-    ratio = t_bad / t_help
-    report.goal("a bad train config fails about as fast as --help (≤ 1.5×)", f"{ratio:.2f}×", ratio <= 1.5)
+    ratio, floor = t_bad / t_help, (t_help + t_reader - base) / t_help
+    measured = f"{ratio:.2f}×; row 8a + the parser's and validator's import (8h − 8): {floor:.2f}×"
+    report.goal("a bad train config fails about as fast as --help (≤ 1.5×)", measured, ratio <= 1.5)
 
 
 # ----------------------------------------------------------------------------------------------- 10. train budget

@@ -5,12 +5,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from pydantic import ValidationError
-
 from rltab import display, planning
-from rltab.config import MAX_EVAL_EPISODES, SEED_LIMIT, EnvConfig, EvalConfig, load_config
+from rltab.config import MAX_EVAL_EPISODES, SEED_LIMIT, EnvConfig, EvalConfig, check, load_config
 from rltab.envs.factory import make_model
-from rltab.errors import RltabError
+from rltab.errors import ConfigError, RltabError
 from rltab.evaluation import report
 from rltab.model import no_model_reason, time_limit_of
 from rltab.rundir import is_incomplete
@@ -24,11 +22,9 @@ def _env_config(spec: object, source: str, action_mask: object) -> EnvConfig:
     fields = {key: spec.get(key) for key in ("id", "kwargs", "max_episode_steps")}
     fields["action_mask"] = action_mask
     try:
-        return EnvConfig.model_validate(fields)
-    except ValidationError as exc:
-        error = exc.errors()[0]
-        where = ".".join(str(part) for part in error["loc"])
-        raise RltabError(f"{source}: the model's env spec has a bad {where}: {error['msg']}") from None
+        return check(fields, EnvConfig, source)
+    except ConfigError as exc:
+        raise RltabError(f"{source}: the model's env spec has a bad {exc.key}: {exc.message}") from None
 
 
 def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = False) -> dict:

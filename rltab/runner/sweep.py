@@ -17,6 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from rltab.config import MAX_SEEDS, SEED_LIMIT, dotted_key, read_config_data, validate
@@ -83,7 +84,7 @@ def plan(
             raise ConfigError(config_path, "train.episodes", f"missing: rltab sweep needs an episode budget{where}")
         if config.train.timesteps is not None:
             raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
-        key = json.dumps([config.env.model_dump(mode="json"), config.algo.engine], sort_keys=True)
+        key = json.dumps([msgspec.to_builtins(config.env), config.algo.engine], sort_keys=True)
         if key not in probes:
             try:
                 probes[key] = probe_point(config, config_path)

@@ -10,6 +10,7 @@ import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import msgspec
 import numpy as np
 
 from rltab.config import Config, load_config
@@ -142,7 +143,7 @@ def run_tune(
         raise ConfigError(config_path, "tune.metric", f"{config.env.id} has no goal states; allowed: return")
     seeds = list(range(config.train.seed, config.train.seed + n_seeds))
     budgets = rungs_of(config)
-    space = {key: spec.model_dump(exclude_defaults=True) for key, spec in tune.space.items()}
+    space = {key: msgspec.to_builtins(spec) for key, spec in tune.space.items()}
     objective = {"config": config_data(config), "seeds": seeds, "metric": metric}
     name = study_name or Path(config_path).stem
 
