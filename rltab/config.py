@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import json
 import os
 import re
 import stat
@@ -477,8 +478,8 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
 
 _AT = re.compile(r"^(?P<message>.*?)(?: - at (?P<in_key>`key` in )?`\$(?P<path>[^`]*)`)?$", re.DOTALL)
 _PATH_PART = re.compile(r"\.([^.\[]+)|\[(\d+|\.\.\.)\]")
-_UNKNOWN = re.compile(r"^Object contains unknown field `(.*)`$")
-_MISSING = re.compile(r"^Object missing required field `(.*)`$")
+_UNKNOWN = re.compile(r"^Object contains unknown field `(.*)`$", re.DOTALL)
+_MISSING = re.compile(r"^Object missing required field `(.*)`$", re.DOTALL)
 _LONGEST = re.compile(r"^Expected `array` of length <= (\d+)$")
 
 
@@ -506,13 +507,13 @@ def _allowed(annotation: Any) -> str:
     metas = _metas(annotation)
     if any(member is list or typing.get_origin(member) is list for member in members):
         return "a list"
+    kinds = ["true or false"] if bool in members else []
+    kinds += ["a number"] if float in members else ["an integer"] if int in members else []
     if str in members:
-        return "a non-empty string" if any(meta.min_length for meta in metas) else "a string"
-    if members == [bool]:
-        return "true or false"
-    if float not in members and int not in members:
-        return "a value"
-    kind = "a number" if float in members else "an integer"
+        kinds.append("a non-empty string" if any(meta.min_length for meta in metas) else "a string")
+    if len(kinds) != 1 or kinds[0] not in ("a number", "an integer"):
+        return ", ".join(kinds[:-1]) + f" or {kinds[-1]}" if len(kinds) > 1 else (kinds or ["a value"])[0]
+    kind = kinds[0]
     low = high = None
     for meta in metas:
         low = ("(", ">", meta.gt) if meta.gt is not None else ("[", ">=", meta.ge) if meta.ge is not None else low
@@ -542,12 +543,14 @@ def _failing_key(mapping: Any, value_type: Any) -> Any:
     return "..."
 
 
-def _locate(path: str, data: Any, root: type[_Section]) -> tuple[list[str], Any, Any]:
+def _locate(path: str, data: Any, root: type[_Section]) -> tuple[list[str], Any, Any, bool]:
     """Follow an error's path (msgspec's ``.algo.gamma``, ``.logging.formats[1]``) through the schema and the raw
-    data: the key's parts as a config spells them, the schema type there, and the value the config gave there."""
+    data: the key's parts as a config spells them, the schema type there, the value the config gave there, and
+    whether the path passed through a mapping of free keys (tune.space's dotted keys)."""
     keys: list[str] = []
     annotation: Any = root
     value = data
+    free = False
     for name, index in _PATH_PART.findall(path):
         section = _section_of(annotation)
         if section is not None:
@@ -555,6 +558,7 @@ def _locate(path: str, data: Any, root: type[_Section]) -> tuple[list[str], Any,
             annotation = info.type if info is not None else Any
             part: Any = name
         else:
+            free = free or _is_mapping(annotation)
             value_type = _item_type(annotation)
             part = _failing_key(value, value_type) if index == "..." else int(index) if index else name
             annotation = value_type
@@ -563,7 +567,7 @@ def _locate(path: str, data: Any, root: type[_Section]) -> tuple[list[str], Any,
         except (KeyError, IndexError, TypeError):
             value = None
         keys.append(str(part))
-    return keys, annotation, value
+    return keys, annotation, value, free
 
 
 def _describe(error: msgspec.ValidationError, data: Any, root: type[_Section]) -> tuple[str, str]:
@@ -571,7 +575,7 @@ def _describe(error: msgspec.ValidationError, data: Any, root: type[_Section]) -
     match = _AT.match(str(error))
     assert match is not None  # the pattern matches any text
     message = match["message"]
-    keys, annotation, value = _locate(match["path"] or "", data, root)
+    keys, annotation, value, free = _locate(match["path"] or "", data, root)
     cause = error.__cause__
     if isinstance(cause, _Invalid):  # a section's own check
         if cause.key:
@@ -584,7 +588,7 @@ def _describe(error: msgspec.ValidationError, data: Any, root: type[_Section]) -
         return ".".join(keys), f"got the key {_short(bad)}; allowed: a mapping with string keys"
     if unknown := _UNKNOWN.match(message):
         allowed = ", ".join(_fields(_section_of(annotation) or root))
-        if any("." in key for key in keys):  # a section under a dotted key (tune.space.algo.gamma): name it apart
+        if free:  # a section under a free key, maybe dotted (tune.space.algo.gamma): name the unknown key apart
             return ".".join(keys), f"unknown key {unknown[1]!r}; allowed: {allowed}"
         return ".".join([*keys, unknown[1]]), f"unknown key; allowed: {allowed}"
     if missing := _MISSING.match(message):
@@ -594,7 +598,19 @@ def _describe(error: msgspec.ValidationError, data: Any, root: type[_Section]) -
     allowed = _allowed(annotation)
     if allowed == "a list" and (longest := _LONGEST.search(message)):
         allowed += f" of at most {longest[1]} items"
-    return ".".join(keys), f"got {_short(value)}; allowed: {allowed}"
+    got = "" if isinstance(value, dict) else f"got {_short(value)}; "
+    return ".".join(keys), f"{got}allowed: {allowed}"
+
+
+def data_key(data: Any) -> str:
+    """Config data as stable text, to key a cache by it: mappings sorted by key, keys of any type kept apart."""
+
+    def plain(node: Any) -> Any:
+        if isinstance(node, dict):
+            return {k if isinstance(k, str) else f"{type(k).__name__} {k!r}": plain(v) for k, v in node.items()}
+        return [plain(item) for item in node] if isinstance(node, (list, tuple)) else node
+
+    return json.dumps(plain(data), sort_keys=True, default=repr)
 
 
 def override_of(key: str, overrides: Sequence[str]) -> str | None:

@@ -14,7 +14,6 @@ SB3 algorithm classes on the real env, one seed after another, and are judged th
 from __future__ import annotations
 
 import functools
-import json
 import os
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from rltab import planning, signals
-from rltab.config import Config, validate
+from rltab.config import Config, data_key, validate
 from rltab.engine.many import ManyResult, judge, train_many
 from rltab.envs.factory import check_episodes_end, make_model
 from rltab.errors import ConfigError
@@ -206,9 +205,9 @@ def run_job(job: Job) -> PointResult:
     horizon = model.time_limit or config.eval.horizon
     from rltab.runner.solve import solve_model
 
-    env_key = json.dumps(job.config["env"], sort_keys=True)
+    env_key = data_key(job.config["env"])
     optimum = _once(f"optimum {env_key} {horizon}", lambda: planning.finite_horizon_optimum(model, horizon))
-    solve_key = json.dumps([job.config["env"], job.config["solve"], config.baseline_gamma], sort_keys=True)
+    solve_key = data_key([job.config["env"], job.config["solve"], config.baseline_gamma])
     baseline = _once(solve_key, lambda: solve_model(model, config, config.baseline_gamma)[0])
     exact_curve = result.checkpoint_success if model.has_goals else result.checkpoint_return
     metrics = {

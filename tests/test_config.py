@@ -222,6 +222,16 @@ def test_set_errors(tmp_path, override, expected):
             "solve.sweep: got [0.5, 2]; allowed: a non-empty list of discount factors in [0, 1]",
         ),
         ("solve: {method: dynamic}\n", "solve.method: got 'dynamic'; allowed: 'value_iteration' or 'policy_iteration'"),
+        ("name: {a: 1}\n", "name: allowed: a string"),  # a mapping is not repeated back
+        ("solve: {sweep: [0.9, true]}\n", "solve.sweep.1: got True; allowed: a number"),
+        (
+            "tune: {space: {gamma: {lo: 1}}}\n",  # a search space's keys are free: the unknown key is named apart
+            "tune.space.gamma: unknown key 'lo'; allowed: low, high, log, choices",
+        ),
+        (
+            "tune: {space: {algo.gamma: {choices: [0.9, null]}}}\n",
+            "tune.space.algo.gamma.choices.1: got None; allowed: true or false, a number or a string",
+        ),
         (
             "algo: {exploration: {decay: 0.99, fraction: 0.5}}\n",
             "algo.exploration: give exactly one of 'decay' (per-episode factor) or 'fraction' (linear)",

@@ -16,7 +16,7 @@ from scipy import stats
 
 from rltab import planning
 from rltab.cli import main
-from rltab.config import load_config
+from rltab.config import data_key, load_config
 from rltab.engine.many import train_many
 from rltab.errors import ConfigError
 from rltab.grid import merge_grids, parse_values
@@ -141,6 +141,24 @@ def test_refusals_are_one_line_and_leave_no_run_directory(tmp_path, capsys, args
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and key in error and "Traceback" not in error
     assert not out.exists()
+
+
+def test_env_kwargs_with_keys_of_mixed_types_get_the_envs_own_one_line_error(tmp_path, capsys):
+    """A mapping keyed by both text and numbers cannot be sorted: the sweep's caches must still key it."""
+    path = tmp_path / "mixed.yaml"
+    path.write_text(
+        "env:\n  id: rltab/GridWorld-v0\n  kwargs: {layout: ['S.G'], rewards: {G: 10, 1: 0}}\ntrain: {episodes: 10}\n"
+    )
+    assert main(["sweep", str(path), "--seeds", "2", "--out", str(tmp_path / "never")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "rewards has unknown cell types [1]" in error, error
+    assert not (tmp_path / "never").exists()
+
+
+def test_data_key_is_stable_and_keeps_key_types_apart():
+    assert data_key({"b": 1, 1: {"x": 2, 3: [4]}}) == data_key({1: {3: [4], "x": 2}, "b": 1})
+    assert data_key({1: 0}) != data_key({"1": 0})
+    assert data_key({"a": 1}) != data_key({"a": 2})
 
 
 def test_a_solve_sweep_config_is_pointed_at_rltab_solve(tmp_path, capsys):

@@ -20,7 +20,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from rltab.config import MAX_SEEDS, SEED_LIMIT, dotted_key, read_config_data, validate
+from rltab.config import MAX_SEEDS, SEED_LIMIT, data_key, dotted_key, read_config_data, validate
 from rltab.errors import ConfigError, SaveError
 from rltab.grid import merge_grids, point_configs, point_label
 from rltab.rundir import (
@@ -84,7 +84,7 @@ def plan(
             raise ConfigError(config_path, "train.episodes", f"missing: rltab sweep needs an episode budget{where}")
         if config.train.timesteps is not None:
             raise ConfigError(config_path, "train.timesteps", "rltab sweep budgets by train.episodes alone; remove it")
-        key = json.dumps([msgspec.to_builtins(config.env), config.algo.engine], sort_keys=True)
+        key = data_key([msgspec.to_builtins(config.env), config.algo.engine])
         if key not in probes:
             try:
                 probes[key] = probe_point(config, config_path)
