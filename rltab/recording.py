@@ -53,7 +53,6 @@ from rltab.blueprint import (
     time_series,
 )
 from rltab.model import TabularModel
-from rltab.runner.view import has_display
 from rltab.spaces import RadixIndex, StateIndex
 
 if TYPE_CHECKING:
@@ -403,15 +402,18 @@ class RunRecorder:
 
     def _open_sinks(self, spawn: bool) -> None:
         blueprint = self._solve_blueprint() if self.kind == "solve" else self._train_blueprint()
-        if spawn and not has_display():
-            warnings.warn(f"no display for a Rerun viewer; recording to {self.path} only", stacklevel=4)
-        elif spawn:
-            try:
-                self.rec.spawn(connect=False)
-                self.rec.set_sinks(rr.FileSink(str(self.path)), rr.GrpcSink(), default_blueprint=blueprint)
-                return
-            except Exception as exc:  # no viewer executable, or it failed to start: the file still gets written
-                warnings.warn(f"cannot start a Rerun viewer ({exc}); recording to {self.path} only", stacklevel=4)
+        if spawn:
+            from rltab.runner.view import has_display  # with http.server: only a live viewer needs it
+
+            if not has_display():
+                warnings.warn(f"no display for a Rerun viewer; recording to {self.path} only", stacklevel=4)
+            else:
+                try:
+                    self.rec.spawn(connect=False)
+                    self.rec.set_sinks(rr.FileSink(str(self.path)), rr.GrpcSink(), default_blueprint=blueprint)
+                    return
+                except Exception as exc:  # no viewer executable, or it failed to start: the file is still written
+                    warnings.warn(f"cannot start a Rerun viewer ({exc}); recording to {self.path} only", stacklevel=4)
         self.rec.save(str(self.path), default_blueprint=blueprint)
 
     @staticmethod

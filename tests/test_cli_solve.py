@@ -214,7 +214,8 @@ def test_solve_and_help_do_not_import_torch_or_sb3(tmp_path):
     modules = imported_modules(solved.stderr)
     assert {"rltab", "gymnasium", "numpy", "rerun"} <= modules  # the recording is written, with Rerun
     assert (tmp_path / "run" / "recording.rrd").stat().st_size > 0
-    assert not modules & {"torch", "stable_baselines3"}
+    # nor what only training, a live viewer or the static plots need: SB3, numba, http.server, matplotlib
+    assert not modules & {"torch", "stable_baselines3", "numba", "http", "matplotlib", "pydantic"}
     helped = run_rltab("--help", python_flags=("-X", "importtime"))
     assert helped.returncode == 0
     assert not imported_modules(helped.stderr) & {"torch", "stable_baselines3", "rerun", "gymnasium", "numpy"}
