@@ -214,7 +214,10 @@ def backward_induction(P, R, gamma, horizon, mask=None, terminal=()):
     return np.array(V), np.array(policy)
 
 
-@pytest.mark.parametrize(("seed", "gamma", "masked", "terminal"), itertools.product([0, 1], [0.9, 1.0], [0, 1], [0, 1]))
+CASES = list(itertools.product([0, 1], [0.9, 1.0], [0, 1], [0, 1]))  # a list: pytest refuses a one-pass iterator
+
+
+@pytest.mark.parametrize(("seed", "gamma", "masked", "terminal"), CASES)
 def test_finite_horizon_matches_backward_induction(seed, gamma, masked, terminal):
     P, R = random_mdp(seed)
     mask = (np.random.default_rng(seed + 10).random((5, 3)) < 0.6) | (np.arange(3) == seed % 3) if masked else None

@@ -8,6 +8,7 @@ import json
 import signal
 import subprocess
 import sys
+from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
@@ -202,7 +203,8 @@ def test_a_bad_search_space_is_one_line_and_no_run_dir(tmp_path, capsys, case):
 @pytest.mark.parametrize(
     "url, message",
     [
-        ("postgresql://nobody@127.0.0.1:9/none", "cannot open"),
+        # without the postgres extra (psycopg), the one line names the missing driver and the extra instead
+        ("postgresql://nobody@127.0.0.1:9/none", "cannot open" if find_spec("psycopg") else "[postgres]"),
         ("sqlite:////no/such/dir/study.db", "cannot open"),
         ("nonsense", "cannot open"),
     ],
