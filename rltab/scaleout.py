@@ -12,9 +12,10 @@ import logging
 import os
 import socket
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed, wait
 from typing import Any, Protocol, TypeVar
 
+from rltab import signals
 from rltab.errors import RltabError, install_hint
 
 T = TypeVar("T")
@@ -29,6 +30,10 @@ class Executor(Protocol):
 
     def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]: ...
 
+    def stop(self, futures: list[Future[Any]]) -> list[Future[Any]]:
+        """Cancel the jobs of ``futures`` that have not started; the futures of those that will still finish."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -42,6 +47,9 @@ class LocalExecutor:
 
     def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
         return self._pool.submit(fn, *args)
+
+    def stop(self, futures: list[Future[Any]]) -> list[Future[Any]]:
+        return cancel_queued(futures)
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
@@ -83,6 +91,13 @@ class RayExecutor:
             self._remote[fn] = self._ray.remote(num_cpus=1, max_retries=0)(fn)
         return self._remote[fn].remote(*args).future()
 
+    def stop(self, futures: list[Future[Any]]) -> list[Future[Any]]:
+        """Cancel every task not done, running ones too: a cluster's tasks are not waited for."""
+        for future in futures:
+            if not future.done():
+                self._ray.cancel(future.object_ref)
+        return []
+
     def close(self) -> None:
         if self._started:
             self._ray.shutdown()
@@ -107,28 +122,98 @@ def open_executor(ray: str | None, slots: int = 1, threads: int | None = None) -
     return RayExecutor(ray or None)
 
 
-def map_jobs(executor: Executor, fn: Callable[..., T], jobs: Sequence[tuple[Any, ...]]) -> list[T]:
-    """``fn(*job)`` for every job, run on ``executor``; the results in the order of ``jobs``."""
-    futures = [executor.submit(fn, *job) for job in jobs]
+Report = Callable[[Any, int, int], None]  # (a job's result, how many jobs have finished, of how many)
+
+
+Stop = Callable[[list[Future[Any]]], list[Future[Any]]]  # cancel what has not started; what will still finish
+
+
+class MapInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) during a map: ``stop(futures)`` cancels the jobs not started (``cancel_queued`` on a
+    thread pool) and says which will still finish; ``finish()`` waits for those and returns the result of every
+    job that finished, in job order. A job may run as several pieces (``groups`` holds each job's futures,
+    ``merge`` joins their results): it finished when all its pieces did."""
+
+    def __init__(self, groups: Sequence[Sequence[Future[Any]]], merge: Callable[[list[Any]], Any], stop: Stop) -> None:
+        super().__init__()
+        every = [future for group in groups for future in group]
+        done = {future for future in every if future.done()}  # before stop: a cancelled Ray task ends at once
+        self._groups, self._merge, self._running = groups, merge, stop(every)
+        self._kept = done | set(self._running)
+        self.running = sum(any(future in self._running for future in group) for group in groups)
+        self.failed: list[BaseException] = []
+
+    def finish(self) -> list[Any]:
+        """Wait for the running jobs (threads cannot be stopped; signals wait too), then the finished ones' results.
+        A job that failed meanwhile is in ``failed``."""
+        with signals.deferred():
+            wait(self._running)
+        results = []
+        for group in self._groups:
+            if not all(future in self._kept and not future.cancelled() for future in group):
+                continue
+            error = next((f.exception() for f in group if f.exception() is not None), None)
+            if error is not None:
+                self.failed.append(error)
+            else:
+                results.append(self._merge([future.result() for future in group]))
+        return results
+
+
+def cancel_queued(futures: list[Future[Any]]) -> list[Future[Any]]:
+    """Cancel the futures of a thread pool's jobs that have not started; the ones still running."""
+    for future in futures:
+        future.cancel()
+    return [future for future in futures if not future.done()]
+
+
+def run_groups(
+    groups: Sequence[Sequence[Future[T]]],
+    merge: Callable[[list[T]], Any],
+    stop: Stop,
+    report: Report | None = None,
+) -> list[Any]:
+    """The merged results of each group of futures, in order, calling ``report`` as each group completes. A failed
+    future stops the map there, and Ctrl-C raises ``MapInterrupted``: ``stop(futures)`` then cancels what has not
+    started and returns the futures that will still finish (``cancel_queued`` for a thread pool)."""
+    owner = {future: index for index, group in enumerate(groups) for future in group}
+    left = [len(group) for group in groups]
+    done = 0
     try:
-        return [future.result() for future in futures]
+        for future in as_completed(owner):
+            future.result()  # a failed job stops the map here
+            index = owner[future]
+            left[index] -= 1
+            if left[index] == 0:
+                done += 1
+                if report is not None:
+                    report(merge([f.result() for f in groups[index]]), done, len(groups))
+    except KeyboardInterrupt:
+        raise MapInterrupted(groups, merge, stop) from None
     except BaseException:
-        for future in futures:
-            future.cancel()
+        stop(list(owner))
         raise
+    return [merge([future.result() for future in group]) for group in groups]
 
 
 def chunked_map(
-    executor: Executor, split: Callable[[Any, int], list[Any]], merge: Callable[[list[Any]], Any]
+    executor: Executor,
+    split: Callable[[Any, int], list[Any]],
+    merge: Callable[[list[Any]], Any],
+    report: Report | None = None,
 ) -> Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]]:
     """A ``map_fn(fn, jobs)`` on ``executor`` that keeps every slot busy: each job is cut by ``split(job, parts)``
     into enough pieces (e.g. chunks of its seeds), the pieces run as separate jobs, and ``merge`` joins each
-    job's results again."""
+    job's results again; ``report`` hears of each job as it completes. Ctrl-C raises ``MapInterrupted``."""
 
     def map_fn(fn: Callable[[Any], Any], jobs: Sequence[Any]) -> list[Any]:
         parts = max(1, -(-executor.slots // max(len(jobs), 1)))
-        pieces = [split(job, parts) for job in jobs]
-        results = iter(map_jobs(executor, fn, [(piece,) for group in pieces for piece in group]))
-        return [merge([next(results) for _ in group]) for group in pieces]
+        groups: list[list[Future[Any]]] = []
+        try:
+            for job in jobs:
+                groups.append([executor.submit(fn, piece) for piece in split(job, parts)])
+        except KeyboardInterrupt:
+            raise MapInterrupted(groups, merge, executor.stop) from None
+        return run_groups(groups, merge, executor.stop, report)
 
     return map_fn

@@ -17,18 +17,19 @@ import functools
 import os
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from rltab import planning, signals
+from rltab import planning
 from rltab.config import Config, data_key, validate
 from rltab.engine.many import ManyResult, judge, train_many
 from rltab.envs.factory import check_episodes_end, make_model
 from rltab.errors import ConfigError
 from rltab.model import TabularModel
+from rltab.scaleout import MapInterrupted, Report, cancel_queued, run_groups
 
 # Per-seed metrics of a point, in the order of results.csv and the terminal table.
 METRICS = (
@@ -246,54 +247,35 @@ def run_job(job: Job) -> PointResult:
 MapFn = Callable[[Callable[[Job], PointResult], Sequence[Job]], Iterable[PointResult]]
 
 
-class SweepInterrupted(KeyboardInterrupt):
-    """Ctrl-C (or SIGTERM) during the points: queued points will not start; ``finish()`` waits for the running
-    ones and returns every point that finished."""
-
-    def __init__(self, pool: ThreadPoolExecutor, futures: list[Future[PointResult]]) -> None:
-        super().__init__()
-        self._pool, self._futures = pool, futures
-        self.running = sum(future.running() for future in futures)
-        self.failed: list[BaseException] = []
-
-    def finish(self) -> list[PointResult]:
-        """Wait for the running points (their threads cannot be stopped; signals wait too), then the points that
-        finished, in job order. A point that failed meanwhile is in ``failed``."""
-        with signals.deferred():
-            self._pool.shutdown()
-        done = [future for future in self._futures if future.done() and not future.cancelled()]
-        self.failed = [error for error in (future.exception() for future in done) if error is not None]
-        results = [future.result() for future in done if future.exception() is None]
-        return sorted(results, key=lambda r: r.index)
-
-
-Report = Callable[[PointResult, int, int], None]  # (a finished point, how many have finished, of how many)
-
-
 def threaded_map(workers: int | None = None, report: Report | None = None) -> MapFn:
     """The default ``map_fn``: one thread per core (or ``workers``) over the points, calling ``report`` as each
-    finishes. Interrupted, it raises ``SweepInterrupted``, from which the finished points can be had."""
+    finishes. Interrupted, it raises ``MapInterrupted``, from which the finished points can be had."""
 
     def map_fn(fn: Callable[[Job], PointResult], jobs: Sequence[Job]) -> list[PointResult]:
         pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
-        futures: list[Future[PointResult]] = []
+        groups: list[list[Future[PointResult]]] = []
         try:
             for job in jobs:
-                futures.append(pool.submit(fn, job))
-            for done, future in enumerate(as_completed(futures), 1):
-                result = future.result()  # a failed point stops the map here
-                if report is not None:
-                    report(result, done, len(jobs))
-        except KeyboardInterrupt:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise SweepInterrupted(pool, futures) from None
-        except BaseException:  # a failed point: queued points never start
-            pool.shutdown(cancel_futures=True)
+                groups.append([pool.submit(fn, job)])
+            results = run_groups(groups, _only, cancel_queued, report)
+        except MapInterrupted:
+            pool.shutdown(wait=False)  # MapInterrupted.finish waits for the running points
+            raise
+        except KeyboardInterrupt:  # while the points were being handed out
+            pool.shutdown(wait=False)
+            raise MapInterrupted(groups, _only, cancel_queued) from None
+        except BaseException:  # a failed point: the running ones finish first
+            pool.shutdown()
             raise
         pool.shutdown()
-        return [future.result() for future in futures]
+        return results
 
     return map_fn
+
+
+def _only(results: list[PointResult]) -> PointResult:
+    """The merge of a point that ran as one piece."""
+    return results[0]
 
 
 def run_jobs(jobs: Sequence[Job], map_fn: MapFn | None = None) -> list[PointResult]:

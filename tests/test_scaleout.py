@@ -10,6 +10,7 @@ import json
 import os
 import pwd
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -37,6 +38,7 @@ def free_port() -> int:
 @pytest.fixture
 def postgres_url():
     """A PostgreSQL server in a temporary directory on a free local port (as the ``postgres`` user under root)."""
+    pytest.importorskip("psycopg", reason="PostgreSQL's driver is not installed (pip install 'rltab[postgres]')")
     initdb = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb")) or [shutil.which("initdb") or ""]
     if not initdb[-1]:
         pytest.skip("PostgreSQL server binaries not found (apt-get install postgresql)")
@@ -225,3 +227,26 @@ def test_an_unreachable_ray_head_is_one_line_and_no_run_dir(tmp_path):
     assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
     assert f"--ray {address}: cannot reach a Ray head" in result.stderr
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_an_interrupted_ray_sweep_keeps_the_points_that_finished(tmp_path):
+    """Ctrl-C after the first point's line: the points whose every Ray task had finished are saved, the others
+    are cancelled (not reported as failed), and the local Ray instance ends with the command."""
+    pytest.importorskip("ray")
+    from test_hardening import interrupt
+
+    out = tmp_path / "sweep"
+    labels = [f"algo.learning_rate=0.{i}" for i in range(1, 10)]
+    grid = "algo.learning_rate=" + ",".join(label.partition("=")[2] for label in labels)
+    sweep = ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--grid", grid, "--set", "train.episodes=30000"]
+    status, printed = interrupt([*sweep, "--ray", "--out", str(out)], "  1/9 algo.learning_rate=", signal.SIGINT)
+    assert status == 130 and "Traceback" not in printed and "failed" not in printed, printed
+    summary = json.loads((out / "summary.json").read_text())
+    kept = [point["label"] for point in summary["points"]]
+    assert summary["status"] == "interrupted" and 1 <= len(kept) < 9
+    assert sorted(kept + summary["points_not_run"]) == labels
+    assert f"Interrupted: saving the {len(kept)} of 9 points that finished." in printed
+    with (out / "results.csv").open(newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert sorted(f"algo.learning_rate={row['algo.learning_rate']}" for row in rows) == sorted(kept * 2)  # 2 seeds

@@ -427,7 +427,7 @@ def test_an_interrupted_sweep_waits_for_running_points_and_keeps_what_finished()
     from concurrent.futures import ThreadPoolExecutor
     from types import SimpleNamespace
 
-    from rltab.study import SweepInterrupted
+    from rltab.scaleout import MapInterrupted, cancel_queued
 
     release, both_running = threading.Event(), threading.Barrier(3, timeout=60)  # points 1, 2 and this test
 
@@ -444,11 +444,41 @@ def test_an_interrupted_sweep_waits_for_running_points_and_keeps_what_finished()
     futures[0].result()
     futures += [pool.submit(point, i) for i in (1, 2, 3)]  # 1 and 2 take both workers; 3 waits in the queue
     both_running.wait()
-    pool.shutdown(wait=False, cancel_futures=True)  # as the map does on Ctrl-C
-    stop = SweepInterrupted(pool, futures)
+    stop = MapInterrupted([[future] for future in futures], lambda parts: parts[0], cancel_queued)
+    assert stop.running == 2
     release.set()
     assert [r.index for r in stop.finish()] == [0, 1] and futures[3].cancelled()
     assert [str(e) for e in stop.failed] == ["boom"]
+    pool.shutdown()
+
+
+def test_a_map_interrupted_after_its_first_point_keeps_whole_points_only():
+    """``chunked_map`` on threads, each point in two pieces, Ctrl-C as the first point is reported: that point
+    is kept whole, the running pieces finish, a point only partly run is not kept, and queued pieces never start."""
+    import threading
+
+    from rltab.scaleout import LocalExecutor, MapInterrupted, chunked_map
+
+    started, gate = [], threading.Event()
+
+    def piece(job: tuple[int, int]) -> tuple[int, int]:
+        started.append(job)
+        if job[0] > 0:
+            assert gate.wait(60)
+        return job
+
+    def report(result: list[tuple[int, int]], done: int, total: int) -> None:
+        assert (result, done, total) == ([(0, 0), (0, 1)], 1, 3)
+        raise KeyboardInterrupt  # as a Ctrl-C arriving right after the first point's line
+
+    executor = LocalExecutor(slots=2)
+    map_fn = chunked_map(executor, lambda job, parts: [(job, i) for i in range(2)], list, report)
+    with pytest.raises(MapInterrupted) as caught:
+        map_fn(piece, [0, 1, 2])
+    gate.set()
+    assert caught.value.finish() == [[(0, 0), (0, 1)]] and not caught.value.failed
+    executor.close()
+    assert len(started) < 6  # the third point's pieces were cancelled before they started
 
 
 @pytest.mark.parametrize(

@@ -32,7 +32,7 @@ from rltab.rundir import (
     write_config,
     write_summary,
 )
-from rltab.scaleout import chunked_map, open_executor
+from rltab.scaleout import MapInterrupted, Report, chunked_map, open_executor
 from rltab.study import (
     CI_METHOD,
     CURVES,
@@ -41,8 +41,6 @@ from rltab.study import (
     Job,
     MapFn,
     PointResult,
-    Report,
-    SweepInterrupted,
     describe,
     probe_point,
     run_jobs,
@@ -135,17 +133,17 @@ def run_sweep(
     for name in dict.fromkeys(job.config["algo"]["name"] for job in jobs if job.engine == "compiled"):
         load_kernel(BY_NAME[name])  # numba's load (or first compile after install) of each kernel is not training
     executor = open_executor(ray) if ray is not None else None  # before the run directory: Ray may be unreachable
+    report = _progress(primary) if len(jobs) > 1 else None
     if executor is not None:
-        map_fn = chunked_map(executor, _seed_chunks, _joined)
+        map_fn = chunked_map(executor, _seed_chunks, _joined, report)
     run_dir = create_run_dir(out, resolved["out_dir"], f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, resolved)
         started = time.perf_counter()
-        report = _progress(primary) if len(jobs) > 1 else None
         try:
             results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores, report))
             interrupted = False
-        except SweepInterrupted as stop:  # keep the points that finished; none finished: nothing to save
+        except MapInterrupted as stop:  # keep the points that finished; none finished: nothing to save
             results = _finished_points(stop, len(jobs))
             interrupted = len(results) < len(jobs)
             if not results:
@@ -184,7 +182,7 @@ def run_sweep(
     return run_dir
 
 
-def _finished_points(stop: SweepInterrupted, total: int) -> list[PointResult]:
+def _finished_points(stop: MapInterrupted, total: int) -> list[PointResult]:
     """The points an interrupted sweep finished, saying what it waits for and what it keeps."""
     if stop.running:
         print(f"\nInterrupted: waiting for the {stop.running} running point(s) to finish.", file=sys.stderr, flush=True)
