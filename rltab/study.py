@@ -87,8 +87,7 @@ class PointResult:
 def metric_bounds(model: TabularModel) -> dict[str, tuple[float, float]]:
     """The range each metric and curve can take. Intervals are clipped to it: a t interval of values near a bound
     (success rates near 1, returns of an env whose rewards are never positive) would otherwise reach past it."""
-    rewards = model.rewards[model.probs > 0]
-    returns = (0.0 if (rewards >= 0).all() else -np.inf, 0.0 if (rewards <= 0).all() else np.inf)
+    returns = return_bounds(model)
     proportion = (0.0, 1.0)
     return {
         "exact_success": proportion,
@@ -98,6 +97,17 @@ def metric_bounds(model: TabularModel) -> dict[str, tuple[float, float]]:
         "train_return": returns,
         "train_return_last100": returns,
     }
+
+
+def return_bounds(model: TabularModel) -> tuple[float, float]:
+    """The least and greatest return an episode can collect, from the rewards' signs: an episode collects any
+    number of rewards of steps that go on, and at most one of a step that ends it. FrozenLake: [0, 1] (its one
+    reward ends the episode); CliffWalking: (-inf, 0]; Taxi: (-inf, 20]."""
+    possible = model.probs > 0
+    going_on, ending = model.rewards[possible & ~model.terminated], model.rewards[possible & model.terminated]
+    low = min(0.0, float(ending.min(initial=0.0))) if (going_on >= 0).all() else -np.inf
+    high = max(0.0, float(ending.max(initial=0.0))) if (going_on <= 0).all() else np.inf
+    return low, high
 
 
 def stable_from(curve: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:

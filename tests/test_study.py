@@ -321,11 +321,15 @@ def test_intervals_are_clipped_to_what_the_metric_can_be():
     np.testing.assert_allclose(free["high"], seeds.mean(axis=0) + half)
 
 
-def test_returns_are_bounded_by_the_sign_of_the_rewards():
+def test_returns_are_bounded_by_the_sign_of_the_rewards_and_the_one_reward_that_ends_an_episode():
     cliff = metric_bounds(from_env(gym.make("CliffWalking-v1")))  # every reward is -1 or -100
-    lake = metric_bounds(from_env(gym.make("FrozenLake-v1")))  # 0 or 1
+    lake = metric_bounds(from_env(gym.make("FrozenLake-v1")))  # 0, or 1 on the step that ends at the goal
+    taxi = metric_bounds(from_env(gym.make("Taxi-v4")))  # -1 or -10 a step, +20 on the drop-off that ends it
     assert cliff["exact_return"] == cliff["train_return"] == (-np.inf, 0.0)
-    assert lake["train_return_last100"] == (0.0, np.inf) and lake["exact_success"] == (0.0, 1.0)
+    assert lake["train_return_last100"] == (0.0, 1.0) and lake["exact_success"] == (0.0, 1.0)
+    assert taxi["train_return"] == (-np.inf, 20.0)
+    paid = metric_bounds(from_env(gym.make("rltab/GridWorld-v0", layout=["S.G"], step_reward=0.5)))  # each step
+    assert paid["train_return"] == (0.0, np.inf)
 
 
 # ----------------------------------------------------------------------------------------------- recording
