@@ -263,6 +263,21 @@ def test_same_seeds_give_the_same_rows_as_a_grid_or_point_by_point(study, tmp_pa
     assert not (single / "study.png").exists()
 
 
+def test_the_table_fits_a_terminal_and_names_the_metrics_it_leaves_out(study, capsys):
+    from rltab.runner.sweep import print_table
+
+    summary = json.loads((study / "summary.json").read_text())
+    print_table(summary, summary["grid"], width=100)
+    lines = capsys.readouterr().out.splitlines()
+    table = lines[lines.index(next(line for line in lines if line.startswith("algo.learning_rate"))) :][:-1]
+    assert len(table) == 5 and all(len(line) <= 100 for line in table)  # the header and the four points
+    shown = table[0].split()[2:]  # after the grid's two keys
+    assert shown[0] == "exact_success" and 1 <= len(shown) < len(summary["metrics"])
+    assert lines[-1] == f"(more in results.csv and summary.json: {', '.join(list(summary['metrics'])[len(shown) :])})"
+    print_table(summary, summary["grid"])  # a pipe or a file: every metric
+    assert capsys.readouterr().out.splitlines()[3].split()[2:] == list(summary["metrics"])
+
+
 def test_the_table_is_sorted_by_the_primary_metric(tmp_path, capsys):
     run_sweep(FROZEN, SMALL, 2, str(tmp_path / "t"), grid_options=["algo.learning_rate=0.01,0.5"], plots=False)
     lines = capsys.readouterr().out.splitlines()

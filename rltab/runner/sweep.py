@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import sys
 import time
 from dataclasses import replace
@@ -156,7 +157,7 @@ def run_sweep(
         with saving(run_dir):
             write_results(run_dir / "results.csv", grid, results)
             write_curves(run_dir / "curves.csv", grid, results)
-        print_table(summary, grid)
+        print_table(summary, grid, shutil.get_terminal_size().columns if sys.stdout.isatty() else None)
         steps = sum(int(r.steps.sum()) for r in results)
         runs = sum(len(r.seeds) for r in results)
         print(
@@ -340,9 +341,12 @@ def _short(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.4g}"
 
 
-def print_table(summary: dict[str, Any], grid: dict[str, list[Any]]) -> None:
-    """The points as a table sorted by the primary metric (best first): mean [95% interval] per metric."""
-    primary, metrics = summary["metric"], list(summary["metrics"])
+def print_table(summary: dict[str, Any], grid: dict[str, list[Any]], width: int | None = None) -> None:
+    """The points as a table sorted by the primary metric (best first): mean [95% interval] per metric, the
+    primary one first. ``width`` (a terminal's): the metrics after the primary one that do not fit are left out
+    and named below the table (all of them are in results.csv and summary.json)."""
+    primary = summary["metric"]
+    metrics = [primary, *(m for m in summary["metrics"] if m != primary)]
     points = sorted(summary["points"], key=lambda p: -(p["metrics"][primary]["mean"] or -np.inf))
     header = [*grid, *metrics]
     rows = []
@@ -356,6 +360,13 @@ def print_table(summary: dict[str, Any], grid: dict[str, list[Any]]) -> None:
     if not grid:
         header, rows = ["point", *header], [["(no grid)", *row] for row in rows]
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    shown = len(header)
+    if width is not None:  # the grid's keys and the primary metric always, then what fits
+        shown = len(header) - len(metrics) + 1
+        while shown < len(header) and sum(widths[: shown + 1]) + 2 * shown <= width:
+            shown += 1
+    left_out = header[shown:]
+    header, rows, widths = header[:shown], [row[:shown] for row in rows], widths[:shown]
     first = summary["points"][0]
     best = first["optimal_success_rate"] if primary == "exact_success" else first["optimal_return"]
     print(f"=== {summary['name']}: {len(points)} point(s) × {summary['seeds_per_point']} seeds ===")
@@ -363,4 +374,6 @@ def print_table(summary: dict[str, Any], grid: dict[str, list[Any]]) -> None:
     if primary.startswith("exact"):
         print(f"Best possible within {first['horizon']} steps: {_short(best)}")
     for line in (header, *rows):
-        print("  ".join(cell.ljust(width) for cell, width in zip(line, widths)).rstrip())
+        print("  ".join(cell.ljust(size) for cell, size in zip(line, widths)).rstrip())
+    if left_out:
+        print(f"(more in results.csv and summary.json: {', '.join(left_out)})")
