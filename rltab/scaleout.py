@@ -31,7 +31,7 @@ class Executor(Protocol):
     def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]: ...
 
     def stop(self, futures: list[Future[Any]]) -> list[Future[Any]]:
-        """Cancel the jobs of ``futures`` that have not started; the futures of those that will still finish."""
+        """Cancel the jobs of ``futures`` that have not started; the futures to keep (done, or to wait for)."""
         ...
 
     def close(self) -> None: ...
@@ -92,11 +92,14 @@ class RayExecutor:
         return self._remote[fn].remote(*args).future()
 
     def stop(self, futures: list[Future[Any]]) -> list[Future[Any]]:
-        """Cancel every task not done, running ones too: a cluster's tasks are not waited for."""
+        """Keep the tasks done; cancel the others, running ones too: a cluster's tasks are not waited for."""
+        kept = []
         for future in futures:
-            if not future.done():
+            if future.done():
+                kept.append(future)
+            else:
                 self._ray.cancel(future.object_ref)
-        return []
+        return kept
 
     def close(self) -> None:
         if self._started:
@@ -122,76 +125,80 @@ def open_executor(ray: str | None, slots: int = 1, threads: int | None = None) -
     return RayExecutor(ray or None)
 
 
+R = TypeVar("R")
 Report = Callable[[Any, int, int], None]  # (a job's result, how many jobs have finished, of how many)
-
-
-Stop = Callable[[list[Future[Any]]], list[Future[Any]]]  # cancel what has not started; what will still finish
+Stop = Callable[[list[Future[Any]]], list[Future[Any]]]  # cancel what has not started; the futures to keep
 
 
 class MapInterrupted(KeyboardInterrupt):
-    """Ctrl-C (or SIGTERM) during a map: ``stop(futures)`` cancels the jobs not started (``cancel_queued`` on a
-    thread pool) and says which will still finish; ``finish()`` waits for those and returns the result of every
-    job that finished, in job order. A job may run as several pieces (``groups`` holds each job's futures,
-    ``merge`` joins their results): it finished when all its pieces did."""
+    """Ctrl-C (or SIGTERM) during a map, once the jobs not started were cancelled: ``finish()`` waits for the
+    running jobs among ``kept`` and returns the result of every job that finished, in job order. A job may run as
+    several pieces (``groups`` holds each job's futures, ``merge`` joins their results): it finished when all its
+    pieces did."""
 
-    def __init__(self, groups: Sequence[Sequence[Future[Any]]], merge: Callable[[list[Any]], Any], stop: Stop) -> None:
+    def __init__(
+        self, groups: Sequence[Sequence[Future[Any]]], merge: Callable[[list[Any]], Any], kept: set[Future[Any]]
+    ) -> None:
         super().__init__()
-        every = [future for group in groups for future in group]
-        done = {future for future in every if future.done()}  # before stop: a cancelled Ray task ends at once
-        self._groups, self._merge, self._running = groups, merge, stop(every)
-        self._kept = done | set(self._running)
-        self.running = sum(any(future in self._running for future in group) for group in groups)
+        self._merge, self._kept = merge, kept
+        self._whole = [group for group in groups if all(future in kept for future in group)]
+        self.running = sum(any(not future.done() for future in group) for group in self._whole)
         self.failed: list[BaseException] = []
 
     def finish(self) -> list[Any]:
         """Wait for the running jobs (threads cannot be stopped; signals wait too), then the finished ones' results.
-        A job that failed meanwhile is in ``failed``."""
+        A job that failed, before or meanwhile, is in ``failed``."""
         with signals.deferred():
-            wait(self._running)
-        results = []
-        for group in self._groups:
-            if not all(future in self._kept and not future.cancelled() for future in group):
-                continue
-            error = next((f.exception() for f in group if f.exception() is not None), None)
-            if error is not None:
-                self.failed.append(error)
-            else:
-                results.append(self._merge([future.result() for future in group]))
-        return results
+            wait([future for group in self._whole for future in group])
+        errors = {future: future.exception() for future in self._kept if future.done()}
+        self.failed = [error for error in errors.values() if error is not None]
+        return [
+            self._merge([future.result() for future in group])
+            for group in self._whole
+            if all(errors.get(future) is None for future in group)
+        ]
 
 
 def cancel_queued(futures: list[Future[Any]]) -> list[Future[Any]]:
-    """Cancel the futures of a thread pool's jobs that have not started; the ones still running."""
-    for future in futures:
-        future.cancel()
-    return [future for future in futures if not future.done()]
+    """``Stop`` for a thread pool: cancel the jobs that have not started; keep the rest (done, or running)."""
+    return [future for future in futures if not future.cancel()]
 
 
-def run_groups(
-    groups: Sequence[Sequence[Future[T]]],
-    merge: Callable[[list[T]], Any],
+def run_pieces(
+    submit: Callable[[Any], Future[T]],
+    pieces: Sequence[Sequence[Any]],
+    merge: Callable[[list[T]], R],
     stop: Stop,
     report: Report | None = None,
-) -> list[Any]:
-    """The merged results of each group of futures, in order, calling ``report`` as each group completes. A failed
-    future stops the map there, and Ctrl-C raises ``MapInterrupted``: ``stop(futures)`` then cancels what has not
-    started and returns the futures that will still finish (``cancel_queued`` for a thread pool)."""
-    owner = {future: index for index, group in enumerate(groups) for future in group}
-    left = [len(group) for group in groups]
-    done = 0
+) -> list[R]:
+    """Submit each job's pieces, then each job's merged result in job order, calling ``report`` as each job
+    completes. A failed piece stops the map there, ``stop`` cancelling the rest; Ctrl-C, while submitting too,
+    raises ``MapInterrupted`` once ``stop`` has cancelled what had not started."""
+    groups: list[list[Future[T]]] = []
+    submitted: list[Future[T]] = []  # a job's pieces handed out before a Ctrl-C are stopped, not kept
     try:
+        for job in pieces:
+            group = []
+            for piece in job:
+                group.append(submit(piece))
+                submitted.append(group[-1])
+            groups.append(group)
+        owner = {future: index for index, group in enumerate(groups) for future in group}
+        left, completed = [len(group) for group in groups], 0
         for future in as_completed(owner):
-            future.result()  # a failed job stops the map here
+            future.result()  # a failed piece stops the map here
             index = owner[future]
             left[index] -= 1
             if left[index] == 0:
-                done += 1
+                completed += 1
                 if report is not None:
-                    report(merge([f.result() for f in groups[index]]), done, len(groups))
+                    report(merge([f.result() for f in groups[index]]), completed, len(groups))
     except KeyboardInterrupt:
-        raise MapInterrupted(groups, merge, stop) from None
+        with signals.deferred():  # a second signal waits until the cancelling is done
+            kept = set(stop(submitted))
+        raise MapInterrupted(groups, merge, kept) from None
     except BaseException:
-        stop(list(owner))
+        stop(submitted)
         raise
     return [merge([future.result() for future in group]) for group in groups]
 
@@ -208,12 +215,7 @@ def chunked_map(
 
     def map_fn(fn: Callable[[Any], Any], jobs: Sequence[Any]) -> list[Any]:
         parts = max(1, -(-executor.slots // max(len(jobs), 1)))
-        groups: list[list[Future[Any]]] = []
-        try:
-            for job in jobs:
-                groups.append([executor.submit(fn, piece) for piece in split(job, parts)])
-        except KeyboardInterrupt:
-            raise MapInterrupted(groups, merge, executor.stop) from None
-        return run_groups(groups, merge, executor.stop, report)
+        pieces = [split(job, parts) for job in jobs]
+        return run_pieces(lambda piece: executor.submit(fn, piece), pieces, merge, executor.stop, report)
 
     return map_fn

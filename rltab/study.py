@@ -17,7 +17,7 @@ import functools
 import os
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,7 +29,7 @@ from rltab.engine.many import ManyResult, judge, train_many
 from rltab.envs.factory import check_episodes_end, make_model
 from rltab.errors import ConfigError
 from rltab.model import TabularModel
-from rltab.scaleout import MapInterrupted, Report, cancel_queued, run_groups
+from rltab.scaleout import MapInterrupted, Report, cancel_queued, run_pieces
 
 # Per-seed metrics of a point, in the order of results.csv and the terminal table.
 METRICS = (
@@ -263,19 +263,14 @@ def threaded_map(workers: int | None = None, report: Report | None = None) -> Ma
 
     def map_fn(fn: Callable[[Job], PointResult], jobs: Sequence[Job]) -> list[PointResult]:
         pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
-        groups: list[list[Future[PointResult]]] = []
+        submit = functools.partial(pool.submit, fn)
         try:
-            for job in jobs:
-                groups.append([pool.submit(fn, job)])
-            results = run_groups(groups, _only, cancel_queued, report)
+            results = run_pieces(submit, [[job] for job in jobs], _only, cancel_queued, report)
         except MapInterrupted:
             pool.shutdown(wait=False)  # MapInterrupted.finish waits for the running points
             raise
-        except KeyboardInterrupt:  # while the points were being handed out
-            pool.shutdown(wait=False)
-            raise MapInterrupted(groups, _only, cancel_queued) from None
-        except BaseException:  # a failed point: the running ones finish first
-            pool.shutdown()
+        except BaseException:
+            pool.shutdown()  # a failed point: the running ones finish first
             raise
         pool.shutdown()
         return results

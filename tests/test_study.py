@@ -23,6 +23,7 @@ from rltab.grid import merge_grids, parse_values
 from rltab.model import from_env
 from rltab.plots import DPI, SIZE
 from rltab.runner.sweep import run_sweep
+from rltab.scaleout import MapInterrupted, cancel_queued
 from rltab.study import describe, metric_bounds, stable_from
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -446,8 +447,6 @@ def test_an_interrupted_sweep_waits_for_running_points_and_keeps_what_finished()
     from concurrent.futures import ThreadPoolExecutor
     from types import SimpleNamespace
 
-    from rltab.scaleout import MapInterrupted, cancel_queued
-
     release, both_running = threading.Event(), threading.Barrier(3, timeout=60)  # points 1, 2 and this test
 
     def point(index: int) -> SimpleNamespace:
@@ -463,7 +462,7 @@ def test_an_interrupted_sweep_waits_for_running_points_and_keeps_what_finished()
     futures[0].result()
     futures += [pool.submit(point, i) for i in (1, 2, 3)]  # 1 and 2 take both workers; 3 waits in the queue
     both_running.wait()
-    stop = MapInterrupted([[future] for future in futures], lambda parts: parts[0], cancel_queued)
+    stop = MapInterrupted([[future] for future in futures], lambda parts: parts[0], set(cancel_queued(futures)))
     assert stop.running == 2
     release.set()
     assert [r.index for r in stop.finish()] == [0, 1] and futures[3].cancelled()
@@ -476,7 +475,7 @@ def test_a_map_interrupted_after_its_first_point_keeps_whole_points_only():
     is kept whole, the running pieces finish, a point only partly run is not kept, and queued pieces never start."""
     import threading
 
-    from rltab.scaleout import LocalExecutor, MapInterrupted, chunked_map
+    from rltab.scaleout import LocalExecutor, chunked_map
 
     started, gate = [], threading.Event()
 
@@ -498,6 +497,33 @@ def test_a_map_interrupted_after_its_first_point_keeps_whole_points_only():
     assert caught.value.finish() == [[(0, 0), (0, 1)]] and not caught.value.failed
     executor.close()
     assert len(started) < 6  # the third point's pieces were cancelled before they started
+
+
+def test_an_interrupted_map_keeps_a_job_that_finished_while_it_stopped_and_no_half_submitted_one():
+    """What ``stop`` keeps is kept, decided future by future (a job ending during the Ctrl-C is not lost); a
+    job whose pieces were only partly handed out when the Ctrl-C came is stopped and not saved."""
+    from concurrent.futures import Future
+
+    from rltab.scaleout import run_pieces
+
+    handed_out: list[Future] = []
+
+    def submit(piece: int) -> Future:
+        if piece == 3:  # Ctrl-C while the second job's pieces are handed out
+            raise KeyboardInterrupt
+        future: Future = Future()
+        handed_out.append(future)
+        return future
+
+    def stop(futures: list[Future]) -> list[Future]:
+        assert futures == handed_out  # the second job's first piece too
+        for future in futures:  # every piece finishes "during" the Ctrl-C
+            future.set_result(futures.index(future))
+        return futures
+
+    with pytest.raises(MapInterrupted) as caught:
+        run_pieces(submit, [[0, 1], [2, 3]], sum, stop)
+    assert caught.value.running == 0 and caught.value.finish() == [1] and not caught.value.failed
 
 
 @pytest.mark.parametrize(
