@@ -86,9 +86,15 @@ def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Pat
         assert [d.path for d in data] == ["/0/recording.rrd", "/1/recording.rrd"]
         assert {(d.scheme, d.hostname) for d in data} == {("http", "127.0.0.1")} and data[0].port != page.port
         assert "2 recordings" in lines[0] and f"-L {data[0].port}:localhost:{data[0].port}" in "".join(lines)
-        with urllib.request.urlopen(data[1].geturl(), timeout=30) as response:
-            assert response.headers["Access-Control-Allow-Origin"] == "*"  # the page is another origin
+        viewer = f"http://localhost:{page.port}"  # the page, by any name (through an ssh tunnel: localhost)
+        request = urllib.request.Request(data[1].geturl(), headers={"Origin": viewer})
+        with urllib.request.urlopen(request, timeout=30) as response:
+            assert response.headers["Access-Control-Allow-Origin"] == viewer  # the page is another origin
             assert response.read() == (solve_run / "recording.rrd").read_bytes()
+        for stranger in ("http://example.com", f"http://127.0.0.1:{page.port + 1}", "null", "http://[bad"):
+            request = urllib.request.Request(data[0].geturl(), headers={"Origin": stranger})
+            with urllib.request.urlopen(request, timeout=30) as response:  # another page may not read it
+                assert "Access-Control-Allow-Origin" not in response.headers
         for other in ("/", "/0/summary.json", "/0/../summary.json", "/2/recording.rrd"):  # only what was given
             with pytest.raises(urllib.error.HTTPError, match="404"):
                 _get(f"http://127.0.0.1:{data[0].port}{other}")

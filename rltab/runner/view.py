@@ -107,6 +107,7 @@ class _RecordingServer(ThreadingHTTPServer):
         self.address_family = socket.AF_INET6 if ":" in bind else socket.AF_INET
         self.routes = [f"/{n}/{quote(os.fsencode(path.name))}" for n, path in enumerate(paths)]  # any file name
         self.files = {unquote_to_bytes(route): path for route, path in zip(self.routes, paths)}
+        self.viewer_port: int | None = None  # the web viewer's page: the one origin allowed to read the recordings
         super().__init__((bind, port), _RecordingHandler)
 
     def server_bind(self) -> None:
@@ -129,7 +130,8 @@ class _RecordingServer(ThreadingHTTPServer):
 
 
 class _RecordingHandler(BaseHTTPRequestHandler):
-    """GET or HEAD of one served recording, readable from the viewer's page (another port: another origin)."""
+    """GET or HEAD of one served recording, readable from the viewer's page (another port: another origin) and
+    from no other web page: a page on another port that the browser has open gets no CORS header."""
 
     server: _RecordingServer
 
@@ -152,10 +154,21 @@ class _RecordingHandler(BaseHTTPRequestHandler):
             self.send_response(200)
             self.send_header("Content-Type", "application/octet-stream")
             self.send_header("Content-Length", str(os.fstat(file.fileno()).st_size))
-            self.send_header("Access-Control-Allow-Origin", "*")
+            origin = self.headers.get("Origin")
+            if origin is not None and self._from_viewer(origin):
+                self.send_header("Access-Control-Allow-Origin", origin)
+                self.send_header("Vary", "Origin")
             self.end_headers()
             if body:
                 shutil.copyfileobj(file, self.wfile)
+
+    def _from_viewer(self, origin: str) -> bool:
+        """Whether ``origin`` is the viewer's page, by any name of this machine (a tunnel's localhost too)."""
+        try:
+            parts = urlsplit(origin)
+            return parts.scheme == "http" and parts.port is not None and parts.port == self.server.viewer_port
+        except ValueError:  # a malformed Origin header
+            return False
 
     def log_message(self, format: str, *args: object) -> None:  # noqa: A002 (http.server's signature)
         """Quiet: the terminal shows rltab's own lines only."""
@@ -238,6 +251,7 @@ def serve_web(
         busy = "; --port 0 picks a free one" if "address already in use" in detail.lower() else ""
         raise ViewError(f"the Rerun web viewer did not start ({detail or 'no output'}): {' '.join(command)}{busy}")
     viewer.url, viewer.web_port = viewer_url(bind, port, urls), port
+    data.viewer_port = port
     return viewer
 
 
