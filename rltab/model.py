@@ -314,7 +314,12 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: str = "auto")
         if probe is not env:
             probe.close()
     cells = _cells(unwrapped, n_states)
-    if cells is not None:  # a map: its G cells are the goals; without one, holes and traps are no goals
+    declared = getattr(unwrapped, "goal_states", None)  # rltab/MDP-v0's goal array
+    if declared is not None:
+        goal = np.asarray(declared, dtype=bool).copy()
+        if goal.shape != (n_states,):
+            raise RltabError(f"{name}: goal_states has shape {goal.shape}; expected (S,) = ({n_states},) booleans")
+    elif cells is not None:  # a map: its G cells are the goals; without one, holes and traps are no goals
         goal = (cells == "G").ravel()
     else:
         goal = np.zeros(n_states, dtype=bool)

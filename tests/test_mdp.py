@@ -14,7 +14,7 @@ import rltab  # noqa: F401  (registers rltab/MDP-v0)
 from rltab.config import EnvConfig
 from rltab.envs import TabularMDP
 from rltab.envs.factory import make_model
-from rltab.errors import ConfigError
+from rltab.errors import ConfigError, RltabError
 from rltab.model import from_env
 from rltab.planning import (
     evaluate_policy_exact,
@@ -51,6 +51,29 @@ def test_inline_lists_and_npz_file_make_the_same_model(tmp_path):
         assert np.allclose(back_P[:, :2], P[:, :2]) and np.allclose(back_R[:2], R[:2])
         assert np.allclose(back_P[:, 2], np.eye(3)[2]) and np.allclose(back_R[2], 0)  # terminal: absorbing, 0
         assert model.terminated[model.next_states == 2].all() and not model.terminated[model.next_states != 2].any()
+
+
+def test_declared_goals_decide_success_and_other_terminal_states_are_failures(tmp_path):
+    """A chain 0 - 1 - 2 whose ends both end the episode: 2 pays 1 (the goal), 0 is a trap. Without ``goal`` every
+    terminal state counts as success, so a policy walking into the trap would succeed."""
+    P = np.array([np.eye(3)[[0, 0, 2]], np.eye(3)[[0, 2, 2]]])  # action 0 steps left, action 1 right (from 1)
+    R = np.zeros((2, 3, 3))
+    R[1, 1, 2] = 1.0
+    np.savez(tmp_path / "chain.npz", P=P, R=R, start=1, terminal=[0, 2], goal=[2])
+    declared = from_env(gym.make("rltab/MDP-v0", file=str(tmp_path / "chain.npz")))
+    assert declared.goal.tolist() == [False, False, True]
+    left, right = np.zeros(3, dtype=np.int64), np.ones(3, dtype=np.int64)
+    assert evaluate_policy_exact(declared, left, 10).success == 0.0  # into the trap
+    assert evaluate_policy_exact(declared, right, 10).success == 1.0
+    every_end = from_env(TabularMDP(P, R, start=1, terminal=[0, 2]))
+    assert every_end.goal.tolist() == [True, False, True]
+    assert evaluate_policy_exact(every_end, left, 10).success == 1.0
+    flags = from_env(TabularMDP(P, R, start=1, terminal=[0, 2], goal=[False, False, True]))
+    assert flags.goal.tolist() == [False, False, True]
+    odd = TabularMDP(P, R, start=1, terminal=[0, 2])
+    odd.goal_states = np.ones(2, dtype=bool)  # any env may declare its goals; this one miscounts its states
+    with pytest.raises(RltabError, match=r"goal_states has shape \(2,\); expected \(S,\) = \(3,\) booleans"):
+        from_env(odd)
 
 
 def test_to_arrays_round_trips_every_reward_shape():
@@ -101,6 +124,7 @@ BAD_ARRAYS = {
     "mask-values": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], mask=[[2], [1]]), "mask[0, 0] is 2.0"),
     "no-arrays": (dict(), "needs the arrays P (A, S, S) and R, or file: path/to/mdp.npz"),
     "time-limit": (dict(P=[[[1]]], R=[0], time_limit=0), "time_limit must be an integer >= 1, got 0"),
+    "goal": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[1], goal=[2]), "goal[0] is 2.0"),
 }
 
 
@@ -120,7 +144,7 @@ def test_bad_files_are_one_line(tmp_path):
     (tmp_path / "junk.npz").write_text("not a zip")
     cases = {
         "missing.npz": "no such file",
-        "extra.npz": "unknown arrays ['Q']; allowed: P, R, start, terminal, mask",
+        "extra.npz": "unknown arrays ['Q']; allowed: P, R, start, terminal, goal, mask",
         "no_r.npz": "needs arrays 'P' and 'R' (has ['P'])",
         "junk.npz": "not a readable .npz archive",
     }

@@ -2,11 +2,12 @@
 
 ``P`` has shape (A, S, S), each row ``P[a, s]`` a distribution over next states; ``R`` has shape (S,) (paid in a
 state whatever the action), (S, A) or (A, S, S) (paid per transition). Optional: a start distribution (or one
-start state; default state 0), terminal states (entering one ends the episode), a mask of allowed (state, action)
-pairs, a time limit and names for the actions. The env exposes the ``P`` table gymnasium's toy-text envs have,
+start state; default state 0), terminal states (entering one ends the episode), goal states (reaching one
+counts as success; by default every terminal state), a mask of allowed (state, action) pairs, a time limit and
+names for the actions. The env exposes the ``P`` table gymnasium's toy-text envs have,
 and its ``step`` samples from it, so ``rltab solve``, exact evaluation and both training engines work on it.
 Registered as ``rltab/MDP-v0``, whose kwargs take either ``file: path/to/mdp.npz`` (arrays ``P``, ``R``,
-optional ``start``, ``terminal``, ``mask``) or the arrays inline as nested lists.
+optional ``start``, ``terminal``, ``goal``, ``mask``) or the arrays inline as nested lists.
 
 A masked-out action is a no-op: the state stays, the reward is 0, and the rows of ``P`` for it are ignored
 (they may be all zeros). A terminal state may allow no action at all. ``info["action_mask"]`` reports the
@@ -24,7 +25,7 @@ from gymnasium import spaces
 from gymnasium.envs.toy_text.utils import categorical_sample
 
 ROW_TOLERANCE = 1e-9  # how far a row of P may sum from 1 (pymdptoolbox allows 1e-10 relative; files round)
-ARRAY_KEYS = ("P", "R", "start", "terminal", "mask")
+ARRAY_KEYS = ("P", "R", "start", "terminal", "goal", "mask")
 
 
 def _where(name: str, index: tuple[int, ...]) -> str:
@@ -56,7 +57,7 @@ def check_arrays(
     if P.ndim != 3 or P.shape[1] != P.shape[2] or 0 in P.shape:
         raise ValueError(f"P has shape {P.shape}; expected (A, S, S) with A, S >= 1")
     n_actions, n_states, _ = P.shape
-    ends = _terminal(terminal, n_states)
+    ends = states("terminal", terminal, n_states)
     mask_array = None
     if mask is not None:
         raw = _finite("mask", mask)
@@ -116,21 +117,21 @@ def _start(start: Any, n_states: int) -> np.ndarray:
     return array
 
 
-def _terminal(terminal: Any, n_states: int) -> np.ndarray:
-    """Terminal states from None, a list of state indices, or booleans of shape (S,)."""
+def states(name: str, value: Any, n_states: int) -> np.ndarray:
+    """A set of states (``terminal``, ``goal``) as (S,) booleans, from None, state indices or S booleans."""
     flags = np.zeros(n_states, dtype=bool)
-    if terminal is None:
+    if value is None:
         return flags
-    if np.asarray(terminal).dtype == bool:
-        if np.shape(terminal) != (n_states,):
-            raise ValueError(f"terminal as booleans has shape {np.shape(terminal)}; expected (S,) = ({n_states},)")
-        return np.asarray(terminal, dtype=bool).copy()
-    indices = _finite("terminal", terminal).reshape(-1)
+    if np.asarray(value).dtype == bool:
+        if np.shape(value) != (n_states,):
+            raise ValueError(f"{name} as booleans has shape {np.shape(value)}; expected (S,) = ({n_states},)")
+        return np.asarray(value, dtype=bool).copy()
+    indices = _finite(name, value).reshape(-1)
     bad = np.flatnonzero((indices != np.round(indices)) | (indices < 0) | (indices >= n_states))
     if len(bad):
         raise ValueError(
-            f"terminal must list states in 0..{n_states - 1} (or be booleans of shape (S,)); "
-            f"terminal[{int(bad[0])}] is {float(indices[bad[0]])!r}"
+            f"{name} must list states in 0..{n_states - 1} (or be booleans of shape (S,)); "
+            f"{name}[{int(bad[0])}] is {float(indices[bad[0]])!r}"
         )
     flags[indices.astype(np.int64)] = True
     return flags
@@ -168,6 +169,7 @@ class TabularMDP(gym.Env):
         terminal: Any = None,
         mask: Any = None,
         time_limit: int | None = None,
+        goal: Any = None,
         file: str | None = None,
         action_names: list[str] | None = None,
         render_mode: str | None = None,
@@ -179,6 +181,7 @@ class TabularMDP(gym.Env):
             P, R = arrays["P"], arrays["R"]
             start = arrays.get("start", start)
             terminal = arrays.get("terminal", terminal)
+            goal = arrays.get("goal", goal)
             mask = arrays.get("mask", mask)
         if P is None or R is None:
             raise ValueError("needs the arrays P (A, S, S) and R, or file: path/to/mdp.npz")
@@ -190,6 +193,8 @@ class TabularMDP(gym.Env):
             P, R, start, terminal, mask
         )
         n_actions, n_states, _ = probs.shape
+        # what counts as success (rltab.model reads it): the given states, else every terminal state
+        self.goal_states = None if goal is None else states("goal", goal, n_states)
         if action_names is not None and (
             len(action_names) != n_actions or not all(isinstance(n, str) and n for n in action_names)
         ):
