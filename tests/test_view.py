@@ -91,10 +91,14 @@ def test_view_serves_the_web_viewer_on_loopback_without_a_display(solve_run: Pat
         with urllib.request.urlopen(request, timeout=30) as response:
             assert response.headers["Access-Control-Allow-Origin"] == viewer  # the page is another origin
             assert response.read() == (solve_run / "recording.rrd").read_bytes()
-        for stranger in ("http://example.com", f"http://127.0.0.1:{page.port + 1}", "null", "http://[bad"):
+        strangers = ("http://example.com", f"http://example.com:{page.port}", f"http://127.0.0.1:{page.port + 1}")
+        for stranger in (*strangers, "null", "http://[bad"):  # another page, even on the viewer's port number
             request = urllib.request.Request(data[0].geturl(), headers={"Origin": stranger})
-            with urllib.request.urlopen(request, timeout=30) as response:  # another page may not read it
-                assert "Access-Control-Allow-Origin" not in response.headers
+            with urllib.request.urlopen(request, timeout=30) as response:
+                assert "Access-Control-Allow-Origin" not in response.headers and response.headers["Vary"] == "Origin"
+        rebound = urllib.request.Request(data[0].geturl(), headers={"Host": f"attacker.example:{data[0].port}"})
+        with pytest.raises(urllib.error.HTTPError, match="403"):  # a site whose name was rebound to 127.0.0.1
+            urllib.request.urlopen(rebound, timeout=30)
         for other in ("/", "/0/summary.json", "/0/../summary.json", "/2/recording.rrd"):  # only what was given
             with pytest.raises(urllib.error.HTTPError, match="404"):
                 _get(f"http://127.0.0.1:{data[0].port}{other}")

@@ -9,6 +9,7 @@ several recordings of the one ``rltab`` application, so one layout shows each in
 from __future__ import annotations
 
 import errno
+import ipaddress
 import os
 import re
 import shutil
@@ -108,6 +109,7 @@ class _RecordingServer(ThreadingHTTPServer):
         self.routes = [f"/{n}/{quote(os.fsencode(path.name))}" for n, path in enumerate(paths)]  # any file name
         self.files = {unquote_to_bytes(route): path for route, path in zip(self.routes, paths)}
         self.viewer_port: int | None = None  # the web viewer's page: the one origin allowed to read the recordings
+        self.loopback_only = _is_loopback(bind)  # then a request must name this machine (no DNS rebinding)
         super().__init__((bind, port), _RecordingHandler)
 
     def server_bind(self) -> None:
@@ -129,9 +131,21 @@ class _RecordingServer(ThreadingHTTPServer):
             super().handle_error(request, client_address)
 
 
+def _is_loopback(host: str | None) -> bool:
+    """Whether ``host`` (a name or an address, IPv6 with or without brackets) is this machine's loopback."""
+    host = (host or "").strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 class _RecordingHandler(BaseHTTPRequestHandler):
     """GET or HEAD of one served recording, readable from the viewer's page (another port: another origin) and
-    from no other web page: a page on another port that the browser has open gets no CORS header."""
+    from no other web page: another page the browser has open gets no CORS header. Served on loopback, a request
+    must name this machine as its host, so a site that rebinds its name to 127.0.0.1 gets nothing."""
 
     server: _RecordingServer
 
@@ -142,6 +156,9 @@ class _RecordingHandler(BaseHTTPRequestHandler):
         self._send(body=False)
 
     def _send(self, body: bool) -> None:
+        if self.server.loopback_only and not _is_loopback(self._host()):
+            self.send_error(403)
+            return
         path = self.server.files.get(unquote_to_bytes(urlsplit(self.path).path))
         try:
             file = path.open("rb") if path else None
@@ -157,18 +174,29 @@ class _RecordingHandler(BaseHTTPRequestHandler):
             origin = self.headers.get("Origin")
             if origin is not None and self._from_viewer(origin):
                 self.send_header("Access-Control-Allow-Origin", origin)
-                self.send_header("Vary", "Origin")
+            self.send_header("Vary", "Origin")
             self.end_headers()
             if body:
                 shutil.copyfileobj(file, self.wfile)
 
+    def _host(self) -> str | None:
+        """The host name or address the request was sent to (its Host header, without the port)."""
+        try:
+            return urlsplit(f"//{self.headers.get('Host', '')}").hostname
+        except ValueError:  # a malformed Host header
+            return None
+
     def _from_viewer(self, origin: str) -> bool:
-        """Whether ``origin`` is the viewer's page, by any name of this machine (a tunnel's localhost too)."""
+        """Whether ``origin`` is the viewer's page: its port, on this machine's loopback (a tunnel's localhost
+        too) or on the host this request was sent to (a viewer served on another address)."""
         try:
             parts = urlsplit(origin)
-            return parts.scheme == "http" and parts.port is not None and parts.port == self.server.viewer_port
+            port, host = parts.port, parts.hostname
         except ValueError:  # a malformed Origin header
             return False
+        if parts.scheme != "http" or port is None or port != self.server.viewer_port:
+            return False
+        return _is_loopback(host) or (host is not None and host == self._host())
 
     def log_message(self, format: str, *args: object) -> None:  # noqa: A002 (http.server's signature)
         """Quiet: the terminal shows rltab's own lines only."""
