@@ -50,7 +50,7 @@ def sample_policy(
 ) -> Sampled:
     """Run ``episodes`` greedy episodes: the fraction that succeeded, the mean return and the mean length.
 
-    Success is reaching a ``goal`` state; without goals (an env without a model), an episode succeeds when it
+    Success is entering a ``goal`` state (starting in one does not count, as in the exact figures); without goals (an env without a model), an episode succeeds when it
     ends by termination with a positive last reward larger than every reward before it (MiniGrid's success, a won
     Blackjack hand; not CartPole's fall, rewarded like every other step). With an
     ``index``, observations are turned into the policy's rows; one never seen acts as on an all-zero row of Q
@@ -80,7 +80,7 @@ def _env_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episode:
     """One greedy episode through ``env.step``: (reached a goal, return, length)."""
 
     def episode(state: int) -> tuple[bool, float, int]:
-        reached, done, total, length = goal[state], False, 0.0, 0
+        reached, done, total, length = False, False, 0.0, 0  # entering a goal counts, as in the exact figures
         while not done:
             state, reward, terminated, truncated, _ = env.step(actions[state])
             total += float(reward)
@@ -129,7 +129,7 @@ def _table_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episod
 
     def episode(state: int) -> tuple[bool, float, int]:
         random = base.np_random.random  # reset(seed=...) replaces the generator
-        reached, total, length = goal[state], 0.0, 0
+        reached, total, length = False, 0.0, 0  # entering a goal counts, as in the exact figures
         for _ in range(horizon):
             cumulative, results = outcomes[state]
             u = random()

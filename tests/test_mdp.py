@@ -15,6 +15,7 @@ from rltab.config import EnvConfig
 from rltab.envs import TabularMDP
 from rltab.envs.factory import make_model
 from rltab.errors import ConfigError, RltabError
+from rltab.evaluation import sample_policy
 from rltab.model import from_env
 from rltab.planning import (
     evaluate_policy_exact,
@@ -70,6 +71,11 @@ def test_declared_goals_decide_success_and_other_terminal_states_are_failures(tm
     assert evaluate_policy_exact(every_end, left, 10).success == 1.0
     flags = from_env(TabularMDP(P, R, start=1, terminal=[0, 2], goal=[False, False, True]))
     assert flags.goal.tolist() == [False, False, True]
+    starts_there = TabularMDP(P, R, start=1, terminal=[0, 2], goal=[1], time_limit=5)
+    for step_by_step in (starts_there, gym.wrappers.TimeLimit(starts_there, 5)):  # the P table's draws and step's
+        sampled = sample_policy(step_by_step, right, starts_there.goal_states, 20, rng_seed=0)
+        assert sampled.success_rate == 0.0  # starting in a goal is no success, exactly as in the exact figures
+    assert evaluate_policy_exact(from_env(starts_there), right, 5).success == 0.0
     odd = TabularMDP(P, R, start=1, terminal=[0, 2])
     odd.goal_states = np.ones(2, dtype=bool)  # any env may declare its goals; this one miscounts its states
     with pytest.raises(RltabError, match=r"goal_states has shape \(2,\); expected \(S,\) = \(3,\) booleans"):
@@ -125,6 +131,10 @@ BAD_ARRAYS = {
     "no-arrays": (dict(), "needs the arrays P (A, S, S) and R, or file: path/to/mdp.npz"),
     "time-limit": (dict(P=[[[1]]], R=[0], time_limit=0), "time_limit must be an integer >= 1, got 0"),
     "goal": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[1], goal=[2]), "goal[0] is 2.0"),
+    "goal-as-0/1": (  # S flags as integers read as indices would make state 0 a goal
+        dict(P=[[[1, 0, 0], [0, 1, 0], [0, 0, 1]]], R=[0, 0, 1], terminal=[2], goal=[0, 0, 1]),
+        "goal lists state 0 more than once; to give S flags, use true/false",
+    ),
 }
 
 
@@ -157,6 +167,9 @@ def test_bad_files_are_one_line(tmp_path):
         assert message in str(info.value) and "\n" not in str(info.value)
     with pytest.raises(ConfigError, match="give either file or the arrays P and R, not both"):
         make_model(EnvConfig(id="rltab/MDP-v0", kwargs={"file": "x.npz", "P": [[[1]]], "R": [0]}), "mdp.yaml")
+    np.savez(tmp_path / "goal.npz", P=np.ones((1, 1, 1)), R=np.zeros(1), terminal=[0], goal=[0])
+    with pytest.raises(ConfigError, match=r"give goal either in .*goal.npz or inline, not both"):  # not one ignored
+        make_model(EnvConfig(id="rltab/MDP-v0", kwargs={"file": str(tmp_path / "goal.npz"), "goal": []}), "m.yaml")
 
 
 # --- action masks ------------------------------------------------------------------------------------------

@@ -173,6 +173,20 @@ def test_a_solve_sweep_config_is_pointed_at_rltab_solve(tmp_path, capsys):
     assert not (tmp_path / "never").exists()
 
 
+def test_a_grid_of_envs_with_and_without_goals_is_refused(tmp_path, capsys):
+    """exact_success would exist for some points only (the run once crashed after training them all)."""
+    path = tmp_path / "mixed.yaml"
+    mdp = "P: [[[1, 0, 0], [1, 0, 0], [0, 0, 1]], [[1, 0, 0], [0, 0, 1], [0, 0, 1]]], R: [0, 0, 1], start: 1"
+    path.write_text(
+        f"env: {{id: rltab/MDP-v0, kwargs: {{{mdp}, terminal: [0, 2], time_limit: 10}}}}\ntrain: {{episodes: 20}}\n"
+    )
+    out = tmp_path / "never"
+    assert main(["sweep", str(path), "--seeds", "2", "--grid", "env.kwargs.goal=[2],[]", "--out", str(out)]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "sweep.grid: its points mix envs with goal states and envs without" in error
+    assert not out.exists()
+
+
 def test_a_refused_grid_point_is_named(tmp_path):
     with pytest.raises(ConfigError, match=r"grid point algo.name=sarsa, algo.learning_rate=2") as caught:
         run_sweep(FROZEN, SMALL, 2, str(tmp_path / "x"), grid_options=["algo.name=sarsa", "algo.learning_rate=2"])
@@ -277,6 +291,18 @@ def test_the_table_fits_a_terminal_and_names_the_metrics_it_leaves_out(study, ca
     assert lines[-1] == f"(more in results.csv and summary.json: {', '.join(list(summary['metrics'])[len(shown) :])})"
     print_table(summary, summary["grid"])  # a pipe or a file: every metric
     assert capsys.readouterr().out.splitlines()[3].split()[2:] == list(summary["metrics"])
+
+
+def test_the_table_sorts_a_mean_of_zero_as_a_number(study, capsys):
+    from rltab.runner.sweep import print_table
+
+    summary = json.loads((study / "summary.json").read_text())
+    for point, mean in zip(summary["points"], [-1.0, 0.0, -2.0, None]):  # returns never above 0; one missing
+        point["metrics"][summary["metric"]]["mean"] = mean
+    print_table(summary, summary["grid"])
+    rows = capsys.readouterr().out.splitlines()[4:]
+    labels = [point["values"] for point in summary["points"]]
+    assert [row.split()[:2] for row in rows] == [[str(v) for v in labels[i].values()] for i in (1, 0, 2, 3)]
 
 
 def test_the_table_is_sorted_by_the_primary_metric(tmp_path, capsys):

@@ -133,6 +133,10 @@ def states(name: str, value: Any, n_states: int) -> np.ndarray:
             f"{name} must list states in 0..{n_states - 1} (or be booleans of shape (S,)); "
             f"{name}[{int(bad[0])}] is {float(indices[bad[0]])!r}"
         )
+    unique, counts = np.unique(indices, return_counts=True)
+    if (counts > 1).any():
+        twice = int(unique[np.argmax(counts > 1)])
+        raise ValueError(f"{name} lists state {twice} more than once; to give S flags, use true/false")
     flags[indices.astype(np.int64)] = True
     return flags
 
@@ -178,11 +182,12 @@ class TabularMDP(gym.Env):
             if P is not None or R is not None:
                 raise ValueError("give either file or the arrays P and R, not both")
             arrays = load_npz(file)
+            inline = {"start": start, "terminal": terminal, "goal": goal, "mask": mask}
+            twice = [key for key, value in inline.items() if value is not None and key in arrays]
+            if twice:
+                raise ValueError(f"give {twice[0]} either in {file} or inline, not both")
             P, R = arrays["P"], arrays["R"]
-            start = arrays.get("start", start)
-            terminal = arrays.get("terminal", terminal)
-            goal = arrays.get("goal", goal)
-            mask = arrays.get("mask", mask)
+            start, terminal, goal, mask = (arrays.get(key, value) for key, value in inline.items())
         if P is None or R is None:
             raise ValueError("needs the arrays P (A, S, S) and R, or file: path/to/mdp.npz")
         if time_limit is not None and (type(time_limit) is not int or time_limit < 1):

@@ -99,6 +99,10 @@ def plan(
             Job(index, values, config.to_dict(), tuple(range(first, first + n_seeds)), engine, every, config_path)
         )
     goals = all(has_goals for _, has_goals in probes.values())
+    if not goals and any(has_goals for _, has_goals in probes.values()):
+        raise ConfigError(
+            config_path, "sweep.grid", "its points mix envs with goal states and envs without; sweep them apart"
+        )
     primary = metric or base.sweep.metric or ("exact_success" if goals else "exact_return")
     if primary == "exact_success" and not goals:
         raise ConfigError(config_path, "sweep.metric", "exact_success needs an env with goal states; use exact_return")
@@ -341,13 +345,18 @@ def _short(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.4g}"
 
 
+def _or_lowest(mean: float | None) -> float:
+    """A metric's mean for sorting, a missing one (no seed finished it) last."""
+    return -np.inf if mean is None else mean
+
+
 def print_table(summary: dict[str, Any], grid: dict[str, list[Any]], width: int | None = None) -> None:
     """The points as a table sorted by the primary metric (best first): mean [95% interval] per metric, the
     primary one first. ``width`` (a terminal's): the metrics after the primary one that do not fit are left out
     and named below the table (all of them are in results.csv and summary.json)."""
     primary = summary["metric"]
     metrics = [primary, *(m for m in summary["metrics"] if m != primary)]
-    points = sorted(summary["points"], key=lambda p: -(p["metrics"][primary]["mean"] or -np.inf))
+    points = sorted(summary["points"], key=lambda p: -_or_lowest(p["metrics"][primary]["mean"]))
     header = [*grid, *metrics]
     rows = []
     for p in points:
