@@ -379,7 +379,7 @@ def print_table(summary: dict[str, Any], grid: dict[str, list[Any]], width: int 
     first = summary["points"][0]
     best = first["optimal_success_rate"] if primary == "exact_success" else first["optimal_return"]
     print(f"=== {summary['name']}: {len(points)} point(s) × {summary['seeds_per_point']} seeds ===")
-    print(f"Sorted by {primary} ({summary['metrics'][primary]}); mean [{summary['ci']}]")
+    print(f"Sorted by {primary} ({summary['metrics'][primary]}); mean [95% interval over seeds]")
     if primary.startswith("exact"):
         print(f"Best possible within {first['horizon']} steps: {_short(best)}")
     for line in (header, *rows):
