@@ -339,25 +339,26 @@ def parse_yaml(text: str) -> Any:
         loader.dispose()
 
 
-def _members(annotation: Any) -> list[Any]:
-    """The types an annotation allows, constraints peeled off: ``Annotated[int, Meta(ge=1)] | None`` is
-    ``[int, NoneType]``."""
-    while typing.get_origin(annotation) is Annotated:
-        annotation = typing.get_args(annotation)[0]
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
-        return [member for arg in typing.get_args(annotation) for member in _members(arg)]
-    return [annotation]
-
-
-def _metas(annotation: Any) -> list[Meta]:
-    """The msgspec constraints on an annotation and on its union's members."""
+def _unpacked(annotation: Any) -> tuple[list[Any], list[Meta]]:
+    """The types an annotation allows and the msgspec constraints on them, peeled apart:
+    ``Annotated[int, Meta(ge=1)] | None`` is ``([int, NoneType], [Meta(ge=1)])``."""
     metas: list[Meta] = []
     while typing.get_origin(annotation) is Annotated:
         annotation, *extras = typing.get_args(annotation)
         metas += [extra for extra in extras if isinstance(extra, Meta)]
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
-        metas += [meta for arg in typing.get_args(annotation) for meta in _metas(arg)]
-    return metas
+    if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
+        return [annotation], metas
+    members: list[Any] = []
+    for arg in typing.get_args(annotation):
+        inner, inner_metas = _unpacked(arg)
+        members += inner
+        metas += inner_metas
+    return members, metas
+
+
+def _members(annotation: Any) -> list[Any]:
+    """The types an annotation allows, constraints peeled off."""
+    return _unpacked(annotation)[0]
 
 
 def _section_of(annotation: Any) -> type[_Section] | None:
@@ -487,16 +488,16 @@ def _number(value: float) -> str:
     return f"{value:_}" if isinstance(value, int) else f"{value:g}"
 
 
-def _one_of(values: Sequence[Any]) -> str:
-    """``'a', 'b' or 'c'``."""
-    names = [repr(value) for value in values]
+def _one_of(names: Sequence[str]) -> str:
+    """``a, b or c``."""
     return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
 
 
 def _allowed(annotation: Any) -> str:
     """What a key accepts, read off its schema type: ``a number in (0, 1]``, ``an integer >= 1``, ``'a' or 'b'``."""
-    members = [member for member in _members(annotation) if member not in (type(None), UnsetType)]
-    literals = [value for member in members if typing.get_origin(member) is Literal for value in member.__args__]
+    members, metas = _unpacked(annotation)
+    members = [member for member in members if member not in (type(None), UnsetType)]
+    literals = [repr(value) for member in members if typing.get_origin(member) is Literal for value in member.__args__]
     if literals:
         return _one_of(literals)
     section = _section_of(annotation)
@@ -504,7 +505,6 @@ def _allowed(annotation: Any) -> str:
         return f"a mapping with keys {', '.join(_fields(section))}"
     if _is_mapping(annotation):
         return "a mapping"
-    metas = _metas(annotation)
     if any(member is list or typing.get_origin(member) is list for member in members):
         return "a list"
     kinds = ["true or false"] if bool in members else []
@@ -512,7 +512,7 @@ def _allowed(annotation: Any) -> str:
     if str in members:
         kinds.append("a non-empty string" if any(meta.min_length for meta in metas) else "a string")
     if len(kinds) != 1 or kinds[0] not in ("a number", "an integer"):
-        return ", ".join(kinds[:-1]) + f" or {kinds[-1]}" if len(kinds) > 1 else (kinds or ["a value"])[0]
+        return _one_of(kinds) if kinds else "a value"
     kind = kinds[0]
     low = high = None
     for meta in metas:

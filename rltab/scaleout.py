@@ -184,15 +184,16 @@ def run_pieces(
                 submitted.append(group[-1])
             groups.append(group)
         owner = {future: index for index, group in enumerate(groups) for future in group}
-        left, completed = [len(group) for group in groups], 0
+        left = [len(group) for group in groups]
+        merged: dict[int, R] = {}
         for future in as_completed(owner):
             future.result()  # a failed piece stops the map here
             index = owner[future]
             left[index] -= 1
             if left[index] == 0:
-                completed += 1
+                merged[index] = merge([f.result() for f in groups[index]])
                 if report is not None:
-                    report(merge([f.result() for f in groups[index]]), completed, len(groups))
+                    report(merged[index], len(merged), len(groups))
     except KeyboardInterrupt:
         with signals.deferred():  # a second signal waits until the cancelling is done
             kept = set(stop(submitted))
@@ -200,7 +201,7 @@ def run_pieces(
     except BaseException:
         stop(submitted)
         raise
-    return [merge([future.result() for future in group]) for group in groups]
+    return [merged[index] for index in range(len(groups))]
 
 
 def chunked_map(
