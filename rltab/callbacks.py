@@ -18,7 +18,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter
 
-from rltab import planning
+from rltab import planning, signals
 from rltab.evaluation import sample_policy, with_horizon
 from rltab.model import TabularModel
 from rltab.spaces import StateIndex
@@ -129,10 +129,9 @@ class RerunCallback(BaseCallback):
         return self.path.with_name(f"{self.path.stem}-{self._runs}{self.path.suffix}")
 
     def _hand_over(self, final: bool = False) -> int:
-        """Give the writer thread the episodes finished since the last call (whole blocks of ``curve_every``; with
-        ``final`` also the last partial one) and, when there are new episodes, a copy of the Q-tables. The training
-        thread only slices and copies; the writer computes the curve points and the snapshot's curves. Returns the
-        number of episodes finished so far."""
+        """Queue the episodes finished since the last call (whole blocks of ``curve_every``; with ``final`` also
+        the last partial one) and, when there are new episodes, a copy of the Q-tables. Returns the number of
+        episodes finished so far."""
         history = self.model.episode_history
         count = len(history)
         if count < self._read:  # the history was reset
@@ -146,15 +145,15 @@ class RerunCallback(BaseCallback):
             self._read = end
         q_tables = self.model.q_tables.copy() if count != self._last_snapshot else None
         self._last_snapshot = count
-        self.recorder.defer(self._record, start, recent, count, q_tables, final)
+        self._record(start, recent, count, q_tables, final)
         return count
 
     def _record(
         self, start: int, recent: dict[str, np.ndarray], episode: int, q_tables: np.ndarray | None, final: bool
     ) -> None:
-        """On the writer thread: queue the new episodes and the snapshot of ``q_tables`` at ``episode``; they are
-        recorded together every ``EXACT_BATCH`` snapshots (fewer for large tables), every ``flush_seconds`` and at
-        the end (what one batch costs hardly depends on its size)."""
+        """Queue the new episodes and the snapshot of ``q_tables`` at ``episode``; they are recorded together every
+        ``EXACT_BATCH`` snapshots (fewer for large tables), every ``flush_seconds`` and at the end (what one batch
+        costs hardly depends on its size), whole: a Ctrl-C waits for the batch."""
         if recent:
             if self._curves:  # a history reset starts a new run of blocks: the earlier one ends here
                 first, values = self._curves[-1]
@@ -166,7 +165,8 @@ class RerunCallback(BaseCallback):
         queued = len(self._pending)
         full = queued >= EXACT_BATCH or (queued and queued * self._pending[0][1].nbytes >= BATCH_BYTES)
         if final or full or time.monotonic() - self._last_exact >= self.recorder.flush_seconds:
-            self._evaluate_pending()
+            with signals.held():
+                self._evaluate_pending()
 
     def _log_curves(self) -> None:
         """The queued episodes' curve points: means over blocks of ``curve_every``, each at its block's last
@@ -235,9 +235,6 @@ class RerunCallback(BaseCallback):
         self._read = len(self.model.episode_history)
         self._next_snapshot = (self._read // self.every + 1) * self.every
         self._last_snapshot = None
-        self.recorder.defer(self._start_batch)
-
-    def _start_batch(self) -> None:
         self._pending, self._curves = [], []
         self._last_exact = time.monotonic()
 

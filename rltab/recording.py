@@ -2,10 +2,11 @@
 
 A recording holds the map (cell types), the resolved config, and either the sweeps of an exact solve or the
 snapshots and curves of a training run next to the exact baseline, plus a default blueprint that lays the views
-out. Per-snapshot data and curves are buffered and sent in columns (one ``send_columns`` per entity and flush),
-and everything that talks to the SDK runs in order on one writer thread, so recording costs little next to
-training (the compiled engine trains without the GIL meanwhile). Every exit path closes the stream, which waits
-for the writer and writes the file's footer.
+out. Per-snapshot data and curves are buffered and sent in columns (one ``send_columns`` per entity and flush, at
+most every ``flush_seconds``), so recording costs little next to training. The SDK is called on the caller's
+thread: its calls are Python until the Arrow data is built, so a second Python thread only waits for the GIL
+while training runs, and every GIL hand-over between the two CPUs slows both. Every exit path closes the stream,
+which writes the file's footer.
 
 Entity paths
     ``map`` (annotation context: the legend of cell types), ``map/cells`` (cell types), ``map/markers`` (outlines
@@ -25,12 +26,11 @@ from __future__ import annotations
 
 import atexit
 import math
-import queue
 import threading
 import time
 import uuid
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -40,7 +40,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import yaml
 
-from rltab import planning
+from rltab import planning, signals
 from rltab.blueprint import (
     COLORMAP,
     TEXT_STYLE,
@@ -75,7 +75,7 @@ DENSE_SWEEPS = 200  # solve: the value heat map of every sweep up to this one, t
 SWEEP_VALUE_BUDGET = 4_000_000  # solve: at most this many logged values (frames x states) in the heat maps
 FLUSH_SECONDS = 2.0  # train: send buffered snapshots and curves at least this often (0.5 s with a live viewer)
 FLUSH_BYTES = 32 * 2**20  # ... or when this much is buffered
-FLUSH_SNAPSHOTS = 256  # ... or this many snapshots (the writer thread sends them while training goes on)
+FLUSH_SNAPSHOTS = 256  # ... or this many snapshots
 FLUSH_TIMEOUT = 10.0  # seconds to wait for the sinks when closing
 DISCONNECT_TIMEOUT = 5.0  # ... and then for Rerun to close them (it never returns once a file sink failed to write)
 
@@ -249,8 +249,6 @@ class RunRecorder:
 
     Use the constructors ``for_solve`` and ``for_train``, and always ``close()`` (or use it as a context manager;
     an unclosed recorder is closed at interpreter exit). Training data is buffered: ``flush()`` sends it now.
-    Everything that talks to the SDK runs in order on the recorder's writer thread (``defer`` queues more work
-    there); ``close()`` waits for it and raises a failure of that work again.
     """
 
     def __init__(
@@ -289,8 +287,6 @@ class RunRecorder:
         self._pending_snapshots: list[tuple[int, np.ndarray]] = []
         self._pending_bytes = 0
         self._last_flush = time.monotonic()
-        self._flush_queued = False
-        self._lock = threading.RLock()  # the buffers are filled from the caller's thread and the writer's
         self._fast_tensors = True
         self._fast_scalars = True
         self._sweep_frames: list[tuple[int, np.ndarray]] = []
@@ -319,19 +315,12 @@ class RunRecorder:
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tasks: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...]] | None] = queue.SimpleQueue()
-        self._error: BaseException | None = None
-        # A daemon thread: an unclosed recorder must not hold up interpreter exit (its atexit close still joins it).
-        self._writer = threading.Thread(target=self._write, name="rltab-rerun", daemon=True)
-        self._writer.start()
         atexit.register(self.close)
         try:
-            if spawn:  # starting a viewer may warn: do it here, where the caller sees the warning
+            with signals.held():  # a Ctrl-C waits until the file's header is whole
                 self._open_sinks(spawn)
-            else:
-                self.defer(self._open_sinks, spawn)
-            self.defer(self.rec.send_recording_name, f"{kind}: {self.name}")
-            self.defer(self._log_static, config)
+                self.rec.send_recording_name(f"{kind}: {self.name}")
+                self._log_static(config)
         except BaseException:
             self.close()
             raise
@@ -366,39 +355,6 @@ class RunRecorder:
         )
 
     # ----------------------------------------------------------------------------------------------- setup
-
-    def defer(self, fn: Callable[..., Any], *args: Any) -> None:
-        """Run ``fn(*args)`` on the recorder's writer thread, after everything handed to it before.
-
-        ``RerunCallback`` computes its curves and snapshots there, so the training thread only copies the data.
-        ``close`` waits for all of it; an error is raised again by the next call or by ``close``.
-        """
-        self._raise_error()
-        if self._writer.is_alive() and threading.current_thread() is not self._writer:
-            self._tasks.put((fn, args))
-        else:  # the writer itself, or after close: run it here, in order
-            fn(*args)
-
-    def _write(self) -> None:
-        """The writer thread: run the deferred calls in order until ``close`` sends None; keep the first error."""
-        while (task := self._tasks.get()) is not None:
-            fn, args = task
-            try:
-                fn(*args)
-            except BaseException as exc:  # raised again on the caller's thread
-                self._error = self._error or exc
-
-    def _raise_error(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
-
-    def _wait(self) -> None:
-        """Wait for the writer thread to finish everything handed to it; re-raise the first error."""
-        if self._writer.is_alive():
-            self._tasks.put(None)
-            self._writer.join()
-        self._raise_error()
 
     def _open_sinks(self, spawn: bool) -> None:
         blueprint = self._solve_blueprint() if self.kind == "solve" else self._train_blueprint()
@@ -699,9 +655,6 @@ class RunRecorder:
 
     def log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         """The final values heat map, the policy's arrows, Q(s, a) and the summary text."""
-        self.defer(self._log_solution, solution, dict(summary))
-
-    def _log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
         self._flush_sweeps(solution.values, solution.iterations)
         self.rec.set_time("iteration", sequence=int(solution.iterations))
         arrows = self._arrows(solution.policy, None)
@@ -709,7 +662,7 @@ class RunRecorder:
             self.rec.log("solve/policy", arrows)
         q_values = np.asarray(solution.q_values)
         self.rec.log("solve/q_values", rr.Tensor(q_values, dim_names=self._q_dims, value_range=self._range(q_values)))
-        self._log_summary(summary)
+        self.log_summary(summary)
 
     # ----------------------------------------------------------------------------------------------- train
 
@@ -734,9 +687,8 @@ class RunRecorder:
             raise ValueError(
                 f"q_tables has shape {q.shape[1:]}; expected ({self.n_tables}, {self.n_states}, {self.n_actions})"
             )
-        with self._lock:
-            self._pending_snapshots.extend(zip(episodes.tolist(), q))
-            self._pending_bytes += q.nbytes
+        self._pending_snapshots.extend(zip(episodes.tolist(), q))
+        self._pending_bytes += q.nbytes
         self._maybe_flush()
 
     def log_curves(
@@ -750,17 +702,16 @@ class RunRecorder:
         for name, values in arrays.items():
             if values.shape != episodes.shape:
                 raise ValueError(f"curve {name!r}: {values.size} values for {episodes.size} episodes")
-        with self._lock:
-            for name, values in arrays.items():
-                keep = np.isfinite(values)
-                if keep.all():
-                    self._buffer_series(f"curves/{name}", "episode", episodes, values, name)
-                elif keep.any():
-                    self._buffer_series(f"curves/{name}", "episode", episodes[keep], values[keep], name)
-            if self._baseline_success is not None and ("eval_success" in curves or "exact_success" in curves):
-                ends = np.unique(episodes[[0, -1]])
-                values = np.full(ends.size, self._baseline_success)
-                self._buffer_series("curves/baseline_success", "episode", ends, values, "baseline_success")
+        for name, values in arrays.items():
+            keep = np.isfinite(values)
+            if keep.all():
+                self._buffer_series(f"curves/{name}", "episode", episodes, values, name)
+            elif keep.any():
+                self._buffer_series(f"curves/{name}", "episode", episodes[keep], values[keep], name)
+        if self._baseline_success is not None and ("eval_success" in curves or "exact_success" in curves):
+            ends = np.unique(episodes[[0, -1]])
+            values = np.full(ends.size, self._baseline_success)
+            self._buffer_series("curves/baseline_success", "episode", ends, values, "baseline_success")
         self._maybe_flush()
 
     def log_scalars(self, step: int, scalars: Mapping[str, float], prefix: str = "logs") -> None:
@@ -770,8 +721,7 @@ class RunRecorder:
             if math.isfinite(value):
                 parts = [rr.escape_entity_path_part(p) for p in str(key).split("/") if p]
                 path = "/".join([prefix, *parts])
-                with self._lock:
-                    self._buffer_series(path, "step", np.array([int(step)]), np.array([value]), str(key), False)
+                self._buffer_series(path, "step", np.array([int(step)]), np.array([value]), str(key), False)
         self._maybe_flush()
 
     def _buffer_series(
@@ -790,35 +740,27 @@ class RunRecorder:
 
     def log_summary(self, summary: Mapping[str, Any]) -> None:
         """The final summary as a markdown table (static: shown at every time)."""
-        self.defer(self._log_summary, dict(summary))
-
-    def _log_summary(self, summary: Mapping[str, Any]) -> None:
         text = summary_markdown(summary, f"Summary: {self.name}")
         self.rec.log("summary", rr.TextDocument(text, media_type="text/markdown"), static=True)
 
     def _maybe_flush(self) -> None:
-        with self._lock:
-            due = not self._flush_queued and (
-                self._pending_bytes >= FLUSH_BYTES
-                or len(self._pending_snapshots) >= FLUSH_SNAPSHOTS
-                or time.monotonic() - self._last_flush >= self.flush_seconds
-            )
-            self._flush_queued |= due
-        if due:
-            self.defer(self._send)
+        if (
+            self._pending_bytes >= FLUSH_BYTES
+            or len(self._pending_snapshots) >= FLUSH_SNAPSHOTS
+            or time.monotonic() - self._last_flush >= self.flush_seconds
+        ):
+            self.flush()
 
     def flush(self) -> None:
-        """Send the buffered snapshots and curves: on the writer thread, after everything handed to it before."""
-        with self._lock:
-            self._flush_queued = True
-        self.defer(self._send)
+        """Send the buffered snapshots and curves in columns, one ``send_columns`` per entity; a Ctrl-C waits until
+        they are sent."""
+        with signals.held():
+            self._send()
 
     def _send(self) -> None:
-        """The writer's side of ``flush``: the buffers in columns, one ``send_columns`` per entity."""
-        with self._lock:
-            snapshots, self._pending_snapshots = self._pending_snapshots, []
-            series, self._pending_series = self._pending_series, {}
-            self._pending_bytes, self._flush_queued, self._last_flush = 0, False, time.monotonic()
+        snapshots, self._pending_snapshots = self._pending_snapshots, []
+        series, self._pending_series = self._pending_series, {}
+        self._pending_bytes, self._last_flush = 0, time.monotonic()
         if snapshots:
             episodes = np.array([episode for episode, _ in snapshots], dtype=np.int64)
             tables = np.stack([q for _, q in snapshots])  # (k, n_tables, S, A)
@@ -993,13 +935,10 @@ class RunRecorder:
         atexit.unregister(self.close)
         try:
             if self.kind == "solve":
-                self.defer(self._flush_sweeps)
+                self._flush_sweeps()
             self.flush()
         finally:
-            try:
-                self._wait()
-            finally:
-                close_stream(self.rec, self.path)
+            close_stream(self.rec, self.path)
 
     def __enter__(self) -> RunRecorder:
         return self

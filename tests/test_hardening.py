@@ -388,9 +388,9 @@ os._exit(0)
 
 
 def test_ctrl_c_during_an_import_never_leaves_imports_locked():
-    """A KeyboardInterrupt inside importlib can leave its locks held: the recorder's writer thread then waited for
-    ever on its next import and Ctrl-C hung ``rltab train`` while saving (seen once in ~75 runs). The handler raises
-    only once the import is done."""
+    """A KeyboardInterrupt inside importlib can leave its locks held: another thread (a recorder's writer thread,
+    once) then waits for ever on its next import, and Ctrl-C hung ``rltab train`` while saving (seen once in ~75
+    runs). The handler raises only once the import is done."""
     result = subprocess.run([sys.executable, "-c", IMPORT_STORM], cwd=ROOT, capture_output=True, text=True,
                             timeout=TIMEOUT)  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
@@ -510,7 +510,7 @@ model, path = from_env(gym.make("FrozenLake-v1")), Path(sys.argv[1])
 for attempt in range(3):  # the disk fills while the close flushes 9 times in 10, the rest just before
     recorder = RunRecorder.for_solve(path, model, None)
     for _ in range(20):  # 6.4 MB on its way to the disk's 4 MiB when the recording is closed (after the file is open)
-        recorder.defer(recorder.rec.log, "filler", rr.Tensor(np.random.default_rng(0).random((200, 200))))
+        recorder.rec.log("filler", rr.Tensor(np.random.default_rng(0).random((200, 200))))
     started = time.monotonic()
     recorder.close()
     print(f"closed in {time.monotonic() - started:.1f} s")

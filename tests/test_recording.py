@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -334,20 +335,32 @@ def test_recording_valid_after_exception(tmp_path: Path) -> None:
     assert len(scalars(path, "/curves/episode_return")[0]) == 2
 
 
-def test_writer_thread_keeps_order_and_raises_its_failure_on_close(tmp_path: Path) -> None:
-    """Work deferred to the writer thread runs in order after what was logged before; its error reaches close."""
+def test_a_ctrl_c_during_a_flush_is_raised_once_the_batch_is_sent(tmp_path: Path, monkeypatch) -> None:
+    """The SDK runs on the caller's thread, so a Ctrl-C can arrive inside a flush: it waits until every entity of
+    the batch is sent, and the recording still holds all of it."""
     _, model, baseline = frozen_lake()
-    path = tmp_path / "deferred.rrd"
+    path = tmp_path / "flush.rrd"
     recorder = RunRecorder.for_train(path, model, None, baseline)
-    recorder.log_curves([1, 2], {"episode_return": [0.0, 1.0]})
-    recorder.defer(recorder.log_curves, [3], {"episode_return": [0.5]})
-    recorder.defer(lambda: 1 / 0)
-    with pytest.raises(ZeroDivisionError):
-        recorder.close()
-    assert recorder.closed
+    recorder.log_snapshots([10, 20], np.zeros((2, 1, 16, 4)))
+    recorder.log_curves([1, 2], {"episode_return": [0.0, 1.0], "epsilon": [0.9, 0.8]})
+    send_series = recorder._send_series
+
+    def interrupted(*args: Any) -> None:
+        signal.raise_signal(signal.SIGINT)
+        send_series(*args)
+
+    monkeypatch.setattr(recorder, "_send_series", interrupted)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            recorder.flush()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    recorder.close()
     verify(path)
-    times, returns = scalars(path, "/curves/episode_return")
-    assert list(times) == [1, 2, 3] and list(returns) == [0.0, 1.0, 0.5]
+    assert [t for t, _ in rows(path, "/learned/q_table", "Tensor:data", "episode")] == [10, 20]
+    assert list(scalars(path, "/curves/episode_return")[1]) == [0.0, 1.0]
+    assert list(scalars(path, "/curves/epsilon")[1]) == [0.9, 0.8]
 
 
 def test_recording_valid_after_keyboard_interrupt(tmp_path: Path) -> None:
