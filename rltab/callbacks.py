@@ -145,7 +145,8 @@ class RerunCallback(BaseCallback):
             self._read = end
         q_tables = self.model.q_tables.copy() if count != self._last_snapshot else None
         self._last_snapshot = count
-        self._record(start, recent, count, q_tables, final)
+        with signals.held():  # a Ctrl-C waits until this is queued (or recorded): nothing handed over is lost
+            self._record(start, recent, count, q_tables, final)
         return count
 
     def _record(
@@ -153,7 +154,7 @@ class RerunCallback(BaseCallback):
     ) -> None:
         """Queue the new episodes and the snapshot of ``q_tables`` at ``episode``; they are recorded together every
         ``EXACT_BATCH`` snapshots (fewer for large tables), every ``flush_seconds`` and at the end (what one batch
-        costs hardly depends on its size), whole: a Ctrl-C waits for the batch."""
+        costs hardly depends on its size)."""
         if recent:
             if self._curves:  # a history reset starts a new run of blocks: the earlier one ends here
                 first, values = self._curves[-1]
@@ -165,8 +166,7 @@ class RerunCallback(BaseCallback):
         queued = len(self._pending)
         full = queued >= EXACT_BATCH or (queued and queued * self._pending[0][1].nbytes >= BATCH_BYTES)
         if final or full or time.monotonic() - self._last_exact >= self.recorder.flush_seconds:
-            with signals.held():
-                self._evaluate_pending()
+            self._evaluate_pending()
 
     def _log_curves(self) -> None:
         """The queued episodes' curve points: means over blocks of ``curve_every``, each at its block's last

@@ -654,15 +654,18 @@ class RunRecorder:
             self._send_series("solve/log10_max_change", "iteration", iterations[positive], np.log10(deltas[positive]))
 
     def log_solution(self, solution: planning.Solution, summary: Mapping[str, Any]) -> None:
-        """The final values heat map, the policy's arrows, Q(s, a) and the summary text."""
-        self._flush_sweeps(solution.values, solution.iterations)
-        self.rec.set_time("iteration", sequence=int(solution.iterations))
-        arrows = self._arrows(solution.policy, None)
-        if arrows is not None:
-            self.rec.log("solve/policy", arrows)
-        q_values = np.asarray(solution.q_values)
-        self.rec.log("solve/q_values", rr.Tensor(q_values, dim_names=self._q_dims, value_range=self._range(q_values)))
-        self.log_summary(summary)
+        """The sweeps, the final values heat map, the policy's arrows, Q(s, a) and the summary text; a Ctrl-C
+        waits until they are sent."""
+        with signals.held():
+            self._flush_sweeps(solution.values, solution.iterations)
+            self.rec.set_time("iteration", sequence=int(solution.iterations))
+            arrows = self._arrows(solution.policy, None)
+            if arrows is not None:
+                self.rec.log("solve/policy", arrows)
+            q_values = np.asarray(solution.q_values)
+            tensor = rr.Tensor(q_values, dim_names=self._q_dims, value_range=self._range(q_values))
+            self.rec.log("solve/q_values", tensor)
+            self.log_summary(summary)
 
     # ----------------------------------------------------------------------------------------------- train
 
@@ -934,9 +937,10 @@ class RunRecorder:
         self.closed = True
         atexit.unregister(self.close)
         try:
-            if self.kind == "solve":
-                self._flush_sweeps()
-            self.flush()
+            with signals.held():  # what is buffered is sent whole
+                if self.kind == "solve":
+                    self._flush_sweeps()
+                self._send()
         finally:
             close_stream(self.rec, self.path)
 

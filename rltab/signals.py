@@ -36,8 +36,8 @@ def _handler(signum: int, frame: FrameType | None) -> None:
     if _deferring:
         return
     if _imp.lock_held() or _in_import(frame):
-        # A KeyboardInterrupt inside importlib can leave its locks held, and the next import of another thread (the
-        # recorder's writer) then waits for ever: the signal comes back a moment later, once the import is done.
+        # A KeyboardInterrupt inside importlib can leave its locks held, and the next import of another thread (a
+        # study's worker, say) then waits for ever: the signal comes back a moment later, once the import is done.
         # (A signal on the heels of one being put back lands in this handler: it is put back too.)
         _again.put(signum)
         return
@@ -108,24 +108,36 @@ def deferred() -> Iterator[None]:
 class _Held:
     """``held()``: while inside, the signals go to ``_arrive``; on leaving, their own handlers get them."""
 
-    __slots__ = ("arrived", "handlers")
+    __slots__ = ("active", "arrived", "handlers")
 
     def __enter__(self) -> None:
         self.handlers: list[tuple[int, Callable]] = []
         self.arrived: list[tuple[int, FrameType | None]] = []
+        self.active = True
         if threading.current_thread() is threading.main_thread():
             # ``_signal``: the C functions behind ``signal.signal`` and ``getsignal``, which add an enum conversion
             # costing ~5 µs a call (a ValueError for every function handler); this runs once per compiled chunk.
-            for signum in HELD:
-                handler = _signal.getsignal(signum)
-                if callable(handler):
-                    self.handlers.append((signum, handler))
-                    _signal.signal(signum, self._arrive)
+            try:
+                for signum in HELD:
+                    handler = _signal.getsignal(signum)
+                    if callable(handler):
+                        self.handlers.append((signum, handler))
+                        _signal.signal(signum, self._arrive)
+            except BaseException:  # the other signal's own handler raised between the two swaps: no block
+                self.__exit__()
+                raise
 
     def _arrive(self, signum: int, frame: FrameType | None) -> None:
-        self.arrived.append((signum, frame))
+        if self.active:
+            self.arrived.append((signum, frame))
+            return
+        # Left in place by a signal that cut ``__exit__`` short: put the own handler back and pass the signal on.
+        handler = dict(self.handlers)[signum]
+        _signal.signal(signum, handler)
+        handler(signum, frame)
 
     def __exit__(self, *exc_info: object) -> None:
+        self.active = False
         for signum, handler in self.handlers:
             _signal.signal(signum, handler)
         for signum, frame in self.arrived:

@@ -413,6 +413,71 @@ def test_held_signals_reach_their_own_handler_when_the_block_ends():
         signal.signal(signal.SIGINT, previous)
 
 
+class _SignalsCalling:
+    """``_signal`` as ``signals.held`` sees it, but the ``call``-th swap of a handler raises ``sig`` just after."""
+
+    def __init__(self, sig: int, call: int) -> None:
+        self.sig, self.call, self.calls = sig, call, 0
+        self.getsignal = signal.getsignal
+
+    def signal(self, signum, handler):
+        previous = signal.signal(signum, handler)
+        self.calls += 1
+        if self.calls == self.call:
+            signal.raise_signal(self.sig)
+        return previous
+
+
+@pytest.mark.parametrize(
+    ("call", "stage"), [(1, "between the two swaps on entering"), (3, "between the two swaps on leaving")]
+)
+def test_a_signal_that_cuts_a_held_block_short_leaves_no_handler_swallowing_signals(monkeypatch, call, stage):
+    """A signal that lands while ``held`` swaps its catchers in or out is raised, and the next signals still
+    reach their own handlers: no catcher of a finished block is left in place to swallow them."""
+    seen: list[int] = []
+
+    def interrupt(signum, frame):
+        seen.append(signum)
+        raise KeyboardInterrupt
+
+    previous = {signum: signal.signal(signum, interrupt) for signum in signals.HELD}
+    try:
+        monkeypatch.setattr(signals, "_signal", _SignalsCalling(signal.SIGTERM if call == 1 else signal.SIGINT, call))
+        with pytest.raises(KeyboardInterrupt), signals.held():
+            pass
+        monkeypatch.undo()
+        for signum in signals.HELD:
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signum)
+        assert seen[-2:] == list(signals.HELD), stage
+        assert all(signal.getsignal(signum) is interrupt for signum in signals.HELD), stage
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def test_ctrl_c_while_the_recording_opens_still_saves_the_run_and_its_recording(tmp_path, monkeypatch):
+    """The recording's set-up (file, blueprint, static entities) runs with signals held; a Ctrl-C then comes once
+    the recorder exists, so the interrupted run keeps its recording like any other."""
+    from rltab.recording import RunRecorder
+
+    log_static = RunRecorder._log_static
+
+    def interrupted(self, config):
+        signal.raise_signal(signal.SIGINT)
+        log_static(self, config)
+
+    monkeypatch.setattr(RunRecorder, "_log_static", interrupted)
+    out = tmp_path / "run"
+    result = run_here("train", "configs/frozenlake.yaml", "--out", str(out), "--quiet")
+    assert result.returncode == 130 and "Traceback" not in result.stderr, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["recording"] == str(out / "recording.rrd")
+    assert not (out / "recording.rrd.partial").exists()
+    store = RrdReader(out / "recording.rrd").store()
+    assert "/config" in {str(path) for path in store.schema().entity_paths()}
+
+
 def test_an_interrupted_sweep_keeps_the_points_that_finished(tmp_path):
     out = tmp_path / "sweep"
     labels = [f"algo.learning_rate=0.{i}" for i in range(1, 10)]

@@ -363,6 +363,31 @@ def test_a_ctrl_c_during_a_flush_is_raised_once_the_batch_is_sent(tmp_path: Path
     assert list(scalars(path, "/curves/epsilon")[1]) == [0.9, 0.8]
 
 
+def test_a_ctrl_c_while_a_solve_recording_closes_keeps_its_sweeps(tmp_path: Path, monkeypatch) -> None:
+    """Closing sends the buffered sweeps; a Ctrl-C that arrives meanwhile is raised once they are in the file."""
+    _, model, _ = frozen_lake()
+    path = tmp_path / "solve.rrd"
+    recorder = RunRecorder.for_solve(path, model, None)
+    for iteration in (1, 2, 3):
+        recorder.log_sweep(iteration, np.full(16, float(iteration)), 1.0 / iteration)
+    send_heat_maps = recorder._send_heat_maps
+
+    def interrupted(*args: Any, **kwargs: Any) -> None:
+        signal.raise_signal(signal.SIGINT)
+        send_heat_maps(*args, **kwargs)
+
+    monkeypatch.setattr(recorder, "_send_heat_maps", interrupted)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            recorder.close()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    verify(path)
+    assert [t for t, _ in rows(path, "/solve/values", "DepthImage:buffer", "iteration")] == [1, 2, 3]
+    assert list(scalars(path, "/solve/max_change", "iteration")[0]) == [1, 2, 3]
+
+
 def test_recording_valid_after_keyboard_interrupt(tmp_path: Path) -> None:
     _, model, _ = frozen_lake()
     path = tmp_path / "interrupt.rrd"

@@ -162,16 +162,17 @@ def run_train(
                 from rltab.recording import RunRecorder
 
                 spawn = spawn or config.logging.spawn
-                recorder = RunRecorder.for_train(
-                    recording_path(run_dir),
-                    model,
-                    config,
-                    baseline,
-                    algorithm.n_tables,
-                    spawn=spawn,
-                    shape=algorithm.q_tables.shape[1:],
-                    index=index,
-                )
+                with signals.held():  # a Ctrl-C while the recording opens comes once it exists, to be saved
+                    recorder = RunRecorder.for_train(
+                        recording_path(run_dir),
+                        model,
+                        config,
+                        baseline,
+                        algorithm.n_tables,
+                        spawn=spawn,
+                        shape=algorithm.q_tables.shape[1:],
+                        index=index,
+                    )
                 logger.output_formats.append(RerunOutputFormat(recorder))
                 callbacks.append(RerunCallback(recorder, every=config.logging.every, baseline=baseline))
             algorithm.set_logger(logger)
