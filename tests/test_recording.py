@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shutil
@@ -9,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -335,6 +337,25 @@ def test_recording_valid_after_exception(tmp_path: Path) -> None:
     assert len(scalars(path, "/curves/episode_return")[0]) == 2
 
 
+@contextlib.contextmanager
+def ctrl_c_inside(monkeypatch: pytest.MonkeyPatch, target: Any, name: str) -> Iterator[None]:
+    """Python's own Ctrl-C handler, a SIGINT raised whenever ``target.name`` is called, and the
+    ``KeyboardInterrupt`` the block must raise."""
+    original = getattr(target, name)
+
+    def interrupted(*args: Any, **kwargs: Any) -> Any:
+        signal.raise_signal(signal.SIGINT)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(target, name, interrupted)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def test_a_ctrl_c_during_a_flush_is_raised_once_the_batch_is_sent(tmp_path: Path, monkeypatch) -> None:
     """The SDK runs on the caller's thread, so a Ctrl-C can arrive inside a flush: it waits until every entity of
     the batch is sent, and the recording still holds all of it."""
@@ -343,19 +364,8 @@ def test_a_ctrl_c_during_a_flush_is_raised_once_the_batch_is_sent(tmp_path: Path
     recorder = RunRecorder.for_train(path, model, None, baseline)
     recorder.log_snapshots([10, 20], np.zeros((2, 1, 16, 4)))
     recorder.log_curves([1, 2], {"episode_return": [0.0, 1.0], "epsilon": [0.9, 0.8]})
-    send_series = recorder._send_series
-
-    def interrupted(*args: Any) -> None:
-        signal.raise_signal(signal.SIGINT)
-        send_series(*args)
-
-    monkeypatch.setattr(recorder, "_send_series", interrupted)
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            recorder.flush()
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    with ctrl_c_inside(monkeypatch, recorder, "_send_series"):
+        recorder.flush()
     recorder.close()
     verify(path)
     assert [t for t, _ in rows(path, "/learned/q_table", "Tensor:data", "episode")] == [10, 20]
@@ -370,19 +380,8 @@ def test_a_ctrl_c_while_a_solve_recording_closes_keeps_its_sweeps(tmp_path: Path
     recorder = RunRecorder.for_solve(path, model, None)
     for iteration in (1, 2, 3):
         recorder.log_sweep(iteration, np.full(16, float(iteration)), 1.0 / iteration)
-    send_heat_maps = recorder._send_heat_maps
-
-    def interrupted(*args: Any, **kwargs: Any) -> None:
-        signal.raise_signal(signal.SIGINT)
-        send_heat_maps(*args, **kwargs)
-
-    monkeypatch.setattr(recorder, "_send_heat_maps", interrupted)
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            recorder.close()
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    with ctrl_c_inside(monkeypatch, recorder, "_send_heat_maps"):
+        recorder.close()
     verify(path)
     assert [t for t, _ in rows(path, "/solve/values", "DepthImage:buffer", "iteration")] == [1, 2, 3]
     assert list(scalars(path, "/solve/max_change", "iteration")[0]) == [1, 2, 3]
