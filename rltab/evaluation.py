@@ -54,10 +54,10 @@ def sample_policy(
     (an env without a model), an episode succeeds when it ends by termination with a positive last reward larger
     than every reward before it (MiniGrid's success, a won Blackjack hand; not CartPole's fall, rewarded like every
     other step). With an ``index``, observations are turned into the policy's rows; one never seen acts as on an
-    all-zero row of Q (action 0). The env is seeded once with ``rng_seed`` and then continues its own random stream. For
-    gymnasium's toy-text envs the steps are drawn from their ``P`` table exactly as their ``step`` draws them,
-    from the same generator, so the result (and the env's random stream afterwards) is that of stepping the env,
-    about 8x faster.
+    all-zero row of Q (action 0). The env is seeded once with ``rng_seed`` and then continues its own random
+    stream. For gymnasium's toy-text envs the steps are drawn from their ``P`` table exactly as their ``step``
+    draws them, from the same generator, so the result (and the env's random stream afterwards) is that of
+    stepping the env, about 8x faster.
     """
     actions = np.asarray(policy).tolist()
     if goal is None or index is not None:

@@ -2,10 +2,10 @@
 
 ``P`` has shape (A, S, S), each row ``P[a, s]`` a distribution over next states; ``R`` has shape (S,) (paid in a
 state whatever the action), (S, A) or (A, S, S) (paid per transition). Optional: a start distribution (or one
-start state; default state 0), terminal states (entering one ends the episode), goal states (reaching one
+start state; default state 0), terminal states (entering one ends the episode), goal states (entering one
 counts as success; by default every terminal state), a mask of allowed (state, action) pairs, a time limit and
-names for the actions. The env exposes the ``P`` table gymnasium's toy-text envs have,
-and its ``step`` samples from it, so ``rltab solve``, exact evaluation and both training engines work on it.
+names for the actions. The env exposes the ``P`` table gymnasium's toy-text envs have, and its ``step`` samples
+from it, so ``rltab solve``, exact evaluation and both training engines work on it.
 Registered as ``rltab/MDP-v0``, whose kwargs take either ``file: path/to/mdp.npz`` (arrays ``P``, ``R``,
 optional ``start``, ``terminal``, ``goal``, ``mask``) or the arrays inline as nested lists.
 
