@@ -10,7 +10,7 @@ chromium (``/usr/bin/chromium``, or ``--browser``) through playwright with softw
 viewer reports the recording loaded and its views drawn (two identical frames in a row), and saves a PNG. It
 prints one JSON line: the recordings and views the viewer reports, any view errors, the time cursor, the PNG.
 The exit status is 1 when the viewer never reports the recording, a view reports an error, or the picture is
-blank. 15–25 s per picture on 2 cores (most of it compiling the viewer's shaders in software).
+blank. 10–15 s per picture on 2 cores (most of it the viewer translating and compiling its shaders in software).
 """
 
 from __future__ import annotations
@@ -41,6 +41,10 @@ BROWSER_ARGS = [
     "--no-first-run",
     "--disable-quic",
 ]
+# The web viewer logs at debug level to the console (naga alone writes some 60,000 lines while it translates the
+# shaders), and playwright carries every console message over the DevTools protocol: muted, a picture takes half
+# the time. Warnings and errors still reach the console.
+QUIET_CONSOLE = "console.debug = () => {};"
 STATE = "() => Array.from(window._handle.viewer_state())"  # the viewer's GetViewerStateResponse (protobuf)
 PANELS = {"blueprint": "hidden", "selection": "hidden", "time": "collapsed"}  # room for the views
 
@@ -151,6 +155,7 @@ def screenshot(
         context = playwright.chromium.launch_persistent_context(
             profile, executable_path=browser, args=BROWSER_ARGS, viewport={"width": size[0], "height": size[1]}
         )
+        context.add_init_script(QUIET_CONSOLE)
         try:
             page = context.new_page()
             page.goto(viewer.url)
