@@ -373,15 +373,23 @@ class RunRecorder:
         self.rec.save(str(self.path), default_blueprint=blueprint)
 
     @staticmethod
-    def _range(values: np.ndarray) -> tuple[float, float]:
-        finite = np.asarray(values, dtype=np.float64)
-        finite = finite[np.isfinite(finite)]
-        if finite.size == 0:
-            return (0.0, 1.0)
-        lo, hi = float(finite.min()), float(finite.max())
-        if hi - lo < 1e-12:
-            lo, hi = lo - 0.5, hi + 0.5
-        return (lo, hi)
+    def _ranges(rows: np.ndarray) -> list[tuple[float, float]]:
+        """The colour range of each row of ``rows`` (k, n): its finite minimum and maximum, widened to 1 around a
+        constant row; (0, 1) for a row with no finite value. In one pass over all rows (snapshots come in batches)."""
+        rows = np.asarray(rows, dtype=np.float64)
+        finite = np.isfinite(rows)
+        lo = np.where(finite, rows, np.inf).min(axis=1, initial=np.inf)
+        hi = np.where(finite, rows, -np.inf).max(axis=1, initial=-np.inf)
+        flat = hi - lo < 1e-12
+        lo, hi = np.where(flat, lo - 0.5, lo), np.where(flat, hi + 0.5, hi)
+        empty = ~finite.any(axis=1)
+        lo[empty], hi[empty] = 0.0, 1.0
+        return list(zip(lo.tolist(), hi.tolist()))
+
+    @classmethod
+    def _range(cls, values: np.ndarray) -> tuple[float, float]:
+        """The colour range of ``values`` (any shape): ``_ranges`` of them as one row."""
+        return cls._ranges(np.asarray(values).reshape(1, -1))[0]
 
     @staticmethod
     def _inert_states(model: TabularModel) -> np.ndarray:
@@ -504,7 +512,7 @@ class RunRecorder:
         if path not in self._series_styled:
             self._series_styled.add(path)
             self.rec.log(path, rr.Points2D.from_fields(**TEXT_STYLE), static=True)
-        labels = [f"{v:.2f}" for v in np.asarray(values)[:, keep].ravel()]
+        labels = [f"{v:.2f}" for v in np.asarray(values)[:, keep].ravel().tolist()]
         columns = rr.Points2D.columns(positions=np.tile(self._label_positions, (len(values), 1)), labels=labels)
         self.rec.send_columns(
             path,
@@ -594,7 +602,7 @@ class RunRecorder:
         buffers = np.ascontiguousarray(values, dtype=np.float64).view(np.uint8).reshape(len(values), -1)
         extra: dict[str, Any] = {}
         if ranges:
-            extra["depth_range"] = [self._range(v) for v in values]
+            extra["depth_range"] = self._ranges(values)
         self.rec.send_columns(
             path,
             indexes=[rr.TimeColumn(timeline, sequence=np.asarray(times, dtype=np.int64))],
@@ -799,10 +807,11 @@ class RunRecorder:
         for i, (path, _) in enumerate(self._part_paths()):
             frames = np.ascontiguousarray(grids[..., i])
             buffers = frames.view(np.uint8).reshape(len(frames), -1)
+            ranges = self._ranges(frames.reshape(len(frames), -1))
             self.rec.send_columns(
                 path,
                 indexes=[rr.TimeColumn("episode", sequence=np.asarray(episodes, dtype=np.int64))],
-                columns=rr.DepthImage.columns(buffer=buffers, depth_range=[self._range(f) for f in frames]),
+                columns=rr.DepthImage.columns(buffer=buffers, depth_range=ranges),
             )
 
     def _send_policies(self, episodes: np.ndarray, policies: np.ndarray) -> None:
