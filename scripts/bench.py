@@ -478,11 +478,14 @@ def bench_rerun(report: Report, repeats: int, quick: bool) -> None:
             callback = RerunCallback(Path(tmp) / f"rec-{next(counter)}.rrd", every=100)
             return timed_cpu(lambda: model.learn(0, callback=callback))
 
-        cases = (
-            ("python", 300 if quick else 3000, {"engine": "python"}),
-            ("compiled", 2000 if quick else 20_000, {"engine": "compiled", "chunk_episodes": 100}),
+        compiled = {"engine": "compiled", "chunk_episodes": 100}
+        cases = (  # engine, episodes, learn's keywords, rows (bare, recorded)
+            ("python", 300 if quick else 3000, {"engine": "python"}, "6c", "6d"),
+            ("compiled", 2000 if quick else 20_000, compiled, "6e", "6f"),
+            ("compiled", 20_000 if quick else 200_000, compiled, "6h", "6i"),  # the file's fixed cost spread thin
         )
-        for engine, episodes, kwargs in cases:
+        compiled_goal: tuple[str, bool] = ("", False)  # row 6f's goal, reported with the long run's ratio (row 6i)
+        for engine, episodes, kwargs, key, key_rerun in cases:
             log(f"row 6: RerunCallback(every=100) on learn, {engine} engine, {episodes:,} episodes")
 
             def learn(recorded: bool, episodes: int = episodes, kwargs: dict = kwargs) -> tuple[float, float, int]:
@@ -492,32 +495,40 @@ def bench_rerun(report: Report, repeats: int, quick: bool) -> None:
                 return elapsed, cpu, model.num_timesteps
 
             tasks = {"without": lambda: learn(False), "with": lambda: learn(True)}
-            if engine == "compiled":
+            if key == "6e":
                 tasks["file"] = empty_recording
             runs = interleaved(repeats, tasks)
             t0, t1 = (median([r[0] for r in runs[name]]) for name in ("without", "with"))
             c0, c1 = (median([r[1] for r in runs[name]]) for name in ("without", "with"))
             steps = runs["without"][0][2]
             chunks = ", chunks of 100 episodes" if engine == "compiled" else ""
-            key, key_rerun = ("6c", "6d") if engine == "python" else ("6e", "6f")
             report.row(
                 key, f"learn, {engine} engine, {episodes:,} episodes{chunks}, no callback",
                 f"{seconds(t0)} ({rate(steps / t0)})",
             )  # fmt: skip
+            snapshots = f" ({episodes // 100:,} snapshots)" if key == "6h" else ""
             report.row(
-                key_rerun, f"learn, {engine} engine, + RerunCallback(every=100)", seconds(t1), t1 / t0, f"row {key}",
-                c1 / c0,
+                key_rerun, f"learn, {engine} engine, + RerunCallback(every=100){snapshots}", seconds(t1), t1 / t0,
+                f"row {key}", c1 / c0,
             )  # fmt: skip
-            if engine == "compiled":
+            if key == "6h":
+                measured, passed = compiled_goal
+                report.goal(
+                    f"learn ({engine}): RerunCallback ≤ 1.2× without",
+                    f"{measured}; at {episodes:,} episodes (row 6i): {t1 / t0:.2f}×",
+                    passed,
+                )
+                continue
+            measured = f"{t1 / t0:.2f}× (CPU time {c1 / c0:.2f}×)"
+            if key == "6e":
                 fixed, c_fixed = (median([r[i] for r in runs["file"]]) for i in (0, 1))
                 report.row(
                     "6g", "learn(0) + RerunCallback(every=100): the recording file's fixed cost (no episode)",
                     seconds(fixed), fixed / t0, "row 6e", c_fixed / c0,
                 )  # fmt: skip
-            measured = f"{t1 / t0:.2f}× (CPU time {c1 / c0:.2f}×)"
-            if engine == "compiled":
-                fixed = median([r[0] for r in runs["file"]])
                 measured += f"; the file's fixed cost alone (row 6g): {fixed / t0:.2f}×"
+                compiled_goal = (measured, t1 / t0 <= 1.2)
+                continue
             report.goal(f"learn ({engine}): RerunCallback ≤ 1.2× without", measured, t1 / t0 <= 1.2)
 
 
