@@ -261,6 +261,23 @@ def test_train_recorder_frozenlake_contents(tmp_path: Path) -> None:
     assert views["Success rate"] == "TimeSeries"
 
 
+def test_train_recorder_without_baseline_colours_each_snapshot_by_its_own_range(tmp_path: Path) -> None:
+    """Without V* to fix the scale, each snapshot's heat map spans its own max-Q values; a table that is still
+    constant (a fresh one is all zeros) gets a range of width 1 around its value."""
+    _, model, _ = frozen_lake()
+    path = tmp_path / "ranges.rrd"
+    rng = np.random.default_rng(3)
+    snapshots = {100: np.zeros((1, 16, 4)), 200: rng.normal(size=(1, 16, 4)), 300: rng.normal(size=(1, 16, 4))}
+    with RunRecorder.for_train(path, model, frozen_lake_config()) as recorder:
+        recorder.log_snapshots(list(snapshots), np.stack(list(snapshots.values())))
+    verify(path)
+    found = rows(path, "/learned/values", "DepthImage:depth_range", "episode")
+    assert [t for t, _ in found] == [100, 200, 300]
+    expected = [(-0.5, 0.5)] + [(q[0].max(axis=1).min(), q[0].max(axis=1).max()) for q in list(snapshots.values())[1:]]
+    for (_, recorded), (low, high) in zip(found, expected, strict=True):
+        assert recorded[0] == pytest.approx([low, high], abs=1e-12)
+
+
 def test_train_recorder_single_table_and_flush(tmp_path: Path) -> None:
     _, model, baseline = frozen_lake()
     path = tmp_path / "single.rrd"
