@@ -18,6 +18,8 @@ from rltab.model import TabularModel
 SweepCallback = Callable[[int, np.ndarray, float], None]
 TIE_TOLERANCE = 1e-12  # relative: actions this close to the best are tied (rounding differs with summation order)
 NEGLIGIBLE_MASS = 1e-12  # the exact optimum stops once no policy keeps the episode running with more
+DENSE_BATCH_STATES = 32  # up to this many states, a batch of policies goes as dense (S, S) matrices (above: sparse)
+BATCH_ENTRIES = 2**20  # ... in slices of at most this many matrix entries (8 MB)
 
 
 @dataclass
@@ -270,39 +272,71 @@ def evaluate_many_exact(
 ) -> np.ndarray:
     """``evaluate_policy_exact`` for each row of ``policies``, in one batch: an array of (success, return) rows.
 
-    Distinct policies are evaluated once (and remembered in ``cache``), all together: one sparse block-diagonal
-    matrix of their non-terminating transitions, built from the model's per-(state, action) lists.
+    Distinct policies are evaluated once (and remembered in ``cache``), all together. A small model's policies go
+    as a stack of dense (S, S) matrices, in slices of ``BATCH_ENTRIES`` entries (which spares a short command
+    scipy.sparse's import, about 0.2 s); a large model's as one sparse block-diagonal matrix of their
+    non-terminating transitions, built from the model's per-(state, action) lists.
     """
-    from scipy import sparse
-
     policies = np.asarray(policies, dtype=np.int64).reshape(-1, model.n_states)
     cache = {} if cache is None else cache
     keys = [policy.tobytes() for policy in policies]
     todo = list(dict.fromkeys(key for key in keys if key not in cache))
     if todo:
         fresh = np.stack([np.frombuffer(key, dtype=np.int64) for key in todo])  # (k, S)
-        count, n_states = fresh.shape
-        states = np.arange(n_states)
-        pairs = (states * model.n_actions + fresh).ravel()  # (k*S,) rows of the (s, pi(s)) transitions
-        starts, lengths = model.offsets[pairs], np.diff(model.offsets)[pairs]
-        rows = np.repeat(np.arange(count * n_states), lengths)
-        entries = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
-        columns = model.next_states[entries] + (rows // n_states) * n_states
-        weights = np.where(model.terminated[entries], 0.0, model.probs[entries])
-        p_pi = sparse.csr_matrix((weights, (rows, columns)), shape=(count * n_states, count * n_states))
-        goal_entry = model.goal_entry[states, fresh].ravel()
-        reward = model.expected_reward[states, fresh].ravel()
-        not_goal = np.tile(~model.goal, count)
-        success, returns = _iterate_affine(
-            lambda success, returns: (goal_entry + p_pi @ (success * not_goal), reward + p_pi @ returns),
-            (np.zeros(count * n_states), np.zeros(count * n_states)),
-            int(horizon),
-        )
-        values = np.stack(
-            [success.reshape(count, n_states) @ model.start, returns.reshape(count, n_states) @ model.start]
-        )
-        cache.update(zip(todo, ((float(a), float(b)) for a, b in values.T), strict=True))
+        if model.n_states <= DENSE_BATCH_STATES and isinstance(model.continuing, np.ndarray):
+            size = max(1, BATCH_ENTRIES // model.n_states**2)
+            values = np.concatenate(
+                [_evaluate_dense(model, fresh[i : i + size], horizon) for i in range(0, len(fresh), size)]
+            )
+        else:
+            values = _evaluate_sparse(model, fresh, horizon)
+        cache.update(zip(todo, ((float(a), float(b)) for a, b in values), strict=True))
     return np.array([cache[key] for key in keys]).reshape(-1, 2)
+
+
+def _evaluate_dense(model: TabularModel, policies: np.ndarray, horizon: int) -> np.ndarray:
+    """(success, return) of each of ``policies`` (k, S) from the model's start, by their stacked (k, S, S)
+    non-terminating transition matrices."""
+    states = np.arange(model.n_states)
+    p_pi = model.continuing[states * model.n_actions + policies]  # (k, S, S)
+    goal_entry = model.goal_entry[states, policies]
+    reward = model.expected_reward[states, policies]
+    not_goal = ~model.goal
+    success, returns = _iterate_affine(
+        lambda success, returns: (
+            goal_entry + np.matmul(p_pi, (success * not_goal)[..., None])[..., 0],
+            reward + np.matmul(p_pi, returns[..., None])[..., 0],
+        ),
+        (np.zeros(policies.shape), np.zeros(policies.shape)),
+        int(horizon),
+    )
+    return np.stack([success @ model.start, returns @ model.start], axis=1)
+
+
+def _evaluate_sparse(model: TabularModel, policies: np.ndarray, horizon: int) -> np.ndarray:
+    """``_evaluate_dense`` by one sparse block-diagonal matrix of the policies' non-terminating transitions."""
+    from scipy import sparse
+
+    count, n_states = policies.shape
+    states = np.arange(n_states)
+    pairs = (states * model.n_actions + policies).ravel()  # (k*S,) rows of the (s, pi(s)) transitions
+    starts, lengths = model.offsets[pairs], np.diff(model.offsets)[pairs]
+    rows = np.repeat(np.arange(count * n_states), lengths)
+    entries = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
+    columns = model.next_states[entries] + (rows // n_states) * n_states
+    weights = np.where(model.terminated[entries], 0.0, model.probs[entries])
+    p_pi = sparse.csr_matrix((weights, (rows, columns)), shape=(count * n_states, count * n_states))
+    goal_entry = model.goal_entry[states, policies].ravel()
+    reward = model.expected_reward[states, policies].ravel()
+    not_goal = np.tile(~model.goal, count)
+    success, returns = _iterate_affine(
+        lambda success, returns: (goal_entry + p_pi @ (success * not_goal), reward + p_pi @ returns),
+        (np.zeros(count * n_states), np.zeros(count * n_states)),
+        int(horizon),
+    )
+    return np.stack(
+        [success.reshape(count, n_states) @ model.start, returns.reshape(count, n_states) @ model.start], axis=1
+    )
 
 
 def exact_success_many(

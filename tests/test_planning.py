@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -387,6 +389,42 @@ def test_sparse_model_gives_the_same_answers(monkeypatch):
         ea, eb = evaluate_policy_exact(dense, a.policy), evaluate_policy_exact(sparse, a.policy)
         assert ea.success == pytest.approx(eb.success, abs=1e-12)
     assert finite_horizon_optimum(sparse).success == pytest.approx(finite_horizon_optimum(dense).success, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "env_id, kwargs", [("FrozenLake-v1", {"reward_schedule": (1, -1, 0)}), ("rltab/GridWorld-v0", {})]
+)
+def test_a_small_models_batch_in_dense_slices_matches_the_sparse_batch(monkeypatch, env_id, kwargs):
+    """Small models evaluate a batch by stacked dense matrices, in slices: the same values as the sparse
+    block-diagonal batch and as one policy at a time, whatever the slice size."""
+    model = from_env(gym.make(env_id, **kwargs))
+    assert model.n_states <= planning.DENSE_BATCH_STATES
+    policies = np.random.default_rng(1).integers(0, model.n_actions, size=(40, model.n_states))
+    monkeypatch.setattr(planning, "BATCH_ENTRIES", 7 * model.n_states**2)  # slices of 7 policies, the last of 5
+    dense = planning.evaluate_many_exact(model, policies, 60)
+    sparse = planning._evaluate_sparse(model, policies, 60)
+    np.testing.assert_allclose(dense, sparse, rtol=0, atol=1e-12)
+    for policy, (success, expected_return) in zip(policies[:8], dense):
+        single = planning.evaluate_policy_exact(model, policy, 60)
+        assert (success, expected_return) == pytest.approx((single.success, single.expected_return), abs=1e-12)
+
+
+def test_a_small_models_batch_needs_no_scipy_sparse():
+    """A short ``rltab train`` judges its snapshots with ``evaluate_many_exact``; on a small model that must not
+    import scipy.sparse (about 0.2 s of start-up)."""
+    code = (
+        "import sys, gymnasium as gym, numpy as np\n"
+        "from rltab import planning\n"
+        "from rltab.model import from_env\n"
+        "model = from_env(gym.make('FrozenLake-v1'))\n"
+        "best = planning.value_iteration(model, 0.99, 1e-8).policy\n"
+        "values = planning.exact_success_many(model, np.stack([best, np.zeros(16, dtype=int)]), 100)\n"
+        "assert values.shape == (2,) and round(values[0], 4) == 0.7402 and values[1] == 0, values\n"
+        "print(sorted(name for name in sys.modules if name.startswith('scipy.sparse')))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip() == "[]"
 
 
 def test_batched_exact_evaluation_and_reachability_agree_with_the_single_versions():
