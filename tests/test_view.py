@@ -57,6 +57,19 @@ def test_view_bad_input_is_one_line(tmp_path: Path, solve_run: Path, capsys: pyt
         assert err.count("\n") == 1 and message in err and str(target) in err
 
 
+def test_native_without_a_display_is_one_line_naming_web(
+    solve_run: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--native`` where no window can open is refused before the viewer starts (which would print its own log
+    and a winit error, and exit 1)."""
+    monkeypatch.setattr(sys, "platform", "linux")
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(name, raising=False)
+    assert main(["view", str(solve_run), "--native"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("rltab: error: --native: no display") and "--web" in err
+
+
 def _get(url: str) -> tuple[int, bytes]:
     with urllib.request.urlopen(url, timeout=30) as response:
         return response.status, response.read()

@@ -318,6 +318,8 @@ def run_view(
     paths = recording_paths(targets)
     if web is None:
         web = not has_display()
+    elif not web and not has_display():
+        raise ViewError("--native: no display for a viewer window (DISPLAY or WAYLAND_DISPLAY is unset); use --web")
     if not web:
         try:
             return subprocess.run(native_command(paths)).returncode
