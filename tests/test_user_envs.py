@@ -132,6 +132,15 @@ def test_import_errors_are_one_line_on_the_key(tmp_path):
         validate({"env": {"id": "FrozenLake-v1", "import": ["1x"]}}, "x.yaml")
 
 
+def test_a_missing_env_package_names_the_extra_that_installs_it(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "minigrid", None)  # what Python sees when minigrid is not installed
+    result = run_here("train", "configs/minigrid_empty.yaml", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2 and not (tmp_path / "run").exists()
+    assert result.stderr.count("\n") == 1, result.stderr
+    assert "env.import: cannot import 'minigrid'" in result.stderr
+    assert "install it with pip install" in result.stderr and "[envs]" in result.stderr
+
+
 def test_module_ids_and_the_working_directory(tmp_path, monkeypatch):
     env = make_env(EnvConfig(id=f"tests.envs:{PLAIN_GRID_ID}"), "x.yaml", check=False)
     assert env.reset(seed=0)[0] == (0, 0)

@@ -15,7 +15,7 @@ from gymnasium.envs.registration import EnvSpec, load_env_creator
 
 import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab.config import EnvConfig
-from rltab.errors import ConfigError, RltabError
+from rltab.errors import ConfigError, RltabError, install_hint
 from rltab.model import DENSE_LIMIT, TabularModel, check_tabular, from_env, has_model
 
 
@@ -29,6 +29,7 @@ def _reason(exc: BaseException) -> str:
 
 TRAINING_RENDER_MODES = (None, "ansi")  # any other mode draws every step (a window at 4 fps, or images)
 MAKE_KEYWORDS = ("max_episode_steps",)  # taken by gymnasium.make itself, not by the env's constructor
+EXTRA_PACKAGES = {"minigrid": "envs"}  # env packages an rltab extra installs, named when they are missing
 
 
 def import_env_modules(modules: list[str], source: str, key: str, trusted: bool, purpose: str = "") -> None:
@@ -51,7 +52,9 @@ def import_env_modules(modules: list[str], source: str, key: str, trusted: bool,
         try:
             importlib.import_module(module)
         except Exception as exc:
-            raise ConfigError(source, key, f"cannot import {module!r}{purpose}: {_reason(exc)}") from None
+            missing = exc.name.partition(".")[0] if isinstance(exc, ModuleNotFoundError) and exc.name else ""
+            hint = f"; install it with {install_hint(EXTRA_PACKAGES[missing])}" if missing in EXTRA_PACKAGES else ""
+            raise ConfigError(source, key, f"cannot import {module!r}{purpose}: {_reason(exc)}{hint}") from None
 
 
 def _checked_kwargs(kwargs: dict[str, Any], env_id: str, source: str, spec: EnvSpec) -> dict[str, Any]:
