@@ -6,6 +6,7 @@ env:
   id: rltab/MDP-v0
   kwargs:
     file: configs/maximisation_bias.npz
+    goal: []  # no state is a success: the runs report return
 algo:
   name: q_learning
   learning_rate: 0.1
