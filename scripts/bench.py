@@ -103,7 +103,12 @@ def rate(value: float) -> str:
 
 
 def seconds(value: float) -> str:
-    return f"{value * 1e3:,.0f} ms" if value < 1 else f"{value:,.2f} s"
+    return f"{value * 1e3:,.0f} ms" if abs(value) < 1 else f"{value:,.2f} s"
+
+
+def difference(value: float) -> str:
+    """A signed ``seconds``: what a figure adds to (+) or saves on (−) its baseline."""
+    return ("+" if value >= 0 else "−") + seconds(abs(value))
 
 
 def timed(fn: Callable[[], object]) -> tuple[float, object]:
@@ -740,11 +745,11 @@ def bench_train_startup(report: Report, repeats: int, quick: bool) -> None:
                paused_floor / floor, "row 10", c_paused / c_floor)  # fmt: skip
     report.row(
         "10a", "rltab train configs/frozenlake.yaml, whole process, with its recording",
-        f"{seconds(whole)} (+{seconds(whole - floor)}; CPU time +{seconds(c_whole - c_floor)})", whole / floor,
+        f"{seconds(whole)} ({difference(whole - floor)}; CPU time {difference(c_whole - c_floor)})", whole / floor,
         "row 10", c_whole / c_floor,
     )  # fmt: skip
-    measured = f"+{seconds(whole - floor)} (CPU time +{seconds(c_whole - c_floor)})"
-    measured += f"; over row 10b: +{seconds(whole - paused_floor)}"
+    measured = f"{difference(whole - floor)} (CPU time {difference(c_whole - c_floor)})"
+    measured += f"; over row 10b: {difference(whole - paused_floor)}"
     report.goal("rltab train frozenlake ≤ floor + 1.0 s", measured, whole - floor <= 1.0)
 
 
