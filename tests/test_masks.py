@@ -133,6 +133,24 @@ def test_taxi_trains_on_its_own_mask_on_request(engine):
     assert plain.tabular_model.mask is None and plain.q_tables[:, ~mask].any()  # unmasked: walls are bumped
 
 
+def test_the_masked_kernel_loaded_ahead_is_the_one_training_runs():
+    """``rltab train`` loads the kernel before its clock starts; a masked model's kernel is a variant of its own,
+    which must be the one loaded, or its first run after installing counts a compile as training time."""
+    from rltab.engine.compiled import kernel, load_kernel
+
+    masked = QLearning("TabularPolicy", gym.make("Taxi-v4"), engine="compiled", action_mask="info", seed=0)
+    learner = masked.target.learner(masked.gamma)
+    kernel.cache_clear()  # a fresh dispatcher: no variant loaded yet in this process
+    try:
+        load_kernel(masked.target, masked=True)
+        dispatcher = kernel(learner.target_id, learner.n_tables, learner.uses_next_action)
+        loaded = list(dispatcher.signatures)
+        masked.learn(core.UNLIMITED, max_episodes=20)
+        assert masked.engine_used == "compiled" and len(loaded) == 1 and dispatcher.signatures == loaded
+    finally:
+        kernel.cache_clear()
+
+
 def test_bad_mask_sources_are_refused(tmp_path):
     with pytest.raises(ValueError, match="action_mask must be one of 'auto', 'info', 'none'"):
         QLearning("TabularPolicy", gym.make("Taxi-v4"), action_mask="yes")

@@ -350,11 +350,12 @@ def run_chunk(
     return result()
 
 
-def load_kernel(target: TDTarget = Q_LEARNING) -> None:
+def load_kernel(target: TDTarget = Q_LEARNING, masked: bool = False) -> None:
     """Load (or, on first use after installing, compile) ``target``'s kernel now, so later timings measure
-    training only."""
+    training only; ``masked``: its variant for models with an action mask (a kernel of its own)."""
     one, offsets, zero, no = np.ones(1), np.array([0, 1]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.bool_)
-    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, EVERY_ACTION, 1, 0)
+    allowed = np.ones((1, 1), dtype=np.bool_) if masked else EVERY_ACTION
+    dynamics = Dynamics(offsets, _segment_cumsum(one, offsets), zero, one, no, one, no, allowed, 1, 0)
     run_chunk(target.learner(0.0), np.zeros((target.n_tables, 1, 1)), 0.0, 0.0, dynamics,
               Exploration.of(1.0, 0.0, 1.0, None),
               Clock(0, 0, 1.0, False), EnvState.start(np.zeros(1)), *generators(0)[:2], 0, 0)  # fmt: skip
