@@ -142,7 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--web", action="store_true", default=None, help="serve the web viewer even with a display")
     mode.add_argument("--native", dest="web", action="store_false", help="open the native viewer")
     view.add_argument(
-        "--bind", default="127.0.0.1", metavar="ADDR", help="address the web viewer listens on (default 127.0.0.1)"
+        "--bind",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="address the viewer listens on: the web viewer's pages, the native viewer's gRPC port (default 127.0.0.1)",
     )
     view.add_argument("--port", type=int, default=9090, metavar="N", help="web viewer page port (0: any free port)")
     view.add_argument(

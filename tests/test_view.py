@@ -42,7 +42,7 @@ def test_display_decides_the_viewer() -> None:
 def test_native_command_opens_every_recording(solve_run: Path) -> None:
     paths = recording_paths([str(solve_run), str(solve_run / "recording.rrd")])
     assert paths == [solve_run / "recording.rrd"] * 2
-    assert native_command(paths) == [*rerun_executable(), str(paths[0]), str(paths[1])]
+    assert native_command(paths) == [*rerun_executable(), "--bind", "127.0.0.1", str(paths[0]), str(paths[1])]
 
 
 def test_view_bad_input_is_one_line(tmp_path: Path, solve_run: Path, capsys: pytest.CaptureFixture[str]) -> None:

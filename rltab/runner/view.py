@@ -72,9 +72,10 @@ def recording_paths(targets: Sequence[str]) -> list[Path]:
     return paths
 
 
-def native_command(paths: Sequence[Path]) -> list[str]:
-    """The command line of the native viewer on ``paths``."""
-    return [*rerun_executable(), *map(str, paths)]
+def native_command(paths: Sequence[Path], bind: str = "127.0.0.1") -> list[str]:
+    """The command line of the native viewer on ``paths``. The viewer also serves gRPC (port 9876), on every
+    interface unless told: it listens on ``bind``, loopback by default, as the web viewer does."""
+    return [*rerun_executable(), "--bind", bind, *map(str, paths)]
 
 
 def web_command(data_urls: Sequence[str], bind: str, web_port: int) -> list[str]:
@@ -322,7 +323,7 @@ def run_view(
         raise ViewError("--native: no display for a viewer window (DISPLAY or WAYLAND_DISPLAY is unset); use --web")
     if not web:
         try:
-            return subprocess.run(native_command(paths)).returncode
+            return subprocess.run(native_command(paths, bind)).returncode
         except KeyboardInterrupt:
             return 0
     with serve_web(paths, bind, web_port, data_port) as viewer:
