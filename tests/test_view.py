@@ -20,7 +20,14 @@ import pytest
 
 from rltab.cli import build_parser, main
 from rltab.runner import view
-from rltab.runner.view import has_display, native_command, recording_paths, rerun_executable, serve_web
+from rltab.runner.view import (
+    _bind_address,
+    has_display,
+    native_command,
+    recording_paths,
+    rerun_executable,
+    serve_web,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -68,6 +75,16 @@ def test_native_without_a_display_is_one_line_naming_web(
     assert main(["view", str(solve_run), "--native"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("rltab: error: --native: no display") and "--web" in err
+
+
+def test_bind_takes_an_ip_address_or_localhost(solve_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """rerun's ``--bind`` takes IP addresses only: ``localhost`` is given as 127.0.0.1, a host name is refused in
+    one line before a viewer starts."""
+    assert _bind_address("localhost") == "127.0.0.1" and _bind_address("::1") == "::1"
+    assert _bind_address("0.0.0.0") == "0.0.0.0"
+    assert main(["view", str(solve_run), "--bind", "viewer.example"]) == 2
+    err = capsys.readouterr().err
+    assert err == "rltab: error: --bind: got 'viewer.example'; allowed: an IP address, such as 127.0.0.1 or 0.0.0.0\n"
 
 
 def _get(url: str) -> tuple[int, bytes]:

@@ -307,6 +307,17 @@ def _hosting_port(process: subprocess.Popen[str]) -> tuple[int | None, list[str]
     return (found[0] if found else None), lines
 
 
+def _bind_address(bind: str) -> str:
+    """``bind`` as the IP address rerun's ``--bind`` takes (``localhost`` is 127.0.0.1); a one-line error for a
+    host name, which rerun would refuse with its own usage message."""
+    if bind == "localhost":
+        return "127.0.0.1"
+    try:
+        return str(ipaddress.ip_address(bind))
+    except ValueError:
+        raise ViewError(f"--bind: got {bind!r}; allowed: an IP address, such as 127.0.0.1 or 0.0.0.0") from None
+
+
 def run_view(
     targets: Sequence[str],
     web: bool | None = None,
@@ -317,6 +328,7 @@ def run_view(
     """The whole ``view`` command: native viewer with a display (unless ``web``), else the web viewer until
     Ctrl-C. Returns the exit status."""
     paths = recording_paths(targets)
+    bind = _bind_address(bind)
     if web is None:
         web = not has_display()
     elif not web and not has_display():
