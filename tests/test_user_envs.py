@@ -139,6 +139,12 @@ def test_a_missing_env_package_names_the_extra_that_installs_it(tmp_path, monkey
     assert result.stderr.count("\n") == 1, result.stderr
     assert "env.import: cannot import 'minigrid'" in result.stderr
     assert "install it with pip install" in result.stderr and "[envs]" in result.stderr
+    monkeypatch.delitem(sys.modules, "minigrid")
+    pytest.importorskip("minigrid")  # installed: a missing part of it is no reason to install it again
+    (tmp_path / "part.yaml").write_text("env:\n  id: FrozenLake-v1\n  import: [minigrid.no_such_part]\n")
+    result = run_here("solve", str(tmp_path / "part.yaml"), "--out", str(tmp_path / "run"))
+    assert result.returncode == 2 and "No module named 'minigrid.no_such_part'" in result.stderr
+    assert "install" not in result.stderr
 
 
 def test_module_ids_and_the_working_directory(tmp_path, monkeypatch):

@@ -52,7 +52,7 @@ def import_env_modules(modules: list[str], source: str, key: str, trusted: bool,
         try:
             importlib.import_module(module)
         except Exception as exc:
-            missing = exc.name.partition(".")[0] if isinstance(exc, ModuleNotFoundError) and exc.name else ""
+            missing = exc.name if isinstance(exc, ModuleNotFoundError) else None  # the package, not a part of it
             hint = f"; install it with {install_hint(EXTRA_PACKAGES[missing])}" if missing in EXTRA_PACKAGES else ""
             raise ConfigError(source, key, f"cannot import {module!r}{purpose}: {_reason(exc)}{hint}") from None
 
