@@ -380,7 +380,8 @@ class RunRecorder:
         finite = np.isfinite(rows)
         lo = np.where(finite, rows, np.inf).min(axis=1, initial=np.inf)
         hi = np.where(finite, rows, -np.inf).max(axis=1, initial=-np.inf)
-        flat = hi - lo < 1e-12
+        with np.errstate(over="ignore"):  # a span beyond float range is wide, not flat
+            flat = hi - lo < 1e-12
         lo, hi = np.where(flat, lo - 0.5, lo), np.where(flat, hi + 0.5, hi)
         empty = ~finite.any(axis=1)
         lo[empty], hi[empty] = 0.0, 1.0
