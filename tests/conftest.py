@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import warnings
 from pathlib import Path
 from typing import TextIO
@@ -21,10 +20,12 @@ ROOT = Path(__file__).resolve().parent.parent
 # With PYTHONDONTWRITEBYTECODE set (many containers and CI images set it), each of the suite's ~70 Python processes
 # would compile rltab's modules again and every pytest worker would rewrite the assertions of every test file again:
 # about 15% of the suite's CPU time. Its intent is kept (nothing is written into the source tree): the suite's
-# processes share bytecode under a cache prefix instead, for this run and the next. Set before the test modules
-# are imported, and inherited by the xdist workers and every command the tests start.
+# processes share bytecode under a cache prefix in the user's own cache directory (not the shared temp directory,
+# where anyone could plant files), for this run and the next. Set before the test modules are imported, and
+# inherited by the xdist workers and every command the tests start.
 if sys.dont_write_bytecode and not sys.pycache_prefix:
-    sys.pycache_prefix = os.environ["PYTHONPYCACHEPREFIX"] = str(Path(tempfile.gettempdir()) / "rltab-test-bytecode")
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rltab" / "test-bytecode"
+    sys.pycache_prefix = os.environ["PYTHONPYCACHEPREFIX"] = str(cache)
     sys.dont_write_bytecode = False
     os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
