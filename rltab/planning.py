@@ -286,57 +286,50 @@ def evaluate_many_exact(
         if model.n_states <= DENSE_BATCH_STATES and isinstance(model.continuing, np.ndarray):
             size = max(1, BATCH_ENTRIES // model.n_states**2)
             values = np.concatenate(
-                [_evaluate_dense(model, fresh[i : i + size], horizon) for i in range(0, len(fresh), size)]
+                [_evaluate_batch(model, fresh[i : i + size], horizon) for i in range(0, len(fresh), size)]
             )
         else:
-            values = _evaluate_sparse(model, fresh, horizon)
+            values = _evaluate_batch(model, fresh, horizon, dense=False)
         cache.update(zip(todo, ((float(a), float(b)) for a, b in values), strict=True))
     return np.array([cache[key] for key in keys]).reshape(-1, 2)
 
 
-def _evaluate_dense(model: TabularModel, policies: np.ndarray, horizon: int) -> np.ndarray:
-    """(success, return) of each of ``policies`` (k, S) from the model's start, by their stacked (k, S, S)
-    non-terminating transition matrices."""
-    states = np.arange(model.n_states)
-    p_pi = model.continuing[states * model.n_actions + policies]  # (k, S, S)
+def _evaluate_batch(model: TabularModel, policies: np.ndarray, horizon: int, dense: bool = True) -> np.ndarray:
+    """(success, return) of each of ``policies`` (k, S) from the model's start, through the policies'
+    non-terminating transitions: stacked (k, S, S) matrices (``dense``) or one sparse block-diagonal matrix."""
+    count, n_states = policies.shape
+    states = np.arange(n_states)
+    apply = _stacked_product(model, policies) if dense else _block_product(model, policies)
     goal_entry = model.goal_entry[states, policies]
     reward = model.expected_reward[states, policies]
     not_goal = ~model.goal
     success, returns = _iterate_affine(
-        lambda success, returns: (
-            goal_entry + np.matmul(p_pi, (success * not_goal)[..., None])[..., 0],
-            reward + np.matmul(p_pi, returns[..., None])[..., 0],
-        ),
-        (np.zeros(policies.shape), np.zeros(policies.shape)),
+        lambda success, returns: (goal_entry + apply(success * not_goal), reward + apply(returns)),
+        (np.zeros((count, n_states)), np.zeros((count, n_states))),
         int(horizon),
     )
     return np.stack([success @ model.start, returns @ model.start], axis=1)
 
 
-def _evaluate_sparse(model: TabularModel, policies: np.ndarray, horizon: int) -> np.ndarray:
-    """``_evaluate_dense`` by one sparse block-diagonal matrix of the policies' non-terminating transitions."""
+def _stacked_product(model: TabularModel, policies: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """x (k, S) -> each policy's P_pi @ its row of x, by the stacked dense (k, S, S) matrices."""
+    p_pi = model.continuing[np.arange(model.n_states) * model.n_actions + policies]
+    return lambda x: np.matmul(p_pi, x[..., None])[..., 0]
+
+
+def _block_product(model: TabularModel, policies: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``_stacked_product`` by one sparse block-diagonal matrix, built from the model's per-(state, action) lists."""
     from scipy import sparse
 
     count, n_states = policies.shape
-    states = np.arange(n_states)
-    pairs = (states * model.n_actions + policies).ravel()  # (k*S,) rows of the (s, pi(s)) transitions
+    pairs = (np.arange(n_states) * model.n_actions + policies).ravel()  # (k*S,) rows of the (s, pi(s)) transitions
     starts, lengths = model.offsets[pairs], np.diff(model.offsets)[pairs]
     rows = np.repeat(np.arange(count * n_states), lengths)
     entries = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
     columns = model.next_states[entries] + (rows // n_states) * n_states
     weights = np.where(model.terminated[entries], 0.0, model.probs[entries])
     p_pi = sparse.csr_matrix((weights, (rows, columns)), shape=(count * n_states, count * n_states))
-    goal_entry = model.goal_entry[states, policies].ravel()
-    reward = model.expected_reward[states, policies].ravel()
-    not_goal = np.tile(~model.goal, count)
-    success, returns = _iterate_affine(
-        lambda success, returns: (goal_entry + p_pi @ (success * not_goal), reward + p_pi @ returns),
-        (np.zeros(count * n_states), np.zeros(count * n_states)),
-        int(horizon),
-    )
-    return np.stack(
-        [success.reshape(count, n_states) @ model.start, returns.reshape(count, n_states) @ model.start], axis=1
-    )
+    return lambda x: (p_pi @ x.ravel()).reshape(count, n_states)
 
 
 def exact_success_many(

@@ -402,7 +402,7 @@ def test_a_small_models_batch_in_dense_slices_matches_the_sparse_batch(monkeypat
     policies = np.random.default_rng(1).integers(0, model.n_actions, size=(40, model.n_states))
     monkeypatch.setattr(planning, "BATCH_ENTRIES", 7 * model.n_states**2)  # slices of 7 policies, the last of 5
     dense = planning.evaluate_many_exact(model, policies, 60)
-    sparse = planning._evaluate_sparse(model, policies, 60)
+    sparse = planning._evaluate_batch(model, policies, 60, dense=False)
     np.testing.assert_allclose(dense, sparse, rtol=0, atol=1e-12)
     for policy, (success, expected_return) in zip(policies[:8], dense):
         single = planning.evaluate_policy_exact(model, policy, 60)
