@@ -146,7 +146,7 @@ def run_train(
     except RltabError as exc:  # e.g. engine: compiled on an env it cannot simulate
         raise ConfigError(config_path, "algo.engine", str(exc)) from None
     if config.algo.engine != "python" and algorithm.simulable() is None:
-        masked = algorithm.tabular_model is not None and algorithm.tabular_model.mask is not None
+        masked = algorithm.tabular_model.mask is not None  # simulable: it has a model
         load_kernel(algorithm.target, masked)  # numba's load (or first compile after install) is not training time
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
     logger, recorder, evaluation = None, None, None

@@ -341,7 +341,7 @@ def run_view(
     with serve_web(paths, bind, web_port, data_port) as viewer:
         print(f"Serving the Rerun web viewer on {bind} ({len(paths)} recording{'s' * (len(paths) > 1)}).")
         print(f"Open {viewer.url}")
-        if bind in ("127.0.0.1", "localhost", "::1"):
+        if _is_loopback(bind):
             print(
                 f"From another machine: ssh -L {viewer.web_port}:localhost:{viewer.web_port} "
                 f"-L {viewer.data_port}:localhost:{viewer.data_port} <this host>, then open the same URL there."
