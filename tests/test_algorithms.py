@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 
 import gymnasium as gym
 import numpy as np
@@ -226,6 +227,22 @@ def test_sb3_logger_formats(tmp_path):
         assert key in header.split(",")
     records = [json.loads(line) for line in (tmp_path / "progress.json").read_text().splitlines()]
     assert [r["time/episodes"] for r in records] == [100, 200, 300, 400, 500]
+
+
+@pytest.mark.parametrize("verbose", [0, 1])
+def test_the_default_logger_leaves_no_folder_in_the_temp_directory(verbose, tmp_path, monkeypatch, capsys):
+    """SB3's default logger makes an empty ``SB3-<time>`` folder per ``learn`` call; rltab's writes nothing, and
+    at ``verbose=1`` still prints SB3's table to the console."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    model = QLearning("TabularPolicy", frozenlake(), seed=0, verbose=verbose)
+    for _ in range(2):
+        model.learn(10**8, max_episodes=200, log_interval=100)
+    assert list(tmp_path.iterdir()) == []
+    printed = capsys.readouterr().out
+    assert ("ep_rew_mean" in printed) == bool(verbose)
+    model.set_logger(configure(str(tmp_path / "own"), ["csv"]))  # a logger the user sets is kept across calls
+    model.learn(10**8, max_episodes=200, log_interval=100)
+    assert len((tmp_path / "own" / "progress.csv").read_text().splitlines()) == 3
 
 
 def test_sb3_tensorboard_format_writes_the_scalars(tmp_path):

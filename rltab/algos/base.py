@@ -10,6 +10,7 @@ fully described by its model and every callback is chunk-safe.
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any, ClassVar, Literal
 
@@ -17,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.logger import HumanOutputFormat, Logger
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import ConstantSchedule
@@ -402,6 +404,26 @@ class TabularAlgorithm(BaseAlgorithm):
         """The value of an SB3 constant schedule (so a loop need not call it every step), else None."""
         inner = getattr(self.lr_schedule, "value_schedule", self.lr_schedule)
         return float(inner.val) if isinstance(inner, ConstantSchedule) else None
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        """SB3's set-up, with the logger SB3 would configure when none was set and tensorboard is off (the console
+        at ``verbose >= 1``, else nothing) but without its folder: SB3 makes an empty ``SB3-<time>`` folder in the
+        temp directory at every such ``learn`` call, and a study of many seeds would leave thousands there."""
+        custom = self._custom_logger
+        if not custom and self.tensorboard_log is None:
+            outputs = [HumanOutputFormat(sys.stdout)] if self.verbose >= 1 else []
+            self._logger, self._custom_logger = Logger(folder=None, output_formats=outputs), True
+        try:
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        finally:
+            self._custom_logger = custom
 
     def learn(
         self,
