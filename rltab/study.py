@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -62,6 +62,7 @@ class Job:
     checkpoint_every: int
     source: str = "config"
     workers: int = 1  # threads for the point's seeds (compiled engine)
+    masked: bool = False  # its env has an action mask (the compiled kernel's masked variant)
 
 
 @dataclass
@@ -119,9 +120,17 @@ def stable_from(curve: np.ndarray, checkpoints: np.ndarray) -> np.ndarray:
     return checkpoints[index]
 
 
-def probe_point(config: Config, source: str) -> tuple[str, bool]:
-    """The engine a point trains with (compiled where the env allows and ``algo.engine`` does not say python),
-    and whether its env has goal states; refuses what cannot run, before anything is trained."""
+class Probe(NamedTuple):
+    """What a point's env means for its training: the engine, whether it has goal states, whether it masks."""
+
+    engine: str  # "compiled" or "python"
+    has_goals: bool
+    masked: bool  # the compiled kernel's variant for an action mask
+
+
+def probe_point(config: Config, source: str) -> Probe:
+    """How a point trains (compiled where the env allows and ``algo.engine`` does not say python); refuses what
+    cannot run, before anything is trained."""
     from rltab.engine.compiled import why_not_simulable
 
     env, model = make_model(config.env, source)
@@ -130,7 +139,8 @@ def probe_point(config: Config, source: str) -> tuple[str, bool]:
     check_episodes_end(model, source)
     if reason and config.algo.engine == "compiled":
         raise ConfigError(source, "algo.engine", f"the compiled engine cannot simulate it: {reason}")
-    return "python" if reason or config.algo.engine == "python" else "compiled", model.has_goals
+    engine = "python" if reason or config.algo.engine == "python" else "compiled"
+    return Probe(engine, model.has_goals, model.mask is not None)
 
 
 def _train_python(config: Config, seeds: Sequence[int], source: str, checkpoint_every: int) -> ManyResult:

@@ -151,6 +151,39 @@ def test_the_masked_kernel_loaded_ahead_is_the_one_training_runs():
         kernel.cache_clear()
 
 
+def test_a_sweep_loads_the_kernel_variant_of_each_point_before_its_clock(tmp_path, monkeypatch):
+    """``rltab sweep`` loads each point's kernel ahead, the masked variant for a masked env: training then
+    compiles nothing (a compile after installing would count as training seconds)."""
+    from rltab.engine import compiled
+    from rltab.runner.sweep import run_sweep
+
+    loads: list[tuple[str, bool]] = []
+    signatures: dict[str, list] = {}  # each kernel's compiled variants once its loads are done
+
+    def dispatcher(name: str):
+        learner = core.BY_NAME[name].learner(0.0)
+        return compiled.kernel(learner.target_id, learner.n_tables, learner.uses_next_action)
+
+    def recorded(target: core.TDTarget, masked: bool = False) -> None:
+        load_kernel(target, masked)
+        loads.append((target.name, masked))
+        signatures[target.name] = list(dispatcher(target.name).signatures)
+
+    load_kernel = compiled.load_kernel
+    monkeypatch.setattr(compiled, "load_kernel", recorded)
+    config = tmp_path / "taxi.yaml"
+    config.write_text("env: {id: Taxi-v4}\nalgo: {name: q_learning}\ntrain: {episodes: 20}\n")
+    grid = ["env.action_mask=info,none", "algo.name=q_learning,sarsa"]
+    compiled.kernel.cache_clear()
+    try:
+        run_sweep(str(config), [], 2, str(tmp_path / "sweep"), grid_options=grid, plots=False)
+        assert sorted(loads) == [("q_learning", False), ("q_learning", True), ("sarsa", False), ("sarsa", True)]
+        for name, loaded in signatures.items():
+            assert len(loaded) == 2 and dispatcher(name).signatures == loaded  # training compiled nothing more
+    finally:
+        compiled.kernel.cache_clear()
+
+
 def test_bad_mask_sources_are_refused(tmp_path):
     with pytest.raises(ValueError, match="action_mask must be one of 'auto', 'info', 'none'"):
         QLearning("TabularPolicy", gym.make("Taxi-v4"), action_mask="yes")

@@ -42,6 +42,7 @@ from rltab.study import (
     Job,
     MapFn,
     PointResult,
+    Probe,
     describe,
     probe_point,
     run_jobs,
@@ -75,7 +76,7 @@ def plan(
             config_path, "train", f"missing: rltab sweep trains; solve.sweep runs with rltab solve {config_path}"
         )
     n_seeds = seeds or base.sweep.seeds
-    probes: dict[str, tuple[str, bool]] = {}
+    probes: dict[str, Probe] = {}
     jobs = []
     for index, (values, config) in enumerate(point_configs(data, grid, config_path)):
         where = f" (grid point {point_label(values)})" if values else ""
@@ -89,17 +90,17 @@ def plan(
                 probes[key] = probe_point(config, config_path)
             except ConfigError as exc:
                 raise ConfigError(exc.source, exc.key, exc.message + where) from None
-        engine = probes[key][0]
+        probe = probes[key]
         first = config.train.seed
         if first + n_seeds > SEED_LIMIT:
             last = first + n_seeds - 1
             raise ConfigError(config_path, "train.seed", f"the seeds {first}..{last} pass {SEED_LIMIT - 1}{where}")
         every = max(1, config.train.episodes // CURVE_POINTS)
-        jobs.append(
-            Job(index, values, config.to_dict(), tuple(range(first, first + n_seeds)), engine, every, config_path)
-        )
-    goals = all(has_goals for _, has_goals in probes.values())
-    if not goals and any(has_goals for _, has_goals in probes.values()):
+        point_seeds = tuple(range(first, first + n_seeds))
+        job = Job(index, values, config.to_dict(), point_seeds, probe.engine, every, config_path, masked=probe.masked)
+        jobs.append(job)
+    goals = all(probe.has_goals for probe in probes.values())
+    if not goals and any(probe.has_goals for probe in probes.values()):
         raise ConfigError(
             config_path, "sweep.grid", "its points mix envs with goal states and envs without; sweep them apart"
         )
@@ -135,8 +136,9 @@ def run_sweep(
     from rltab.engine.compiled import load_kernel
     from rltab.engine.core import BY_NAME
 
-    for name in dict.fromkeys(job.config["algo"]["name"] for job in jobs if job.engine == "compiled"):
-        load_kernel(BY_NAME[name])  # numba's load (or first compile after install) of each kernel is not training
+    kernels = dict.fromkeys((job.config["algo"]["name"], job.masked) for job in jobs if job.engine == "compiled")
+    for name, masked in kernels:  # numba's load (or first compile after install) of a kernel is not training
+        load_kernel(BY_NAME[name], masked)
     executor = open_executor(ray) if ray is not None else None  # before the run directory: Ray may be unreachable
     report = _progress(primary) if len(jobs) > 1 else None
     if executor is not None:
