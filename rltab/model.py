@@ -140,15 +140,15 @@ def time_limit_wrapper(env: gym.Env) -> gym.wrappers.TimeLimit | None:
 
 
 def time_limit_of(env: gym.Env) -> int | None:
-    """The ``TimeLimit`` in the wrapper chain, or the spec's ``max_episode_steps``."""
+    """The step at which the env's episodes are cut: the ``TimeLimit`` in the wrapper chain (else the spec's
+    ``max_episode_steps``) or the env's own ``time_limit`` (an env that truncates by itself, as rltab/MDP-v0
+    does), whichever comes first; None without either."""
     wrapper = time_limit_wrapper(env)
-    if wrapper is not None:
-        return int(wrapper._max_episode_steps)
     spec = getattr(env, "spec", None)
-    if spec is not None and spec.max_episode_steps:
-        return spec.max_episode_steps
-    own = getattr(env.unwrapped, "time_limit", None)  # an env that truncates by itself, as rltab/MDP-v0 does
-    return own if isinstance(own, int) and not isinstance(own, bool) and own > 0 else None
+    outer = int(wrapper._max_episode_steps) if wrapper is not None else spec and spec.max_episode_steps or None
+    own = getattr(env.unwrapped, "time_limit", None)
+    own = own if isinstance(own, int) and not isinstance(own, bool) and own > 0 else None
+    return min(outer, own) if outer and own else outer or own
 
 
 def _cells(unwrapped: Any, n_states: int) -> np.ndarray | None:

@@ -14,7 +14,7 @@ from rltab.config import EnvConfig
 from rltab.envs.factory import make_env, make_model
 from rltab.errors import ConfigError, RltabError
 from rltab.model import check_tabular, from_env
-from rltab.planning import value_iteration
+from rltab.planning import evaluate_policy_exact, value_iteration
 
 
 def row_sums(matrix) -> np.ndarray:
@@ -239,11 +239,31 @@ def test_make_env_errors_are_one_line_on_the_right_key(id_, kwargs, expected):
     assert str(info.value) == f"x.yaml: {expected}"
 
 
-def test_two_time_limits_the_one_that_cuts_episodes_counts():
+CHAIN_P = np.array([np.eye(4, k=1) + np.eye(4, k=-3), np.eye(4)])  # action 0 steps forward, 1 stays
+CHAIN_R = np.array([0.0, 0.0, 1.0, 0.0])
+
+
+def chain(time_limit: int, max_episode_steps: int) -> gym.Env:
+    """States 0 to 3, the goal 3 ends the episode: 3 steps forward from the start at the least."""
+    return gym.make(
+        "rltab/MDP-v0", P=CHAIN_P, R=CHAIN_R, terminal=[3], goal=[3], time_limit=time_limit,
+        max_episode_steps=max_episode_steps,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("own", [False, True])
+def test_two_time_limits_the_one_that_cuts_episodes_counts(own):
+    """Two ``TimeLimit`` wrappers, or one and the env's own limit (rltab/MDP-v0's ``time_limit``): the first to
+    cut counts, for the model, both engines and the exact figures."""
     from rltab import QLearning
 
     for inner, outer in ((7, 30), (30, 7)):
-        env = gym.wrappers.TimeLimit(gym.make("FrozenLake-v1", is_slippery=False, max_episode_steps=inner), outer)
+        if own:
+            env = gym.make(
+                "rltab/MDP-v0", P=CHAIN_P, R=CHAIN_R, terminal=[3], time_limit=inner, max_episode_steps=outer
+            )
+        else:
+            env = gym.wrappers.TimeLimit(gym.make("FrozenLake-v1", is_slippery=False, max_episode_steps=inner), outer)
         assert from_env(env).time_limit == 7
         for engine in ("python", "compiled"):
             model = QLearning(
@@ -251,6 +271,12 @@ def test_two_time_limits_the_one_that_cuts_episodes_counts():
             )
             model.learn(2000)
             assert model.episode_history.lengths.max() == 7
+    if own:
+        chain = gym.make(
+            "rltab/MDP-v0", P=CHAIN_P, R=CHAIN_R, terminal=[3], goal=[3], time_limit=2, max_episode_steps=9
+        )
+        forward = np.zeros(4, dtype=int)  # reaches the goal at the third step: after the env's own limit of 2
+        assert evaluate_policy_exact(from_env(chain), forward).success == 0.0
 
 
 def test_a_map_without_goal_cells_has_no_goals():
