@@ -143,12 +143,16 @@ def time_limit_of(env: gym.Env) -> int | None:
     """The step at which the env's episodes are cut: the ``TimeLimit`` in the wrapper chain (else the spec's
     ``max_episode_steps``) or the env's own ``time_limit`` (an env that truncates by itself, as rltab/MDP-v0
     does), whichever comes first; None without either."""
-    wrapper = time_limit_wrapper(env)
-    spec = getattr(env, "spec", None)
-    outer = int(wrapper._max_episode_steps) if wrapper is not None else spec and spec.max_episode_steps or None
+    wrapper, spec = time_limit_wrapper(env), getattr(env, "spec", None)
+    limits = []
+    if wrapper is not None:
+        limits.append(int(wrapper._max_episode_steps))
+    elif spec is not None and spec.max_episode_steps:
+        limits.append(int(spec.max_episode_steps))
     own = getattr(env.unwrapped, "time_limit", None)
-    own = own if isinstance(own, int) and not isinstance(own, bool) and own > 0 else None
-    return min(outer, own) if outer and own else outer or own
+    if isinstance(own, int) and not isinstance(own, bool) and own > 0:
+        limits.append(own)
+    return min(limits, default=None)
 
 
 def _cells(unwrapped: Any, n_states: int) -> np.ndarray | None:
