@@ -435,7 +435,15 @@ def test_ctrl_c_in_a_callback_still_ends_training_cleanly():
         ({"exploration_decay": 1.5}, "exploration_decay"),
         ({"exploration_fraction": 0.0}, "exploration_fraction"),
         ({"chunk_episodes": 0}, "chunk_episodes"),
+        ({"max_states": 0}, "max_states must be an integer >= 1, got 0"),
         ({"engine": "gpu"}, "engine"),
+        ({"gamma": 2.0}, r"gamma must be a number in \[0, 1\], got 2.0"),
+        ({"gamma": -0.5}, "gamma"),
+        ({"learning_rate": 0.0}, r"learning_rate must be a number in \(0, 1\], got 0.0"),
+        ({"learning_rate": float("nan")}, "learning_rate"),
+        ({"exploration_initial_eps": 0.1, "exploration_final_eps": 0.5}, "epsilon only falls"),
+        ({"exploration_final_eps": True}, "exploration_final_eps"),
+        ({"seed": -1}, r"seed must be None or an integer in \[0, 2\*\*32\), got -1"),
     ],
 )
 def test_bad_constructor_arguments_are_refused(kwargs, message):

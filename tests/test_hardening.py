@@ -145,11 +145,46 @@ def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp
         (lambda d: d.update(predict=1), "'predict'"),
         (lambda d: d.update(env="FrozenLake-v1"), "'env'"),
         (lambda d: d.update(learning_rate="fast"), "learning_rate"),
+        (lambda d: d.update(learning_rate=3.0), "learning_rate must be a number in (0, 1], got 3.0"),
+        (lambda d: d.update(seed=-1), "seed must be None or an integer in [0, 2**32), got -1"),
+        (lambda d: d.update(seed="x"), "seed"),
+        (lambda d: d.update(exploration_decay=None), "exploration_decay must be a number in (0, 1], got None"),
+        (lambda d: d.update(exploration_final_eps=[]), "exploration_final_eps"),
+        (lambda d: d.update(exploration_initial_eps=0.0), "must not exceed exploration_initial_eps"),
+        (lambda d: d.update(gamma=2), "gamma must be a number in [0, 1], got 2"),
+        (lambda d: d.update(use_sde=True), "use_sde"),
+        (lambda d: d.update(chunk_episodes=0), "chunk_episodes"),
+        (lambda d: d.pop("policy_class"), "'policy_class' is missing"),
+        (lambda d: (d.clear(), d.update(algorithm=[1, 2])), "not a model saved by rltab"),
     ],
 )
 def test_a_tampered_model_is_one_line(model_zip, tmp_path, change, message):
     line = one_line_error(run_here("eval", str(tampered(model_zip, tmp_path / "model.zip", change)), "--episodes", "5"))
     assert message in line
+
+
+def test_a_model_whose_data_is_not_an_object_is_one_line(model_zip, tmp_path):
+    with zipfile.ZipFile(model_zip) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    with zipfile.ZipFile(tmp_path / "list.zip", "w") as archive:
+        for name, content in {**entries, "data": b"[1, 2, 3]"}.items():
+            archive.writestr(name, content)
+    with pytest.raises(RltabError, match=r"list\.zip: not a model saved by rltab \(algorithm: 'None'\)"):
+        load_model(tmp_path / "list.zip")
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+def test_a_damaged_policy_file_is_named_in_one_line(model_zip, tmp_path):
+    with zipfile.ZipFile(model_zip) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    damaged = pickle.dumps(_CreatesFile(tmp_path / "pwned"))  # torch's weights-only reader refuses it, at length
+    with zipfile.ZipFile(tmp_path / "model.zip", "w") as archive:
+        for name, content in {**entries, "policy.pth": damaged}.items():
+            archive.writestr(name, content)
+    with pytest.raises(RltabError) as info:
+        load_model(tmp_path / "model.zip")
+    assert "policy.pth is damaged" in str(info.value) and "\n" not in str(info.value)
+    assert not (tmp_path / "pwned").exists()
 
 
 def test_a_bug_while_loading_is_not_called_a_damaged_file(model_zip, monkeypatch):

@@ -10,6 +10,8 @@ fully described by its model and every callback is chunk-safe.
 
 from __future__ import annotations
 
+import math
+import numbers
 import sys
 import time
 from typing import Any, ClassVar, Literal
@@ -39,6 +41,42 @@ from rltab.spaces import StateIndex, batch_size, index_from_state, is_single, ma
 Engine = Literal["auto", "python", "compiled"]
 MAX_STATES = 100_000  # default cap of the growing state index (observations that are not finite)
 ENGINES = {engine.name: engine for engine in (PythonEngine(), CompiledEngine())}
+
+
+def _fraction(name: str, value: Any, above_zero: bool = False) -> None:
+    """``value`` is a real number in [0, 1], or in (0, 1] with ``above_zero``; else ``ValueError``."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not real or not (value > 0.0 if above_zero else value >= 0.0) or value > 1.0:
+        raise ValueError(f"{name} must be a number in {'(0, 1]' if above_zero else '[0, 1]'}, got {value!r}")
+
+
+def check_hyperparameters(
+    learning_rate: Any,
+    gamma: Any,
+    exploration_initial_eps: Any,
+    exploration_final_eps: Any,
+    exploration_decay: Any,
+    exploration_fraction: Any,
+    seed: Any,
+) -> None:
+    """Refuse what the TD core cannot use, with the ranges of the config schema (``ValueError`` naming the
+    argument): at construction, and for the values a model file carries (``rltab.algos.model_file``)."""
+    if not callable(learning_rate):  # an SB3 schedule is the user's
+        _fraction("learning_rate", learning_rate, above_zero=True)
+    _fraction("gamma", gamma)
+    _fraction("exploration_initial_eps", exploration_initial_eps)
+    _fraction("exploration_final_eps", exploration_final_eps)
+    if exploration_final_eps > exploration_initial_eps:
+        raise ValueError(
+            f"exploration_final_eps ({exploration_final_eps}) must not exceed exploration_initial_eps "
+            f"({exploration_initial_eps}): epsilon only falls"
+        )
+    if exploration_fraction is not None:
+        _fraction("exploration_fraction", exploration_fraction, above_zero=True)
+    else:
+        _fraction("exploration_decay", exploration_decay, above_zero=True)
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**32):
+        raise ValueError(f"seed must be None or an integer in [0, 2**32), got {seed!r}")
 
 
 class TabularAlgorithm(BaseAlgorithm):
@@ -105,12 +143,14 @@ class TabularAlgorithm(BaseAlgorithm):
             raise ValueError(f"engine must be 'auto', 'python' or 'compiled', got {engine!r}")
         if exploration_fraction is not None:
             exploration_decay = None
-            if not 0.0 < exploration_fraction <= 1.0:
-                raise ValueError(f"exploration_fraction must be in (0, 1], got {exploration_fraction}")
-        elif exploration_decay is None or not 0.0 < exploration_decay <= 1.0:
-            raise ValueError(f"exploration_decay must be in (0, 1], got {exploration_decay}")
-        if chunk_episodes < 1:
-            raise ValueError(f"chunk_episodes must be at least 1, got {chunk_episodes}")
+        check_hyperparameters(
+            learning_rate=learning_rate, gamma=gamma, exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps, exploration_decay=exploration_decay,
+            exploration_fraction=exploration_fraction, seed=seed,
+        )  # fmt: skip
+        for name, count in (("chunk_episodes", chunk_episodes), ("max_states", max_states)):
+            if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {count!r}")
         if action_mask not in MASK_SOURCES:
             raise ValueError(f"action_mask must be one of {', '.join(map(repr, MASK_SOURCES))}, got {action_mask!r}")
         super().__init__(

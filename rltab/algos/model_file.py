@@ -12,9 +12,9 @@ by an unpickler that knows only those types, the learning-rate schedule is rebui
 from __future__ import annotations
 
 import base64
+import inspect
 import io
 import json
-import math
 import pickle
 import re
 import zipfile
@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from rltab.algos.base import TabularAlgorithm, check_hyperparameters
 from rltab.algos.policy import TabularPolicy
 from rltab.errors import RltabError
 from rltab.model import MASK_SOURCES
@@ -54,6 +55,8 @@ SAFE_GLOBALS = {
     ("numpy.random.bit_generator", "SeedSequence"),
     ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
 }
+# The hyper-parameters ``check_hyperparameters`` judges (a file that lacks one loads the constructor's default).
+HYPERPARAMETERS = tuple(inspect.signature(check_hyperparameters).parameters)
 EXPECTED_TYPES = {
     "_last_obs": (np.ndarray, type(None)),
     "_last_episode_starts": (np.ndarray, type(None)),
@@ -98,7 +101,8 @@ def _tensors(archive: zipfile.ZipFile, name: str) -> Any:
         with archive.open(name) as file:
             return torch.load(file, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or tampered entry fails somewhere in torch's reader
-        raise RltabError(f"{name} is damaged ({type(exc).__name__}: {exc})") from None
+        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""  # torch's text runs to pages
+        raise RltabError(f"{name} is damaged ({type(exc).__name__}: {first})") from None
 
 
 def _check_plain(data: dict[str, Any], cls: type) -> None:
@@ -112,12 +116,19 @@ def _check_plain(data: dict[str, Any], cls: type) -> None:
             raise RltabError(f"refused: the field {key!r} is not one rltab writes")
     if data.get("policy_kwargs", {}) != {}:
         raise RltabError("refused: policy_kwargs must be empty, as rltab writes them")
-    rate = data.get("learning_rate")
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate):
-        raise RltabError(f"learning_rate is {rate!r}, not a number")
-    n_envs = data.get("n_envs", 1)
-    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or not 1 <= n_envs <= 256:
-        raise RltabError(f"n_envs is {n_envs!r}, not a count in [1, 256]")
+    if "policy_class" not in data:
+        raise RltabError("the field 'policy_class' is missing")
+    if data.get("use_sde", False) is not False:
+        raise RltabError(f"use_sde is {str(data['use_sde'])[:40]!r}; rltab writes false")
+    try:  # what the constructor would refuse: learning loads these without the constructor's checks
+        defaults = inspect.signature(TabularAlgorithm).parameters
+        check_hyperparameters(**{name: data.get(name, defaults[name].default) for name in HYPERPARAMETERS})
+    except ValueError as exc:
+        raise RltabError(str(exc)[:200]) from None
+    for name, low, high in (("n_envs", 1, 256), ("chunk_episodes", 1, 2**31), ("max_states", 1, 2**31)):
+        count = data.get(name, 1)
+        if isinstance(count, bool) or not isinstance(count, int) or not low <= count <= high:
+            raise RltabError(f"{name} is {str(count)[:40]!r}, not a count in [{low}, {high}]")
 
 
 def check(path: Path, classes: dict[str, type]) -> tuple[type, dict[str, Any]]:
@@ -135,8 +146,9 @@ def check(path: Path, classes: dict[str, type]) -> tuple[type, dict[str, Any]]:
             data = json.loads(archive.read("data"))
         except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             raise RltabError("not a model saved by rltab (its 'data' entry is not JSON)") from None
-        if not isinstance(data, dict) or str(data.get("algorithm")) not in classes:
-            raise RltabError(f"not a model saved by rltab (algorithm: {str(data.get('algorithm'))[:40]!r})")
+        algorithm = str(data.get("algorithm")) if isinstance(data, dict) else None
+        if algorithm not in classes:
+            raise RltabError(f"not a model saved by rltab (algorithm: {str(algorithm)[:40]!r})")
         cls = classes[data["algorithm"]]
         _check_plain(data, cls)
         custom: dict[str, Any] = {"policy_class": TabularPolicy, "lr_schedule": None}
@@ -147,7 +159,7 @@ def check(path: Path, classes: dict[str, type]) -> tuple[type, dict[str, Any]]:
         params = _tensors(archive, "policy.pth")
         if "pytorch_variables.pth" in infos:
             _tensors(archive, "pytorch_variables.pth")
-    shape = (cls.n_tables, custom["observation_space"].n, custom["action_space"].n)
+    shape = (cls.n_tables, int(custom["observation_space"].n), int(custom["action_space"].n))
     table = params.get("q_table") if isinstance(params, dict) else None
     if not isinstance(table, torch.Tensor) or set(params) != {"q_table"} or tuple(table.shape) != shape:
         raise RltabError(f"policy.pth does not hold one q_table of shape {shape}")
