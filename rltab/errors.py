@@ -16,6 +16,24 @@ class ConfigError(RltabError):
         super().__init__(f"{source}: {key}: {message}" if key else f"{source}: {message}")
 
 
+class StopTraining(RltabError):
+    """Training cannot go on (an env broke its contract, the state index is full): ``rltab train`` saves the run
+    so far, then reports this in one line and exits 2."""
+
+
+class EnvContractError(StopTraining):
+    """An env returned what its spaces rule out: an observation outside its observation space, a reward that is
+    not a finite number."""
+
+    @classmethod
+    def outside(cls, env_id: str, observation: object, n_states: int) -> "EnvContractError":
+        return cls(f"{env_id} returned observation {observation}, outside its observation space Discrete({n_states})")
+
+    @classmethod
+    def not_finite(cls, env_id: str, reward: object) -> "EnvContractError":
+        return cls(f"{env_id} returned a reward of {reward}; rewards must be finite numbers")
+
+
 class SaveError(RltabError):
     """A run could not be saved (a full disk, a read-only directory); its directory stays, marked incomplete."""
 

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 
 from rltab import planning
+from rltab.errors import EnvContractError
 from rltab.model import BOOKKEEPING_WRAPPERS, TabularModel, time_limit_wrapper
 from rltab.spaces import StateIndex
 
@@ -76,14 +77,36 @@ def sample_policy(
     return Sampled(successes / episodes, total / episodes, steps / episodes)
 
 
+def _env_id(env: gym.Env) -> str:
+    return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+
+
+def _state(env: gym.Env, observation: Any, n_states: int) -> int:
+    """The observation as a row of the policy; one outside the env's space is the env's error."""
+    state = int(observation)
+    if not 0 <= state < n_states:
+        raise EnvContractError.outside(_env_id(env), observation, n_states)
+    return state
+
+
+def _reward(env: gym.Env, reward: Any) -> float:
+    """The reward as a float; nan or inf is the env's error."""
+    if reward - reward != 0.0:
+        raise EnvContractError.not_finite(_env_id(env), reward)
+    return float(reward)
+
+
 def _env_stepper(env: gym.Env, actions: list[int], goal: list[bool]) -> Episode:
     """One greedy episode through ``env.step``: (reached a goal, return, length)."""
+    n_states = len(actions)
 
     def episode(state: int) -> tuple[bool, float, int]:
         reached, done, total, length = False, False, 0.0, 0  # entering a goal counts, as in the exact figures
+        state = _state(env, state, n_states)
         while not done:
             state, reward, terminated, truncated, _ = env.step(actions[state])
-            total += float(reward)
+            state = _state(env, state, n_states)
+            total += _reward(env, reward)
             length += 1
             reached = reached or goal[state]
             done = terminated or truncated
@@ -97,14 +120,14 @@ def _indexed_stepper(env: gym.Env, actions: list[int], index: StateIndex | None)
     larger than every earlier one (a reward for arriving, not the reward every step gets)."""
 
     def row(observation: Any) -> int:
-        return int(observation) if index is None else index.find(observation)
+        return _state(env, observation, len(actions)) if index is None else index.find(observation)
 
     def episode(observation: Any) -> tuple[bool, float, int]:
         done, total, length, reached, best = False, 0.0, 0, False, 0.0
         while not done:
             state = row(observation)
             observation, reward, terminated, truncated, _ = env.step(actions[state] if state >= 0 else 0)
-            total += float(reward)
+            total += _reward(env, reward)
             length += 1
             reached, best = bool(terminated and reward > best), max(best, float(reward))
             done = terminated or truncated

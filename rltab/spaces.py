@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from rltab.errors import RltabError
+from rltab.errors import RltabError, StopTraining
 
 DIGEST_SIZE = 16  # bytes of each observation's hash in the growing index
 
 
-class StateCapError(RltabError):
+class StateCapError(StopTraining):
     """More distinct observations than ``algo.max_states``."""
 
 

@@ -16,10 +16,11 @@ import rltab  # noqa: F401
 from rltab.config import EnvConfig
 from rltab.engine.compiled import why_not_simulable
 from rltab.envs.factory import import_env_modules, make_env
-from rltab.errors import ConfigError
+from rltab.errors import ConfigError, EnvContractError
+from rltab.evaluation import sample_policy
 from rltab.model import follows_p_table, from_env
 from rltab.planning import evaluate_policy_exact, finite_horizon_optimum
-from tests.envs import PLAIN_GRID_ID, SLIPPERY_CHAIN_ID
+from tests.envs import BROKEN_ID, PLAIN_GRID_ID, SLIPPERY_CHAIN_ID
 from tests.envs.chain import SlipperyChain
 
 CHAIN_CONFIG = f"""\
@@ -189,3 +190,38 @@ def test_a_render_mode_is_dropped_before_the_keywords_are_checked():
     with pytest.warns(UserWarning, match="render_mode 'human' is ignored"):
         env = make_env(EnvConfig(id=SLIPPERY_CHAIN_ID, kwargs={"render_mode": "human"}), "exp.yaml")
     assert env.unwrapped.n == 6  # SlipperyChain takes no render_mode: it was dropped, not passed
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"observation": 7}, "returned observation 7, outside its observation space Discrete(3)"),
+        ({"observation": -1}, "returned observation -1, outside"),  # it used to train the last state's row
+        ({"observation": 1, "reward": float("nan")}, "returned a reward of nan; rewards must be finite numbers"),
+    ],
+)
+def test_an_env_that_breaks_its_spaces_stops_training_with_a_named_error(kwargs, message):
+    model = rltab.QLearning("TabularPolicy", gym.make(BROKEN_ID, **kwargs), seed=0, engine="python")
+    with pytest.raises(EnvContractError, match=f"^{BROKEN_ID} {message}".replace("(", r"\(").replace(")", r"\)")):
+        model.learn(1000)
+    env = gym.make(BROKEN_ID, after=3, **kwargs)  # the greedy evaluation samples the env: the same error
+    with pytest.raises(EnvContractError, match=BROKEN_ID):
+        sample_policy(env, np.zeros(3, dtype=int), None, episodes=5, rng_seed=0)
+
+
+def test_rltab_train_saves_the_run_so_far_when_the_env_breaks_its_spaces(tmp_path):
+    config = tmp_path / "broken.yaml"
+    env = f"env:\n  id: {BROKEN_ID}\n  import: [tests.envs]\n  kwargs: {{after: 60}}\n"
+    config.write_text(env + "train: {episodes: 500}\n")
+    result = run_here("train", str(config), "--out", str(tmp_path / "run"), "--no-rerun")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr == (
+        f"rltab: error: {config}: env.id: {BROKEN_ID} returned observation 7, outside its observation space "
+        f"Discrete(3) (the run so far is saved in {tmp_path / 'run'})\n"
+    )
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "stopped" and summary["stopped"].startswith(f"{BROKEN_ID} returned observation 7")
+    assert summary["timesteps"] == 59  # the steps before the broken one, learned and saved
+    assert summary["final_evaluation"].startswith("not run: ")  # the evaluation's env broke too, at its step 60
+    saved = sorted(path.name for path in (tmp_path / "run").iterdir())
+    assert saved == ["config.yaml", "model.zip", "progress.csv", "summary.json"]

@@ -16,7 +16,7 @@ from rltab.algos.progress import is_chunk_safe, is_empty
 from rltab.engine.compiled import ChunkInterrupted, ChunkResult, Dynamics, run_chunk
 from rltab.engine.core import PYTHON as core
 from rltab.engine.core import EnvState
-from rltab.errors import RltabError
+from rltab.errors import EnvContractError, RltabError
 
 if TYPE_CHECKING:
     from rltab.algos.base import TabularAlgorithm
@@ -40,6 +40,16 @@ def _part(first: int, end: int, rewards: np.ndarray, dones: np.ndarray, infos: l
     learned = np.zeros(len(dones), dtype=bool)
     learned[first:end] = True
     return np.where(learned, rewards, 0.0), dones & learned, [info if k else {} for info, k in zip(infos, learned)]
+
+
+def _broken_step(model: TabularAlgorithm, state: int, reset_state: int, reward: float) -> EnvContractError:
+    """The error for a step whose observation (or the next episode's first) or reward the env's spaces rule out."""
+    env_id = (model.env_spec or {}).get("id") or "the env"
+    n_states = model.q_tables.shape[1]
+    for observation in (state, reset_state):
+        if not 0 <= observation < n_states:
+            return EnvContractError.outside(env_id, observation, n_states)
+    return EnvContractError.not_finite(env_id, reward)
 
 
 class PythonEngine:
@@ -85,6 +95,10 @@ class PythonEngine:
         record_step, finish_episode = core.record_step, core.finish_episode
         goal = model.goal_states()
         obs, pending, cursor = state.obs, state.next_actions, state.cursor
+        n_states = tables.shape[1]
+        for first_obs in obs:
+            if not 0 <= first_obs < n_states:
+                raise _broken_step(model, first_obs, first_obs, 0.0)
         if reported is not None:
             for i in range(n_envs):
                 self._report(reported, mask, obs[i], env.reset_infos[i])
@@ -127,6 +141,8 @@ class PythonEngine:
                         terminated = not infos[i].get("TimeLimit.truncated", False)
                     else:
                         s2, terminated = next_states[i], False
+                    if not (0 <= s2 < n_states and 0 <= next_states[i] < n_states and r - r == 0.0):  # r - r: nan, inf
+                        raise _broken_step(model, s2, next_states[i], r)
                     if reported is not None:
                         self._report(reported, mask, s2, infos[i])
                         if done_list[i]:

@@ -21,7 +21,7 @@ from rltab import display, planning, signals, startup
 from rltab.config import Config, load_config
 from rltab.envs import blackjack
 from rltab.envs.factory import check_episodes_end, make_env, make_model
-from rltab.errors import ConfigError, RltabError, install_hint
+from rltab.errors import ConfigError, EnvContractError, RltabError, StopTraining, install_hint
 from rltab.evaluation import report
 from rltab.model import TabularModel, action_labels, no_model_reason, time_limit_of
 from rltab.rundir import (
@@ -151,7 +151,7 @@ def run_train(
     run_dir = create_run_dir(out, config.out_dir, Path(config_path).stem)
     logger, recorder, evaluation = None, None, None
     interrupted = False
-    capped: StateCapError | None = None
+    stopped: StopTraining | None = None
     started = time.perf_counter()
     try:
         try:  # from here on, Ctrl-C or SIGTERM at any point still saves the run and its summary
@@ -214,8 +214,8 @@ def run_train(
         except KeyboardInterrupt:
             interrupted = True
             print("\nInterrupted: saving what was learned so far.", file=sys.stderr, flush=True)
-        except StateCapError as exc:  # the run so far is saved, then the command exits 2 with the message
-            capped = exc
+        except StopTraining as exc:  # the run so far is saved, then the command exits 2 with the message
+            stopped = exc
         train_seconds = time.perf_counter() - started - (evaluation.seconds if evaluation else 0.0)
         try:
             signals.pause_for_test("final-evaluation")
@@ -224,6 +224,9 @@ def run_train(
             interrupted = True
             print("\nInterrupted: saving without the final evaluation.", file=sys.stderr, flush=True)
             summary = {**_facts(config, algorithm), "final_evaluation": "interrupted"}
+        except EnvContractError as exc:  # the env broke its contract when evaluated: the run is saved without it
+            stopped = stopped or exc
+            summary = {**_facts(config, algorithm), "final_evaluation": f"not run: {exc}"}
         with saving(run_dir):
             signals.pause_for_test("saving")
             save_model(algorithm, run_dir)
@@ -239,15 +242,15 @@ def run_train(
                 model=str(run_dir / "model.zip"),
                 progress=str(run_dir / "progress.csv"),
             )
-            if capped is not None:
-                summary["stopped"] = str(capped)
+            if stopped is not None:
+                summary["stopped"] = str(stopped)
             if logger is not None:
                 logger.close()
             if recorder is not None:
                 summary["recording"] = str(run_dir / "recording.rrd")
                 recorder.log_summary(summary)
                 finish_recording(recorder, run_dir)
-            write_summary(run_dir, summary, "interrupted" if interrupted else "stopped" if capped else "complete")
+            write_summary(run_dir, summary, "interrupted" if interrupted else "stopped" if stopped else "complete")
     except OSError as exc:  # a full disk while training (SB3's CSV log) is reported as while saving
         raise save_error(run_dir, exc) from None
     finally:
@@ -262,8 +265,9 @@ def run_train(
         f"({summary['steps_per_second']:,.0f} steps/s, {algorithm.engine_used} engine)"
     )
     print(f"Run saved to {run_dir}")
-    if capped is not None:
-        raise ConfigError(config_path, "algo.max_states", f"{capped} (the run so far is saved in {run_dir})")
+    if stopped is not None:
+        key = "algo.max_states" if isinstance(stopped, StateCapError) else "env.id"
+        raise ConfigError(config_path, key, f"{stopped} (the run so far is saved in {run_dir})")
     return interrupted
 
 

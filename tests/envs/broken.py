@@ -1,0 +1,31 @@
+"""BrokenCounter: an env that breaks its own contract after ``after`` steps, as a buggy user env does.
+
+States 0 to 2 (``Discrete(3)``), any action moves one state on, state 2 ends the episode; step ``after`` returns
+the observation ``observation`` (outside the space by default) or the reward ``reward`` (say nan) instead.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+from gymnasium import spaces
+
+
+class BrokenCounter(gym.Env):
+    def __init__(self, after: int = 25, observation: int = 7, reward: float = 0.0) -> None:
+        self.after, self.bad_observation, self.bad_reward = int(after), int(observation), float(reward)
+        self.observation_space, self.action_space = spaces.Discrete(3), spaces.Discrete(2)
+        self.state, self.steps = 0, 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict]:
+        super().reset(seed=seed)
+        self.state = 0
+        return self.state, {}
+
+    def step(self, action: int) -> tuple[int, float, bool, bool, dict]:
+        self.steps += 1
+        self.state = min(self.state + 1, 2)
+        if self.steps == self.after:
+            return self.bad_observation, self.bad_reward, False, False, {}
+        return self.state, 1.0 if self.state == 2 else 0.0, self.state == 2, False, {}
