@@ -446,6 +446,34 @@ def test_plot_compares_two_runs_and_a_sweep(study, tmp_path, capsys, monkeypatch
     assert main(["plot", str(tmp_path / "q"), str(ROOT / "configs")]) == 2
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "configs: not an rltab run directory" in error
+    missing = tmp_path / "no_such_dir" / "p.png"
+    assert main(["plot", str(tmp_path / "q"), "--out", str(missing)]) == 2
+    error = capsys.readouterr().err
+    assert error == f"rltab: error: --out {missing}: cannot create the figure (No such file or directory)\n"
+    assert not missing.parent.exists()
+
+
+def test_two_plots_at_once_never_write_one_file(tmp_path, monkeypatch):
+    """The second plot starts while the first is drawing, in the same second: each gets a file of its own."""
+    import rltab.plots
+    from rltab.runner.plot import run_plot
+    from rltab.runner.train import run_train
+
+    run_train(FROZEN, ["train.episodes=100", "eval.every=50"], str(tmp_path / "q"), rerun=False, quiet=True)
+    monkeypatch.setattr("rltab.runner.plot.time.strftime", lambda _: "20261225-000000")
+    draw, written = rltab.plots.curves_figure, []
+
+    def first_draws_while_a_second_plot_runs(*args, **kwargs):
+        written.append(args[2])
+        if len(written) == 1:
+            written.append(run_plot([str(tmp_path / "q")], None, None))
+        draw(*args, **kwargs)
+
+    monkeypatch.setattr(rltab.plots, "curves_figure", first_draws_while_a_second_plot_runs)
+    first = run_plot([str(tmp_path / "q")], None, None)
+    assert first == tmp_path / "plot-20261225-000000.png"
+    assert written[1:] == [tmp_path / "plot-20261225-000000-2.png"] * 2
+    assert all(imread(path).shape[0] > 100 for path in (first, written[1]))
 
 
 def test_curve_panels_are_titled_by_what_their_values_are():

@@ -93,22 +93,34 @@ def run_plot(runs: list[str], metric: str | None, out: str | None) -> Path:
                 Series.of_point(point, SWEEP_CURVES[metric], f"{path.name}: {values}" if values else path.name)
             )
     beside = Path(runs[0]).parent  # by default next to the (first) run, where its runs/ directory is
-    target = Path(out) if out is not None else _fresh(beside / f"plot-{time.strftime('%Y%m%d-%H%M%S')}.png")
+    target = _claim(Path(out) if out is not None else beside / f"plot-{time.strftime('%Y%m%d-%H%M%S')}.png", out)
     names = ", ".join(p.name for p, _ in summaries)
     kinds = {s["command"] for _, s in summaries}
     mixed = len(kinds) > 1 and metric != "train_return"
     title = names + ("\n(exact for sweeps, sampled for train runs)" if mixed else "")
     judged = {"sweep": "exact ", "train": "sampled "}.get(kinds.pop(), "") if len(kinds) == 1 else ""
     ylabel = LABELS[metric] if metric == "train_return" else judged + LABELS[metric]
-    curves_figure(series, SWEEP_CURVES[metric], target, title, ylabel=ylabel)
+    try:
+        curves_figure(series, SWEEP_CURVES[metric], target, title, ylabel=ylabel)
+    except BaseException:
+        target.unlink(missing_ok=True)  # the empty file that claimed the name
+        raise
     print(f"Plot saved to {target}")
     return target
 
 
-def _fresh(path: Path) -> Path:
-    attempt = 2
-    candidate = path
-    while candidate.exists():
-        candidate = path.with_name(f"{path.stem}-{attempt}{path.suffix}")
-        attempt += 1
-    return candidate
+def _claim(path: Path, out: str | None) -> Path:
+    """Create the figure's file, empty, before drawing it: exclusively, so that two plots at once never write one
+    file. ``--out`` must be a new file; the default name takes the next free ``-2``, ``-3``, ... suffix."""
+    attempt, candidate = 2, path
+    while True:
+        try:
+            candidate.open("xb").close()
+            return candidate
+        except FileExistsError:
+            if out is not None:
+                raise RltabError(f"--out {out}: already exists; rltab never overwrites a file") from None
+            candidate, attempt = path.with_name(f"{path.stem}-{attempt}{path.suffix}"), attempt + 1
+        except OSError as exc:  # no such directory, a file where a directory should be, no permission
+            where = f"--out {out}" if out is not None else str(candidate)
+            raise RltabError(f"{where}: cannot create the figure ({exc.strerror})") from None
