@@ -41,8 +41,8 @@ def _radices(space: spaces.Space) -> tuple[list[int], list[int]] | None:
     if isinstance(space, spaces.Box):
         if not np.issubdtype(space.dtype, np.integer) or not space.is_bounded("both"):
             return None
-        low, high = np.ravel(space.low).astype(np.int64), np.ravel(space.high).astype(np.int64)
-        return low.tolist(), (high - low + 1).tolist()
+        low, high = np.ravel(space.low).tolist(), np.ravel(space.high).tolist()  # Python ints: int64 would wrap
+        return [int(v) for v in low], [int(h) - int(v) + 1 for v, h in zip(low, high, strict=True)]
     if isinstance(space, (spaces.Tuple, spaces.Dict)):
         lows: list[int] = []
         sizes: list[int] = []

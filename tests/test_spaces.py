@@ -89,6 +89,20 @@ def test_spaces_too_large_or_not_finite_get_a_growing_index():
     assert isinstance(make_index(text, 1000), GrowingIndex)
 
 
+@pytest.mark.parametrize(
+    "space",
+    [
+        spaces.Box(np.iinfo(np.int64).min, np.iinfo(np.int64).max, (2,), np.int64),  # 2**64 values: int64 wraps to 0
+        spaces.Box(0, 2**63, (1,), np.uint64),
+        spaces.Box(-(2**62), 2**62, (1,), np.int64),
+    ],
+)
+def test_integer_boxes_wider_than_int64_count_their_values_exactly(space):
+    index = make_index(space, 1000)
+    assert isinstance(index, GrowingIndex) and index.n_states == 1000
+    assert [index.index(space.low), index.index(space.high), index.index(space.low)] == [0, 1, 0]
+
+
 def test_growing_index_rows_in_order_of_first_sight_and_save_round_trip():
     space = spaces.Box(-1.0, 1.0, (2,), np.float32)
     index = make_index(space, max_states=3)
