@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import tempfile
 
 import gymnasium as gym
@@ -64,6 +65,19 @@ def test_predict_single_and_batch_greedy_ties_to_lowest_index(cls):
     assert action.shape == () and int(action) == 1
     actions, _ = model.predict(np.array([3, 5, 0]), deterministic=True)
     assert actions.shape == (3,) and actions.tolist() == [1, 3, 0]
+
+
+NOT_STATES = [(16, "16"), (-1, "-1"), (3.7, "3.7"), ([2, 16], "16"), ("a", "'a'")]
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+@pytest.mark.parametrize(("observation", "shown"), NOT_STATES)
+def test_predict_refuses_what_is_not_a_state(observation, shown, deterministic):
+    """16 used to be an IndexError, -1 the last state's action and 3.7 state 3's."""
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    with pytest.raises(ValueError, match=rf"^observation {re.escape(shown)} is not a state of Discrete\(16\)$"):
+        model.predict(observation, deterministic=deterministic)
+    assert model.predict(3.0, deterministic=deterministic)[0].shape == ()  # a whole number is a state
 
 
 def test_behaviour_policy_breaks_ties_at_random():

@@ -357,12 +357,25 @@ class TabularAlgorithm(BaseAlgorithm):
         """
         if self.state_index is not None:
             return self._predict_indexed(observation, deterministic), state
+        states = self._states(observation)
         if deterministic:
             self.policy.action_mask = self.allowed_actions()
-            return self.policy.predict(observation, state, episode_start, deterministic=True)
-        states = np.asarray(observation, dtype=np.int64)
+            return self.policy.predict(states, state, episode_start, deterministic=True)
         actions = self._behaviour_actions(states.reshape(-1))
         return (actions.reshape(states.shape) if states.ndim else actions[0:1].reshape(())), state
+
+    def _states(self, observation: Any) -> np.ndarray:
+        """Observations of a ``Discrete(n)`` space as int64 states; a value that is not one (out of range, not a
+        whole number) is a ``ValueError``, not an index error or another state's action."""
+        values = np.asarray(observation)
+        n_states = self.q_tables.shape[1]
+        if values.dtype.kind not in "iuf" or values.size == 0:
+            raise ValueError(f"observation {observation!r} is not a state of Discrete({n_states})")
+        states = values.astype(np.int64)
+        bad = (states != values) | (states < 0) | (states >= n_states)
+        if bad.any():
+            raise ValueError(f"observation {values[bad].flat[0].item()!r} is not a state of Discrete({n_states})")
+        return states
 
     def _behaviour_actions(self, states: np.ndarray) -> np.ndarray:
         """The behaviour policy's actions in these rows (-1: a state never seen, an all-zero row)."""
