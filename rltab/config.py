@@ -293,9 +293,9 @@ def _expanded_size(node: yaml.Node, sizes: dict[int, int], open_nodes: set[int],
     if key in sizes:
         return sizes[key]
     if key in open_nodes:
-        raise YAMLLimitError("an alias refers to the value that contains it (a recursive structure)")
+        raise YAMLLimitError("holds an alias that refers to the value that contains it (a recursive structure)")
     if depth > MAX_DEPTH:
-        raise YAMLLimitError(f"nested more than {MAX_DEPTH} levels deep once aliases are expanded")
+        raise YAMLLimitError(f"is nested more than {MAX_DEPTH} levels deep once aliases are expanded")
     open_nodes.add(key)
     children: list[yaml.Node] = []
     if isinstance(node, yaml.SequenceNode):
@@ -316,13 +316,13 @@ def parse_yaml(text: str) -> Any:
     """Parse YAML the way configs are read: safe, exponent-only numbers as floats, and bounded work (size,
     nesting depth, alias expansion, digits of an integer), so a hostile file is an error, not a hang."""
     if len(text) > MAX_BYTES:
-        raise YAMLLimitError(f"longer than the {MAX_BYTES // 1024} KiB a config may have")
+        raise YAMLLimitError(f"is longer than the {MAX_BYTES // 1024} KiB a config may have")
     depth = 0
     for event in yaml.parse(text, Loader=_Loader):  # the event parser is iterative: safe at any depth
         if isinstance(event, yaml.CollectionStartEvent):
             depth += 1
             if depth > MAX_DEPTH:
-                raise YAMLLimitError(f"nested more than {MAX_DEPTH} levels deep")
+                raise YAMLLimitError(f"is nested more than {MAX_DEPTH} levels deep")
         elif isinstance(event, yaml.CollectionEndEvent):
             depth -= 1
     loader = _Loader(text)
@@ -334,7 +334,7 @@ def parse_yaml(text: str) -> Any:
         try:
             return loader.construct_document(node)
         except ValueError as exc:  # int() refuses more than sys.get_int_max_str_digits() digits
-            raise YAMLLimitError(f"a number too long to read ({str(exc).split(';')[0]})") from None
+            raise YAMLLimitError(f"holds a number too long to read ({str(exc).split(';')[0]})") from None
     finally:
         loader.dispose()
 
@@ -470,7 +470,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
         try:
             value = parse_yaml(raw) if raw.strip() else None
         except YAMLLimitError as exc:
-            raise ConfigError(source, key, f"refused the value of --set {key}: the YAML is {exc}") from None
+            raise ConfigError(source, key, f"refused the value of --set {key}: the YAML {exc}") from None
         except yaml.YAMLError:
             raise ConfigError(source, key, f"cannot parse the value {raw!r} of --set {key} as YAML") from None
         set_dotted(data, parts, value)
@@ -680,7 +680,7 @@ def read_config_data(path: str | Path, overrides: list[str] | None = None) -> di
     try:
         data = parse_yaml(text)
     except YAMLLimitError as exc:
-        raise ConfigError(source, "", f"refused: the YAML is {exc}") from None
+        raise ConfigError(source, "", f"refused: the YAML {exc}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(source, "", f"not valid YAML{_yaml_problem(exc)}") from None
     if data is None:

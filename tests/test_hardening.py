@@ -679,10 +679,10 @@ def test_a_disk_too_full_to_start_is_refused_before_the_run(small_disk):
     ("text", "message"),
     [
         ("a: &a [1,1,1,1,1,1,1,1,1]\nb: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\nc: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]\n"
-         "d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\ne: [*d,*d,*d,*d,*d,*d,*d,*d,*d]\n", "expands to more than"),
-        ("env: " + "[" * 5000 + "]" * 5000 + "\n", "nested more than"),
-        ("env: {id: FrozenLake-v1}\ntrain: {episodes: " + "9" * 5000 + "}\n", "a number too long"),
-        ("env: &e {id: FrozenLake-v1, kwargs: {x: *e}}\n", "recursive"),
+         "d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]\ne: [*d,*d,*d,*d,*d,*d,*d,*d,*d]\n", "the YAML expands to more"),
+        ("env: " + "[" * 5000 + "]" * 5000 + "\n", "the YAML is nested more than"),
+        ("env: {id: FrozenLake-v1}\ntrain: {episodes: " + "9" * 5000 + "}\n", "the YAML holds a number too long"),
+        ("env: &e {id: FrozenLake-v1, kwargs: {x: *e}}\n", "the YAML holds an alias that refers to"),
         ("env: {id: FrozenLake-v1}\nname: " + "x" * 300_000 + "\n", "at most 256 KiB"),
         ("env: {id: FrozenLake-v1, max_episode_steps: 1000000000}\n", "env.max_episode_steps"),
         ("env: {id: FrozenLake-v1}\neval: {horizon: 9223372036854775808}\n", "eval.horizon"),
@@ -736,10 +736,10 @@ def test_a_bad_seed_is_refused_on_the_flag_typed():
 @pytest.mark.parametrize(
     ("value", "message"),
     [
-        ("9" * 5000, "a number too long"),
+        ("9" * 5000, "the YAML holds a number too long"),
         ("[&a [1,1,1,1,1,1,1,1,1,1], [*a,*a,*a,*a,*a,*a,*a,*a,*a,*a]]", "train.episodes"),
-        ("&a [*a]", "recursive"),
-        ("[" * 100 + "]" * 100, "nested more than"),
+        ("&a [*a]", "the YAML holds an alias"),
+        ("[" * 100 + "]" * 100, "the YAML is nested more than"),
         (str(2**63), "train.episodes"),
     ],
     ids=["digits", "aliases", "recursive", "deep", "int64"],
