@@ -226,6 +226,11 @@ def test_make_env_accepts_gymnasiums_module_form():
         ("Blackjack-v1", {}, "env.id: Blackjack-v1 has no transition model (no table unwrapped.P)"),
         ("FrozenLake-v1", {"map_name": "5x5"}, "env.kwargs: FrozenLake-v1 rejected its arguments: KeyError: '5x5'"),
         (
+            "FrozenLake-v1",
+            {"success_rate": 5},  # taken, but its P table is then no model: the kwargs are to blame, not the id
+            "env.kwargs: FrozenLake-v1 made with them: P has negative probabilities or next states outside 0..15",
+        ),
+        (
             "rltab/GridWorld-v0",
             {"layout": ["S", "..G"]},
             "env.kwargs: rltab/GridWorld-v0 rejected its arguments: "

@@ -179,9 +179,12 @@ def make_model(
         raise
     try:
         model = from_env(env, config.id, config.action_mask)
-    except RltabError as exc:
+    except RltabError as exc:  # with kwargs given, most likely a value the env took but cannot build a model from
         env.close()
-        raise ConfigError(source, "env.id", str(exc).removeprefix(f"{config.id}: ")) from None
+        reason = str(exc).removeprefix(f"{config.id}: ")
+        if config.kwargs:
+            raise ConfigError(source, "env.kwargs", f"{config.id} made with them: {reason}") from None
+        raise ConfigError(source, "env.id", reason) from None
     return env, model
 
 
