@@ -55,6 +55,9 @@ def rerun_executable() -> list[str]:
     return [found] if found else [sys.executable, "-m", "rerun"]
 
 
+RRD_MAGIC = b"RRF2"  # the first bytes of every .rrd file rerun-sdk 0.41 writes (its stream header)
+
+
 def recording_paths(targets: Sequence[str]) -> list[Path]:
     """The ``.rrd`` file of each run directory or file given; a one-line error for anything else."""
     paths = []
@@ -68,6 +71,10 @@ def recording_paths(targets: Sequence[str]) -> list[Path]:
             raise ViewError(f"{target}: no such run directory or file")
         elif path.suffix != ".rrd":
             raise ViewError(f"{target}: not a Rerun recording (expected a run directory or a .rrd file)")
+        with path.open("rb") as file:
+            header = file.read(len(RRD_MAGIC))
+        if header != RRD_MAGIC:
+            raise ViewError(f"{target}: not a Rerun recording (it does not start with the .rrd header {RRD_MAGIC!r})")
         paths.append(path)
     return paths
 
