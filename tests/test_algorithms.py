@@ -465,6 +465,13 @@ def test_bad_constructor_arguments_are_refused(kwargs, message):
         QLearning("TabularPolicy", frozenlake(), **kwargs)
 
 
+def test_an_algorithm_needs_an_env_unless_it_is_loaded(tmp_path):
+    with pytest.raises(ValueError, match=r"^QLearning needs an env: .* \(a saved model: QLearning.load\)$"):
+        QLearning("TabularPolicy", None)
+    QLearning("TabularPolicy", frozenlake()).save(tmp_path / "m.zip")
+    assert QLearning.load(tmp_path / "m.zip").q_tables.shape == (1, 16, 4)  # without an env
+
+
 def test_max_episodes_must_be_positive():
     with pytest.raises(ValueError, match="max_episodes"):
         QLearning("TabularPolicy", frozenlake()).learn(100, max_episodes=0)

@@ -173,6 +173,14 @@ def test_a_model_whose_data_is_not_an_object_is_one_line(model_zip, tmp_path):
         load_model(tmp_path / "list.zip")
 
 
+def test_a_model_whose_table_is_not_finite_is_refused(tmp_path):
+    model = QLearning("TabularPolicy", gym.make("FrozenLake-v1"), seed=0)
+    model.q_tables[0, 3, 1] = float("nan")
+    model.save(tmp_path / "nan.zip")
+    with pytest.raises(RltabError, match=r"nan\.zip: policy\.pth: its q_table holds values that are not finite"):
+        load_model(tmp_path / "nan.zip")
+
+
 @pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_a_damaged_policy_file_is_named_in_one_line(model_zip, tmp_path):
     with zipfile.ZipFile(model_zip) as archive:

@@ -134,6 +134,9 @@ class TabularAlgorithm(BaseAlgorithm):
         device: str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
+        if env is None and _init_setup_model:  # SB3's load makes the model without one, then sets its spaces
+            name = type(self).__name__
+            raise ValueError(f"{name} needs an env: a gymnasium env, its id or a VecEnv (a saved model: {name}.load)")
         if isinstance(env, str):
             env = gym.make(env)
         env = self._indexed(env, max_states)

@@ -163,6 +163,8 @@ def check(path: Path, classes: dict[str, type]) -> tuple[type, dict[str, Any]]:
     table = params.get("q_table") if isinstance(params, dict) else None
     if not isinstance(table, torch.Tensor) or set(params) != {"q_table"} or tuple(table.shape) != shape:
         raise RltabError(f"policy.pth does not hold one q_table of shape {shape}")
+    if not torch.isfinite(table).all():  # training on finite rewards never writes one
+        raise RltabError("policy.pth: its q_table holds values that are not finite (nan or inf)")
     _check_masks(data, *shape[1:])
     return cls, custom
 
