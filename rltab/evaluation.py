@@ -120,7 +120,12 @@ def _indexed_stepper(env: gym.Env, actions: list[int], index: StateIndex | None)
     larger than every earlier one (a reward for arriving, not the reward every step gets)."""
 
     def row(observation: Any) -> int:
-        return _state(env, observation, len(actions)) if index is None else index.find(observation)
+        if index is None:
+            return _state(env, observation, len(actions))
+        try:
+            return index.find(observation)
+        except EnvContractError as exc:  # an observation outside the space the index enumerates
+            raise EnvContractError(f"{_env_id(env)}: {exc}") from None
 
     def episode(observation: Any) -> tuple[bool, float, int]:
         done, total, length, reached, best = False, 0.0, 0, False, 0.0

@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from rltab.errors import RltabError, StopTraining
+from rltab.errors import EnvContractError, RltabError, StopTraining
 
 DIGEST_SIZE = 16  # bytes of each observation's hash in the growing index
+INT64 = np.iinfo(np.int64)
 
 
 class StateCapError(StopTraining):
@@ -42,6 +43,8 @@ def _radices(space: spaces.Space) -> tuple[list[int], list[int]] | None:
         if not np.issubdtype(space.dtype, np.integer) or not space.is_bounded("both"):
             return None
         low, high = np.ravel(space.low).tolist(), np.ravel(space.high).tolist()  # Python ints: int64 would wrap
+        if min(low) < INT64.min or max(high) > INT64.max:  # values an int64 index cannot hold: a growing index
+            return None
         return [int(v) for v in low], [int(h) - int(v) + 1 for v, h in zip(low, high, strict=True)]
     if isinstance(space, (spaces.Tuple, spaces.Dict)):
         lows: list[int] = []
@@ -195,7 +198,13 @@ class DiscreteIndex(StateIndex):
         self.start = int(space.start)
 
     def indices(self, batch: Any, count: int) -> np.ndarray:
-        return np.asarray(batch, dtype=np.int64).reshape(count) - self.start
+        values = np.asarray(batch, dtype=np.int64).reshape(count)
+        rows = values - self.start
+        outside = (rows < 0) | (rows >= self.n_states)
+        if outside.any():
+            bad = values[outside][0].item()
+            raise EnvContractError(f"observation {bad} is outside the observation space {self.space}")
+        return rows
 
     def observation(self, row: int) -> int:
         return self.start + int(row)
@@ -220,7 +229,7 @@ class RadixIndex(StateIndex):
         for value, (low, size) in zip(values, self._digits, strict=True):
             digit = value - low
             if not 0 <= digit < size:
-                raise RltabError(f"observation {observation!r} is outside the observation space {self.space}")
+                raise EnvContractError(f"observation {observation!r} is outside the observation space {self.space}")
             row = row * size + digit
         return int(row)
 
@@ -228,7 +237,7 @@ class RadixIndex(StateIndex):
         digits = _columns(self.space, batch, count) - self.lows
         outside = (digits < 0) | (digits >= np.asarray(self.sizes))
         if outside.any():
-            raise RltabError(f"observation outside the observation space {self.space}")
+            raise EnvContractError(f"observation outside the observation space {self.space}")
         return np.ravel_multi_index(tuple(digits.T), self.sizes).astype(np.int64)
 
     def observation(self, row: int) -> Any:

@@ -95,6 +95,7 @@ def test_spaces_too_large_or_not_finite_get_a_growing_index():
         spaces.Box(np.iinfo(np.int64).min, np.iinfo(np.int64).max, (2,), np.int64),  # 2**64 values: int64 wraps to 0
         spaces.Box(0, 2**63, (1,), np.uint64),
         spaces.Box(-(2**62), 2**62, (1,), np.int64),
+        spaces.Box(2**63, 2**63 + 5, (1,), np.uint64),  # six values, but past what an int64 row can hold
     ],
 )
 def test_integer_boxes_wider_than_int64_count_their_values_exactly(space):

@@ -108,8 +108,9 @@ def test_sweep_runs_on_the_opt_in_env(tmp_path):
     assert point["metrics"]["optimal_policy"]["mean"] == 1.0  # every seed optimal in every state it reaches
 
 
-def test_solve_on_an_env_without_a_model_is_one_line(tmp_path):
-    (tmp_path / "grid.yaml").write_text(f"env:\n  id: {PLAIN_GRID_ID}\n  import: [tests.envs]\n")
+@pytest.mark.parametrize("kwargs", ["", "  kwargs: {size: 3}\n"])  # the kwargs are not to blame
+def test_solve_on_an_env_without_a_model_is_one_line(tmp_path, kwargs):
+    (tmp_path / "grid.yaml").write_text(f"env:\n  id: {PLAIN_GRID_ID}\n  import: [tests.envs]\n{kwargs}")
     result = run_here("solve", str(tmp_path / "grid.yaml"), "--out", str(tmp_path / "run"))
     assert result.returncode == 2
     assert result.stderr == (
@@ -207,6 +208,27 @@ def test_an_env_that_breaks_its_spaces_stops_training_with_a_named_error(kwargs,
     env = gym.make(BROKEN_ID, after=3, **kwargs)  # the greedy evaluation samples the env: the same error
     with pytest.raises(EnvContractError, match=BROKEN_ID):
         sample_policy(env, np.zeros(3, dtype=int), None, episodes=5, rng_seed=0)
+
+
+@pytest.mark.parametrize(
+    ("space", "observation", "message"),
+    [
+        ("shifted", 7, "observation 7 is outside the observation space Discrete(3, start=1)"),
+        ("shifted", 0, "observation 0 is outside the observation space Discrete(3, start=1)"),
+        ("tuple", (7, 0), "observation (7, 0) is outside the observation space Tuple(Discrete(3), Discrete(1))"),
+    ],
+)
+def test_an_indexed_env_that_breaks_its_spaces_stops_training_with_a_named_error(space, observation, message):
+    """Observations the state index places (a ``Discrete`` that does not start at 0, a ``Tuple``): the same stop,
+    naming the env and the observation as the env returned it."""
+    env = gym.make(BROKEN_ID, space=space, observation=observation)
+    model = rltab.QLearning("TabularPolicy", env, seed=0, engine="python")
+    with pytest.raises(EnvContractError) as info:
+        model.learn(1000)
+    assert str(info.value) == f"{BROKEN_ID}: {message}"
+    env = gym.make(BROKEN_ID, after=3, space=space, observation=observation)
+    with pytest.raises(EnvContractError, match=f"^{BROKEN_ID}: observation"):
+        sample_policy(env, np.zeros(3, dtype=int), None, episodes=5, rng_seed=0, index=model.state_index)
 
 
 def test_rltab_train_saves_the_run_so_far_when_the_env_breaks_its_spaces(tmp_path):

@@ -42,10 +42,13 @@ def _part(first: int, end: int, rewards: np.ndarray, dones: np.ndarray, infos: l
     return np.where(learned, rewards, 0.0), dones & learned, [info if k else {} for info, k in zip(infos, learned)]
 
 
+def _env_id(model: TabularAlgorithm) -> str:
+    return (model.env_spec or {}).get("id") or "the env"
+
+
 def _broken_step(model: TabularAlgorithm, state: int, reset_state: int, reward: float) -> EnvContractError:
     """The error for a step whose observation (or the next episode's first) or reward the env's spaces rule out."""
-    env_id = (model.env_spec or {}).get("id") or "the env"
-    n_states = model.q_tables.shape[1]
+    env_id, n_states = _env_id(model), model.q_tables.shape[1]
     for observation in (state, reset_state):
         if not 0 <= observation < n_states:
             return EnvContractError.outside(env_id, observation, n_states)
@@ -124,7 +127,10 @@ class PythonEngine:
                             actions[i] = behaviour(scratch, mask[obs[i]], epsilon, rng)
                             if actions[i] < 0:
                                 raise RltabError(f"no action is allowed in state {obs[i]}, where an episode is running")
-                    new_obs, rewards, dones, infos = env.step(actions)
+                    try:
+                        new_obs, rewards, dones, infos = env.step(actions)
+                    except EnvContractError as exc:  # an observation the state index cannot place
+                        raise EnvContractError(f"{_env_id(model)}: {exc}") from None
                     if constant_rate is None:
                         alpha = model.lr_schedule(model._current_progress_remaining)
                 else:  # the step the last call stopped in, partway through
