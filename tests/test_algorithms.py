@@ -67,17 +67,19 @@ def test_predict_single_and_batch_greedy_ties_to_lowest_index(cls):
     assert actions.shape == (3,) and actions.tolist() == [1, 3, 0]
 
 
-NOT_STATES = [(16, "16"), (-1, "-1"), (3.7, "3.7"), ([2, 16], "16"), ("a", "'a'")]
+NOT_STATES = [(16, "16"), (-1, "-1"), (3.7, "3.7"), ([2, 16], "16"), ("a", "'a'"), ([1.0, float("nan")], "nan")]
 
 
 @pytest.mark.parametrize("deterministic", [True, False])
 @pytest.mark.parametrize(("observation", "shown"), NOT_STATES)
+@pytest.mark.filterwarnings("error")  # nan is refused before numpy's cast would warn
 def test_predict_refuses_what_is_not_a_state(observation, shown, deterministic):
     """16 used to be an IndexError, -1 the last state's action and 3.7 state 3's."""
     model = QLearning("TabularPolicy", frozenlake(), seed=0)
     with pytest.raises(ValueError, match=rf"^observation {re.escape(shown)} is not a state of Discrete\(16\)$"):
         model.predict(observation, deterministic=deterministic)
     assert model.predict(3.0, deterministic=deterministic)[0].shape == ()  # a whole number is a state
+    assert model.predict(np.array([True, False]), deterministic=deterministic)[0].shape == (2,)  # 1 and 0
 
 
 def test_behaviour_policy_breaks_ties_at_random():
@@ -257,6 +259,9 @@ def test_the_default_logger_leaves_no_folder_in_the_temp_directory(verbose, tmp_
     model.set_logger(configure(str(tmp_path / "own"), ["csv"]))  # a logger the user sets is kept across calls
     model.learn(10**8, max_episodes=200, log_interval=100)
     assert len((tmp_path / "own" / "progress.csv").read_text().splitlines()) == 3
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "asked"))  # SB3's own way to ask for a folder: as in SB3
+    QLearning("TabularPolicy", frozenlake(), seed=0, verbose=verbose).learn(100)
+    assert (tmp_path / "asked").is_dir() and sorted(p.name for p in tmp_path.iterdir()) == ["asked", "own"]
 
 
 def test_sb3_tensorboard_format_writes_the_scalars(tmp_path):
@@ -457,6 +462,8 @@ def test_ctrl_c_in_a_callback_still_ends_training_cleanly():
         ({"learning_rate": float("nan")}, "learning_rate"),
         ({"exploration_initial_eps": 0.1, "exploration_final_eps": 0.5}, "epsilon only falls"),
         ({"exploration_final_eps": True}, "exploration_final_eps"),
+        ({"exploration_initial_eps": 0.0}, r"exploration_final_eps \(0.01\) must not exceed .* give both the same"),
+        ({"max_states": 2.5}, "max_states must be an integer >= 1, got 2.5"),
         ({"seed": -1}, r"seed must be None or an integer in \[0, 2\*\*32\), got -1"),
     ],
 )
@@ -470,6 +477,15 @@ def test_an_algorithm_needs_an_env_unless_it_is_loaded(tmp_path):
         QLearning("TabularPolicy", None)
     QLearning("TabularPolicy", frozenlake()).save(tmp_path / "m.zip")
     assert QLearning.load(tmp_path / "m.zip").q_tables.shape == (1, 16, 4)  # without an env
+
+
+def test_numpy_numbers_are_arguments_like_python_ones():
+    numpy_args = QLearning("TabularPolicy", frozenlake(), seed=np.int64(3), gamma=np.float64(0.9), max_states=1e5)
+    python_args = QLearning("TabularPolicy", frozenlake(), seed=3, gamma=0.9)
+    for model in (numpy_args, python_args):
+        model.learn(2000)
+    assert numpy_args.seed == 3 and type(numpy_args.seed) is int and numpy_args.max_states == 100_000
+    assert numpy_args.q_tables.tolist() == python_args.q_tables.tolist()
 
 
 def test_max_episodes_must_be_positive():

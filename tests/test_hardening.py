@@ -145,13 +145,13 @@ def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp
         (lambda d: d.update(predict=1), "'predict'"),
         (lambda d: d.update(env="FrozenLake-v1"), "'env'"),
         (lambda d: d.update(learning_rate="fast"), "learning_rate"),
-        (lambda d: d.update(learning_rate=3.0), "learning_rate must be a number in (0, 1], got 3.0"),
+        (lambda d: d.update(learning_rate=float("inf")), "learning_rate"),
         (lambda d: d.update(seed=-1), "seed must be None or an integer in [0, 2**32), got -1"),
         (lambda d: d.update(seed="x"), "seed"),
-        (lambda d: d.update(exploration_decay=None), "exploration_decay must be a number in (0, 1], got None"),
-        (lambda d: d.update(exploration_final_eps=[]), "exploration_final_eps"),
-        (lambda d: d.update(exploration_initial_eps=0.0), "must not exceed exploration_initial_eps"),
-        (lambda d: d.update(gamma=2), "gamma must be a number in [0, 1], got 2"),
+        (lambda d: d.update(exploration_decay=None), "exploration_decay must be a number, got None"),
+        (lambda d: d.update(exploration_final_eps=[]), "exploration_final_eps must be a number, got []"),
+        (lambda d: d.update(exploration_initial_eps=float("nan")), "exploration_initial_eps must be a number"),
+        (lambda d: d.update(gamma="0.9"), "gamma must be a number, got '0.9'"),
         (lambda d: d.update(use_sde=True), "use_sde"),
         (lambda d: d.update(chunk_episodes=0), "chunk_episodes"),
         (lambda d: d.pop("policy_class"), "'policy_class' is missing"),
@@ -161,6 +161,17 @@ def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp
 def test_a_tampered_model_is_one_line(model_zip, tmp_path, change, message):
     line = one_line_error(run_here("eval", str(tampered(model_zip, tmp_path / "model.zip", change)), "--episodes", "5"))
     assert message in line
+
+
+def test_a_model_with_values_outside_the_constructors_ranges_still_loads(model_zip, tmp_path):
+    """Models trained before the constructor checked its ranges: the loader refuses only what cannot run."""
+
+    def change(data: dict) -> None:
+        data.update(learning_rate=1.5, exploration_initial_eps=0.0, exploration_final_eps=0.01, max_states=1e5)
+
+    model = load_model(tampered(model_zip, tmp_path / "model.zip", change))
+    assert (model.learning_rate, model.exploration_initial_eps, model.max_states) == (1.5, 0.0, 1e5)
+    assert model.q_tables.tolist() == load_model(model_zip).q_tables.tolist()
 
 
 def test_a_model_whose_data_is_not_an_object_is_one_line(model_zip, tmp_path):

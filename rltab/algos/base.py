@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 import sys
 import time
 from typing import Any, ClassVar, Literal
@@ -43,10 +44,13 @@ MAX_STATES = 100_000  # default cap of the growing state index (observations tha
 ENGINES = {engine.name: engine for engine in (PythonEngine(), CompiledEngine())}
 
 
-def _fraction(name: str, value: Any, above_zero: bool = False) -> None:
-    """``value`` is a real number in [0, 1], or in (0, 1] with ``above_zero``; else ``ValueError``."""
+def _fraction(name: str, value: Any, above_zero: bool = False, ranges: bool = True) -> None:
+    """``value`` is a finite real number, in [0, 1] (or (0, 1] with ``above_zero``) where ``ranges``; else
+    ``ValueError``."""
     real = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if not real or not (value > 0.0 if above_zero else value >= 0.0) or value > 1.0:
+    if not real:
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    if ranges and (not (value > 0.0 if above_zero else value >= 0.0) or value > 1.0):
         raise ValueError(f"{name} must be a number in {'(0, 1]' if above_zero else '[0, 1]'}, got {value!r}")
 
 
@@ -58,25 +62,36 @@ def check_hyperparameters(
     exploration_decay: Any,
     exploration_fraction: Any,
     seed: Any,
+    ranges: bool = True,
 ) -> None:
-    """Refuse what the TD core cannot use, with the ranges of the config schema (``ValueError`` naming the
-    argument): at construction, and for the values a model file carries (``rltab.algos.model_file``)."""
+    """Refuse what the TD core cannot use (``ValueError`` naming the argument): numbers that are not finite, a seed
+    numpy cannot take and, with ``ranges`` (at construction), values outside the config schema's ranges. A model
+    file is judged without ``ranges`` (``rltab.algos.model_file``): a model trained before these ranges were
+    checked still loads."""
     if not callable(learning_rate):  # an SB3 schedule is the user's
-        _fraction("learning_rate", learning_rate, above_zero=True)
-    _fraction("gamma", gamma)
-    _fraction("exploration_initial_eps", exploration_initial_eps)
-    _fraction("exploration_final_eps", exploration_final_eps)
-    if exploration_final_eps > exploration_initial_eps:
+        _fraction("learning_rate", learning_rate, above_zero=True, ranges=ranges)
+    _fraction("gamma", gamma, ranges=ranges)
+    _fraction("exploration_initial_eps", exploration_initial_eps, ranges=ranges)
+    _fraction("exploration_final_eps", exploration_final_eps, ranges=ranges)
+    if ranges and exploration_final_eps > exploration_initial_eps:
         raise ValueError(
             f"exploration_final_eps ({exploration_final_eps}) must not exceed exploration_initial_eps "
-            f"({exploration_initial_eps}): epsilon only falls"
+            f"({exploration_initial_eps}): epsilon only falls (for a fixed epsilon, give both the same value)"
         )
     if exploration_fraction is not None:
-        _fraction("exploration_fraction", exploration_fraction, above_zero=True)
+        _fraction("exploration_fraction", exploration_fraction, above_zero=True, ranges=ranges)
     else:
-        _fraction("exploration_decay", exploration_decay, above_zero=True)
+        _fraction("exploration_decay", exploration_decay, above_zero=True, ranges=ranges)
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**32):
         raise ValueError(f"seed must be None or an integer in [0, 2**32), got {seed!r}")
+
+
+def _count(name: str, value: Any) -> int:
+    """A count >= 1 as an int (a whole float such as 1e5 too); else ``ValueError``."""
+    whole = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not whole or value != int(value) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
 
 
 class TabularAlgorithm(BaseAlgorithm):
@@ -151,9 +166,8 @@ class TabularAlgorithm(BaseAlgorithm):
             exploration_final_eps=exploration_final_eps, exploration_decay=exploration_decay,
             exploration_fraction=exploration_fraction, seed=seed,
         )  # fmt: skip
-        for name, count in (("chunk_episodes", chunk_episodes), ("max_states", max_states)):
-            if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {count!r}")
+        chunk_episodes, max_states = _count("chunk_episodes", chunk_episodes), _count("max_states", max_states)
+        seed = None if seed is None else int(seed)  # numpy's integers are seeds SB3's random.seed refuses
         if action_mask not in MASK_SOURCES:
             raise ValueError(f"action_mask must be one of {', '.join(map(repr, MASK_SOURCES))}, got {action_mask!r}")
         super().__init__(
@@ -372,10 +386,11 @@ class TabularAlgorithm(BaseAlgorithm):
         whole number) is a ``ValueError``, not an index error or another state's action."""
         values = np.asarray(observation)
         n_states = self.q_tables.shape[1]
-        if values.dtype.kind not in "iuf" or values.size == 0:
+        if values.dtype.kind not in "biuf" or values.size == 0:  # booleans are states 0 and 1, as for gymnasium
             raise ValueError(f"observation {observation!r} is not a state of Discrete({n_states})")
-        states = values.astype(np.int64)
-        bad = (states != values) | (states < 0) | (states >= n_states)
+        finite = np.isfinite(values) if values.dtype.kind == "f" else np.ones(values.shape, dtype=bool)
+        states = np.where(finite, values, -1).astype(np.int64)  # nan and inf: never cast (numpy would warn)
+        bad = ~finite | (states != values) | (states < 0) | (states >= n_states)
         if bad.any():
             raise ValueError(f"observation {values[bad].flat[0].item()!r} is not a state of Discrete({n_states})")
         return states
@@ -470,10 +485,11 @@ class TabularAlgorithm(BaseAlgorithm):
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
         """SB3's set-up, with the logger SB3 would configure when none was set and tensorboard is off (the console
-        at ``verbose >= 1``, else nothing) but without its folder: SB3 makes an empty ``SB3-<time>`` folder in the
-        temp directory at every such ``learn`` call, and a study of many seeds would leave thousands there."""
+        at ``verbose >= 1``, else nothing) but without its folder (``logger.get_dir()`` is None): SB3 makes an
+        empty ``SB3-<time>`` folder in the temp directory at every such ``learn`` call, and a study of many seeds
+        would leave thousands there. With ``SB3_LOGDIR`` set, SB3's own logger writes there, as in SB3."""
         custom = self._custom_logger
-        if not custom and self.tensorboard_log is None:
+        if not custom and self.tensorboard_log is None and not os.environ.get("SB3_LOGDIR"):  # SB3_LOGDIR: asked for
             outputs = [HumanOutputFormat(sys.stdout)] if self.verbose >= 1 else []
             self._logger, self._custom_logger = Logger(folder=None, output_formats=outputs), True
         try:

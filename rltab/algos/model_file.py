@@ -15,6 +15,7 @@ import base64
 import inspect
 import io
 import json
+import math
 import pickle
 import re
 import zipfile
@@ -56,7 +57,7 @@ SAFE_GLOBALS = {
     ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
 }
 # The hyper-parameters ``check_hyperparameters`` judges (a file that lacks one loads the constructor's default).
-HYPERPARAMETERS = tuple(inspect.signature(check_hyperparameters).parameters)
+HYPERPARAMETERS = tuple(name for name in inspect.signature(check_hyperparameters).parameters if name != "ranges")
 EXPECTED_TYPES = {
     "_last_obs": (np.ndarray, type(None)),
     "_last_episode_starts": (np.ndarray, type(None)),
@@ -122,12 +123,14 @@ def _check_plain(data: dict[str, Any], cls: type) -> None:
         raise RltabError(f"use_sde is {str(data['use_sde'])[:40]!r}; rltab writes false")
     try:  # what the constructor would refuse: learning loads these without the constructor's checks
         defaults = inspect.signature(TabularAlgorithm).parameters
-        check_hyperparameters(**{name: data.get(name, defaults[name].default) for name in HYPERPARAMETERS})
+        values = {name: data.get(name, defaults[name].default) for name in HYPERPARAMETERS}
+        check_hyperparameters(**values, ranges=False)
     except ValueError as exc:
         raise RltabError(str(exc)[:200]) from None
     for name, low, high in (("n_envs", 1, 256), ("chunk_episodes", 1, 2**31), ("max_states", 1, 2**31)):
-        count = data.get(name, 1)
-        if isinstance(count, bool) or not isinstance(count, int) or not low <= count <= high:
+        count = data.get(name, 1)  # a whole float too: a model made with max_states=1e5 saved it as 100000.0
+        number = isinstance(count, (int, float)) and not isinstance(count, bool) and math.isfinite(count)
+        if not number or count != int(count) or not low <= count <= high:
             raise RltabError(f"{name} is {str(count)[:40]!r}, not a count in [{low}, {high}]")
 
 
