@@ -182,7 +182,7 @@ def make_model(
     except RltabError as exc:  # with kwargs given, most likely a value the env took but cannot build a model from
         env.close()
         reason = str(exc).removeprefix(f"{config.id}: ")
-        if config.kwargs:
+        if config.kwargs and has_model(env):
             raise ConfigError(source, "env.kwargs", f"{config.id} made with them: {reason}") from None
         raise ConfigError(source, "env.id", reason) from None
     return env, model
