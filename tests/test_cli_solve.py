@@ -296,7 +296,7 @@ BAD_INPUT = {
     "kwarg-bad-map": (
         {"exp.yaml": "env:\n  id: FrozenLake-v1\n  kwargs: {map_name: 5x5}\n"},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: env.kwargs: FrozenLake-v1 rejected its arguments: KeyError: '5x5'",
+        "rltab: error: exp.yaml: env.kwargs.map_name: FrozenLake-v1 knows no '5x5'",
     ),
     "missing-file": ({}, ["solve", "nope.yaml"], "rltab: error: nope.yaml: no such file"),
     "invalid-yaml": (

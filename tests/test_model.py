@@ -224,7 +224,7 @@ def test_make_env_accepts_gymnasiums_module_form():
         ("Taxi-v9", {}, "env.id: unknown environment 'Taxi-v9'; did you mean Taxi-v4?"),
         ("NoSuchThing-v0", {}, "env.id: unknown environment 'NoSuchThing-v0'; see gymnasium.pprint_registry()"),
         ("Blackjack-v1", {}, "env.id: Blackjack-v1 has no transition model (no table unwrapped.P)"),
-        ("FrozenLake-v1", {"map_name": "5x5"}, "env.kwargs: FrozenLake-v1 rejected its arguments: KeyError: '5x5'"),
+        ("FrozenLake-v1", {"map_name": "5x5"}, "env.kwargs.map_name: FrozenLake-v1 knows no '5x5'"),
         (
             "FrozenLake-v1",
             {"success_rate": 5},  # taken, but its P table is then no model: the kwargs are to blame, not the id

@@ -121,6 +121,10 @@ def make_env(
     except gym.error.Error as exc:
         raise ConfigError(source, "env.id", f"cannot make {config.id}: {_reason(exc)}") from None
     except Exception as exc:  # an env constructor rejects bad arguments in its own way
+        looked_up = exc.args[0] if isinstance(exc, KeyError) and exc.args else None  # a value used as a key
+        named = [name for name, value in config.kwargs.items() if isinstance(value, str) and value == looked_up]
+        if named:  # FrozenLake's map_name: 5x5 looks '5x5' up in its table of maps
+            raise ConfigError(source, f"env.kwargs.{named[0]}", f"{config.id} knows no {looked_up!r}") from None
         raise ConfigError(source, "env.kwargs", f"{config.id} rejected its arguments: {_reason(exc)}") from None
     if not check:
         return env
