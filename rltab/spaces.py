@@ -45,7 +45,7 @@ def _radices(space: spaces.Space) -> tuple[list[int], list[int]] | None:
         low, high = np.ravel(space.low).tolist(), np.ravel(space.high).tolist()  # Python ints: int64 would wrap
         if min(low) < INT64.min or max(high) > INT64.max:  # values an int64 index cannot hold: a growing index
             return None
-        return [int(v) for v in low], [int(h) - int(v) + 1 for v, h in zip(low, high, strict=True)]
+        return low, [h - v + 1 for v, h in zip(low, high, strict=True)]
     if isinstance(space, (spaces.Tuple, spaces.Dict)):
         lows: list[int] = []
         sizes: list[int] = []

@@ -44,11 +44,20 @@ MAX_STATES = 100_000  # default cap of the growing state index (observations tha
 ENGINES = {engine.name: engine for engine in (PythonEngine(), CompiledEngine())}
 
 
+def is_finite_number(value: Any) -> bool:
+    """A finite real number, numpy's included, and not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def whole_number(value: Any) -> int | None:
+    """``value`` as an int where it is a finite whole number (``1e5`` too), else None."""
+    return int(value) if is_finite_number(value) and value == int(value) else None
+
+
 def _fraction(name: str, value: Any, above_zero: bool = False, ranges: bool = True) -> None:
     """``value`` is a finite real number, in [0, 1] (or (0, 1] with ``above_zero``) where ``ranges``; else
     ``ValueError``."""
-    real = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if not real:
+    if not is_finite_number(value):
         raise ValueError(f"{name} must be a number, got {value!r}")
     if ranges and (not (value > 0.0 if above_zero else value >= 0.0) or value > 1.0):
         raise ValueError(f"{name} must be a number in {'(0, 1]' if above_zero else '[0, 1]'}, got {value!r}")
@@ -82,16 +91,17 @@ def check_hyperparameters(
         _fraction("exploration_fraction", exploration_fraction, above_zero=True, ranges=ranges)
     else:
         _fraction("exploration_decay", exploration_decay, above_zero=True, ranges=ranges)
+    # 2**32: rltab.config.SEED_LIMIT, not imported here, so that the algorithms load without the config's parser
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**32):
         raise ValueError(f"seed must be None or an integer in [0, 2**32), got {seed!r}")
 
 
 def _count(name: str, value: Any) -> int:
     """A count >= 1 as an int (a whole float such as 1e5 too); else ``ValueError``."""
-    whole = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if not whole or value != int(value) or value < 1:
+    count = whole_number(value)
+    if count is None or count < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
+    return count
 
 
 class TabularAlgorithm(BaseAlgorithm):

@@ -15,7 +15,6 @@ import base64
 import inspect
 import io
 import json
-import math
 import pickle
 import re
 import zipfile
@@ -27,7 +26,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from rltab.algos.base import TabularAlgorithm, check_hyperparameters
+from rltab.algos.base import TabularAlgorithm, check_hyperparameters, whole_number
 from rltab.algos.policy import TabularPolicy
 from rltab.errors import RltabError
 from rltab.model import MASK_SOURCES
@@ -56,8 +55,12 @@ SAFE_GLOBALS = {
     ("numpy.random.bit_generator", "SeedSequence"),
     ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
 }
-# The hyper-parameters ``check_hyperparameters`` judges (a file that lacks one loads the constructor's default).
-HYPERPARAMETERS = tuple(name for name in inspect.signature(check_hyperparameters).parameters if name != "ranges")
+# The hyper-parameters ``check_hyperparameters`` judges, with the constructor's default a file without one loads.
+HYPERPARAMETERS = {
+    name: inspect.signature(TabularAlgorithm).parameters[name].default
+    for name in inspect.signature(check_hyperparameters).parameters
+    if name != "ranges"
+}
 EXPECTED_TYPES = {
     "_last_obs": (np.ndarray, type(None)),
     "_last_episode_starts": (np.ndarray, type(None)),
@@ -121,17 +124,16 @@ def _check_plain(data: dict[str, Any], cls: type) -> None:
         raise RltabError("the field 'policy_class' is missing")
     if data.get("use_sde", False) is not False:
         raise RltabError(f"use_sde is {str(data['use_sde'])[:40]!r}; rltab writes false")
-    try:  # what the constructor would refuse: learning loads these without the constructor's checks
-        defaults = inspect.signature(TabularAlgorithm).parameters
-        values = {name: data.get(name, defaults[name].default) for name in HYPERPARAMETERS}
+    values = {name: data.get(name, default) for name, default in HYPERPARAMETERS.items()}
+    try:  # what cannot run: loading sets these without the constructor's checks
         check_hyperparameters(**values, ranges=False)
     except ValueError as exc:
         raise RltabError(str(exc)[:200]) from None
     for name, low, high in (("n_envs", 1, 256), ("chunk_episodes", 1, 2**31), ("max_states", 1, 2**31)):
-        count = data.get(name, 1)  # a whole float too: a model made with max_states=1e5 saved it as 100000.0
-        number = isinstance(count, (int, float)) and not isinstance(count, bool) and math.isfinite(count)
-        if not number or count != int(count) or not low <= count <= high:
-            raise RltabError(f"{name} is {str(count)[:40]!r}, not a count in [{low}, {high}]")
+        value = data.get(name, 1)  # a whole float too: a model made with max_states=1e5 saved it as 100000.0
+        count = whole_number(value)
+        if count is None or not low <= count <= high:
+            raise RltabError(f"{name} is {str(value)[:40]!r}, not a count in [{low}, {high}]")
 
 
 def check(path: Path, classes: dict[str, type]) -> tuple[type, dict[str, Any]]:
