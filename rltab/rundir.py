@@ -2,8 +2,8 @@
 
 A run directory is claimed by creating its ``INCOMPLETE`` marker exclusively, so exactly one process wins it.
 Every file is written under a temporary name and renamed; the marker is removed last, after summary.json (whose
-``status`` is ``complete``, ``interrupted`` or ``stopped``). A directory that still holds the marker was killed,
-ran out of disk or is still running.
+``status`` is ``complete``, ``interrupted``, ``stopped`` or ``failed``). A directory that still holds the marker was
+killed, ran out of disk or is still running.
 """
 
 from __future__ import annotations
@@ -100,7 +100,8 @@ def remove_run_dir(run_dir: Path) -> None:
     shutil.rmtree(run_dir, ignore_errors=True)
 
 
-Status = Literal["complete", "interrupted", "stopped"]  # stopped: by a limit (algo.max_states)
+# stopped: by a limit (algo.max_states) or an env that broke its contract; failed: the env raised an exception
+Status = Literal["complete", "interrupted", "stopped", "failed"]
 
 
 def is_incomplete(run_dir: Path) -> bool:
@@ -156,7 +157,7 @@ def _finite(value: Any, key: str, replaced: list[str]) -> Any:
 
 
 def write_summary(run_dir: Path, summary: dict[str, Any], status: Status = "complete") -> None:
-    """Write summary.json (strict JSON, with ``status``: complete, interrupted, or stopped by a limit), then remove
+    """Write summary.json (strict JSON, with ``status``: complete, interrupted, stopped or failed), then remove
     the marker: the run's files are whole."""
     replaced: list[str] = []
     data = _finite({**summary, "status": status}, "", replaced)

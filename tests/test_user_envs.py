@@ -247,3 +247,33 @@ def test_rltab_train_saves_the_run_so_far_when_the_env_breaks_its_spaces(tmp_pat
     assert summary["final_evaluation"].startswith("not run: ")  # the evaluation's env broke too, at its step 60
     saved = sorted(path.name for path in (tmp_path / "run").iterdir())
     assert saved == ["config.yaml", "model.zip", "progress.csv", "summary.json"]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "timesteps", "final_evaluation"),
+    [
+        ({"after": 60}, 59, "not run: training failed"),  # the train env raises at its step 60
+        ({"after": 1500}, 1000, "not run: RuntimeError: the counter broke at step 1500"),  # the final evaluation's
+    ],
+    ids=["training", "final evaluation"],
+)
+def test_rltab_train_saves_the_run_so_far_when_the_env_raises(tmp_path, capsys, kwargs, timesteps, final_evaluation):
+    """A bug in the env's own code: what was learned is saved as a run with status ``failed`` and the error, then
+    the exception goes on with its traceback (exit status 1), as it would from SB3's ``learn``."""
+    from rltab.runner.train import run_train
+
+    config = tmp_path / "raises.yaml"
+    env = f"env:\n  id: {BROKEN_ID}\n  import: [tests.envs]\n  kwargs: {{raises: true, after: {kwargs['after']}}}\n"
+    config.write_text(env + "train: {episodes: 500}\neval: {every: 1000, final_episodes: 1000}\n")
+    run = tmp_path / "run"
+    with pytest.raises(RuntimeError, match=f"^the counter broke at step {kwargs['after']}$"):
+        run_train(str(config), [], str(run))
+    error = f"RuntimeError: the counter broke at step {kwargs['after']}"
+    assert capsys.readouterr().err.endswith(f"rltab: {error}: the run so far is saved in {run}; the traceback:\n")
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["status"], summary["error"], summary["timesteps"]) == ("failed", error, timesteps)
+    assert summary["final_evaluation"] == final_evaluation
+    saved = sorted(path.name for path in run.iterdir())
+    assert saved == ["config.yaml", "model.zip", "progress.csv", "recording.rrd", "summary.json"]
+    model = rltab.QLearning.load(run / "model.zip")
+    assert model.num_timesteps == timesteps and model.q_table[0].any()  # what was learned, kept

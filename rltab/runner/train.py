@@ -6,6 +6,7 @@ An env without a transition model (no ``P`` table) trains the same way, with obs
 
 from __future__ import annotations
 
+import errno
 import importlib.util
 import math
 import sys
@@ -42,6 +43,7 @@ if TYPE_CHECKING:  # torch, SB3 and numba load only once the config, the env and
     from rltab.algos import TabularAlgorithm
     from rltab.engine.vec_env import TabularVecEnv
 
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.EIO})
 OPTIONAL_FORMATS = {"tensorboard": "tensorboard"}  # SB3 logger format -> the rltab extra that provides it
 
 
@@ -152,6 +154,7 @@ def run_train(
     logger, recorder, evaluation = None, None, None
     interrupted = False
     stopped: StopTraining | None = None
+    failed: Exception | None = None
     started = time.perf_counter()
     try:
         try:  # from here on, Ctrl-C or SIGTERM at any point still saves the run and its summary
@@ -216,10 +219,17 @@ def run_train(
             print("\nInterrupted: saving what was learned so far.", file=sys.stderr, flush=True)
         except StopTraining as exc:  # the run so far is saved, then the command exits 2 with the message
             stopped = exc
+        except Exception as exc:  # the env (or a callback) raised: the run so far is saved, then the error goes on
+            if _is_storage_error(exc):
+                raise
+            failed = exc
         train_seconds = time.perf_counter() - started - (evaluation.seconds if evaluation else 0.0)
         try:
             signals.pause_for_test("final-evaluation")
-            summary = _finish(config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum, index)
+            if failed is None:
+                summary = _finish(config, model, algorithm, eval_env, horizon, baseline, baseline_eval, optimum, index)
+            else:
+                summary = {**_facts(config, algorithm), "final_evaluation": "not run: training failed"}
         except KeyboardInterrupt:
             interrupted = True
             print("\nInterrupted: saving without the final evaluation.", file=sys.stderr, flush=True)
@@ -227,6 +237,11 @@ def run_train(
         except EnvContractError as exc:  # the env broke its contract when evaluated: the run is saved without it
             stopped = stopped or exc
             summary = {**_facts(config, algorithm), "final_evaluation": f"not run: {exc}"}
+        except Exception as exc:  # the env raised while evaluated: the run is saved without it, then the error goes on
+            if _is_storage_error(exc):
+                raise
+            failed = exc
+            summary = {**_facts(config, algorithm), "final_evaluation": f"not run: {_error_line(exc)}"}
         with saving(run_dir):
             signals.pause_for_test("saving")
             save_model(algorithm, run_dir)
@@ -244,13 +259,16 @@ def run_train(
             )
             if stopped is not None:
                 summary["stopped"] = str(stopped)
+            if failed is not None:
+                summary["error"] = _error_line(failed)
             if logger is not None:
                 logger.close()
             if recorder is not None:
                 summary["recording"] = str(run_dir / "recording.rrd")
                 recorder.log_summary(summary)
                 finish_recording(recorder, run_dir)
-            write_summary(run_dir, summary, "interrupted" if interrupted else "stopped" if stopped else "complete")
+            status = "interrupted" if interrupted else "failed" if failed else "stopped" if stopped else "complete"
+            write_summary(run_dir, summary, status)
     except OSError as exc:  # a full disk while training (SB3's CSV log) is reported as while saving
         raise save_error(run_dir, exc) from None
     finally:
@@ -265,10 +283,23 @@ def run_train(
         f"({summary['steps_per_second']:,.0f} steps/s, {algorithm.engine_used} engine)"
     )
     print(f"Run saved to {run_dir}")
+    if failed is not None:
+        print(f"rltab: {_error_line(failed)}: the run so far is saved in {run_dir}; the traceback:", file=sys.stderr)
+        raise failed
     if stopped is not None:
         key = "algo.max_states" if isinstance(stopped, StateCapError) else "env.id"
         raise ConfigError(config_path, key, f"{stopped} (the run so far is saved in {run_dir})")
     return interrupted
+
+
+def _is_storage_error(exc: Exception) -> bool:
+    """A full disk or a read-only one (SB3's CSV log writes during training): reported as a run that cannot be
+    saved, not as a failure of the env."""
+    return isinstance(exc, OSError) and exc.errno in STORAGE_ERRNOS
+
+
+def _error_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
 
 
 def _facts(config: Config, algorithm: Any) -> dict[str, Any]:
