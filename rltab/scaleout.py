@@ -8,6 +8,7 @@ its result.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket
@@ -20,6 +21,7 @@ from rltab.errors import RltabError, install_hint
 
 T = TypeVar("T")
 CONNECT_TIMEOUT = 5.0  # seconds to reach a Ray head before giving up
+ABANDON_SECONDS = 10.0  # how long a second Ctrl-C waits for the running jobs to stop
 
 
 class Executor(Protocol):
@@ -128,6 +130,7 @@ def open_executor(ray: str | None, slots: int = 1, threads: int | None = None) -
 R = TypeVar("R")
 Report = Callable[[Any, int, int], None]  # (a job's result, how many jobs have finished, of how many)
 Stop = Callable[[list[Future[Any]]], list[Future[Any]]]  # cancel what has not started; the futures to keep
+Tell = Callable[[int], None]  # told how many jobs are running
 
 
 class MapInterrupted(KeyboardInterrupt):
@@ -145,18 +148,34 @@ class MapInterrupted(KeyboardInterrupt):
         self.running = sum(any(not future.done() for future in group) for group in self._whole)
         self.failed: list[BaseException] = []
 
-    def finish(self) -> list[Any]:
-        """Wait for the running jobs (threads cannot be stopped; signals wait too), then the finished ones' results.
-        A job that failed, before or meanwhile, is in ``failed``."""
-        with signals.deferred():
-            wait([future for group in self._whole for future in group])
+    def finish(self, waiting: Tell = lambda running: None, abandoning: Tell = lambda running: None) -> list[Any]:
+        """Wait for the running jobs (``waiting`` is told how many), then the finished ones' results. A second signal
+        meanwhile gives up on the jobs still running (``abandoning`` is told how many): they stop at their next
+        chunk of episodes and are not kept. A job that failed, before or meanwhile, is in ``failed``."""
+        pending = [future for group in self._whole for future in group]
+        try:
+            if self.running:
+                waiting(self.running)
+            wait(pending)
+        except KeyboardInterrupt:
+            running = sum(any(not future.done() for future in group) for group in self._whole)
+            abandon(pending, lambda: abandoning(running))
         errors = {future: future.exception() for future in self._kept if future.done()}
-        self.failed = [error for error in errors.values() if error is not None]
+        self.failed = [e for e in errors.values() if e is not None and not isinstance(e, signals.Abandoned)]
         return [
             self._merge([future.result() for future in group])
             for group in self._whole
             if all(errors.get(future) is None for future in group)
         ]
+
+
+def abandon(futures: list[Future[Any]], announce: Callable[[], None] = lambda: None) -> None:
+    """Give up on running jobs: those running in this process stop at their next chunk of episodes, which is waited
+    for (up to ``ABANDON_SECONDS``; another signal stops the wait, or the ``announce`` of it). Ray's tasks are
+    cancelled by ``stop``."""
+    with signals.abandoning(), contextlib.suppress(KeyboardInterrupt):
+        announce()
+        wait(futures, timeout=ABANDON_SECONDS)
 
 
 def cancel_queued(futures: list[Future[Any]]) -> list[Future[Any]]:

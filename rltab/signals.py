@@ -3,6 +3,8 @@
 ``install`` is called once by the command line. Inside ``deferred()`` a signal is remembered instead of raised,
 so the files being written are written whole; the command then exits with ``exit_status()`` (130 after SIGINT,
 143 after SIGTERM). ``held()`` keeps any Python-level handler of these signals out of a block of compiled code.
+Inside ``abandoning()`` (a second signal, while a sweep or a tune waits for its running jobs) the jobs of this
+process stop at their next chunk of episodes and raise ``Abandoned``.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ _received: int | None = None
 _deferring = False
 _again: queue.SimpleQueue[int] = queue.SimpleQueue()  # signals put back (``put`` may be called in a handler)
 _sender: threading.Thread | None = None  # sends them again (``_send_again``)
+_abandon = threading.Event()  # set inside ``abandoning()``: the running jobs stop, unfinished
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
@@ -103,6 +106,26 @@ def deferred() -> Iterator[None]:
         yield
     finally:
         _deferring = outer
+
+
+class Abandoned(Exception):
+    """A job stopped before it finished: the command gave up on its running jobs (``abandoning()``)."""
+
+
+@contextmanager
+def abandoning() -> Iterator[None]:
+    """Give up on the running jobs: inside, each stops at its next chunk of episodes (``check_abandoned``)."""
+    _abandon.set()
+    try:
+        yield
+    finally:
+        _abandon.clear()
+
+
+def check_abandoned() -> None:
+    """Called by a job between chunks: raise ``Abandoned`` inside ``abandoning()``."""
+    if _abandon.is_set():
+        raise Abandoned
 
 
 class _Held:

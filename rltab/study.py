@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rltab import planning
+from rltab import planning, signals
 from rltab.config import Config, data_key, validate
 from rltab.engine.many import ManyResult, judge, train_many
 from rltab.envs.factory import check_episodes_end, make_model
@@ -161,6 +161,7 @@ def _train_python(config: Config, seeds: Sequence[int], source: str, checkpoint_
             self.policies: list[np.ndarray] = []
 
         def _on_step(self) -> bool:
+            signals.check_abandoned()
             while self.model._episode_num >= (len(self.policies) + 1) * checkpoint_every:
                 self.policies.append(self.model.greedy_policy())
             return True

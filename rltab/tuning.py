@@ -31,7 +31,7 @@ import msgspec
 
 from rltab.config import SECTION_ALIASES, Config, ParamSpec, TuneConfig, integer_key, validate
 from rltab.errors import ConfigError
-from rltab.scaleout import Executor
+from rltab.scaleout import Executor, abandon
 
 if TYPE_CHECKING:
     import optuna
@@ -195,10 +195,13 @@ class _Running:
 
 
 class _StopOnSignal:
-    """The first Ctrl-C asks the loop to stop after the running trials; the second one aborts."""
+    """The first Ctrl-C asks the loop to stop after the running trials; the second one to give up on them. The loop
+    looks at both between its steps, so no trial is left half told; a third Ctrl-C raises ``KeyboardInterrupt``."""
 
     def __init__(self) -> None:
         self.requested = threading.Event()
+        self.aborted = threading.Event()
+        self.told = False  # whether ``on_stop`` heard of the request
         self._previous: Any = None
 
     def __enter__(self) -> _StopOnSignal:
@@ -207,9 +210,9 @@ class _StopOnSignal:
         return self
 
     def _handle(self, signum: int, frame: object) -> None:
-        if self.requested.is_set():
+        if self.aborted.is_set():
             raise KeyboardInterrupt
-        self.requested.set()
+        (self.aborted if self.requested.is_set() else self.requested).set()
 
     def __exit__(self, *exc_info: object) -> None:
         if self._previous is not None:
@@ -225,8 +228,10 @@ def optimise(
     n_trials: int,
     source: str,
     on_trial: Callable[[optuna.trial.FrozenTrial], None] = lambda trial: None,
+    on_stop: Callable[[int], None] = lambda running: None,
 ) -> Progress:
-    """Run ``n_trials`` trials of ``study`` on ``executor``, ``executor.slots`` at a time (ask-and-tell)."""
+    """Run ``n_trials`` trials of ``study`` on ``executor``, ``executor.slots`` at a time (ask-and-tell).
+    ``on_trial`` hears of each trial as it is told; ``on_stop`` of a first Ctrl-C, with how many trials run on."""
     from optuna.trial import TrialState
 
     tune = require_tune(config, source)
@@ -258,45 +263,47 @@ def optimise(
         running[executor.submit(score, rung_config, seeds, executor.threads, metric, source)] = run
 
     with _StopOnSignal() as stop:
-        try:
-            while True:
-                while not stop.requested.is_set() and asked < n_trials and len(running) < executor.slots:
-                    asked += 1
-                    trial = timed(study.ask)
-                    timed(trial.set_user_attr, WORKER, worker)
-                    params = timed(suggest, trial, tune.space)
-                    try:
-                        trial_config = with_params(data, params, source)
-                    except ConfigError as exc:  # a combination the schema refuses (each value alone passed)
-                        finish(_Running(trial, config), TrialState.FAIL, reason=f"{exc.key}: {exc.message}")
-                        continue
-                    submit(_Running(trial, trial_config))
-                if not running:
-                    break
-                done, _ = wait(list(running), timeout=0.2, return_when=FIRST_COMPLETED)
-                for future in done:
-                    run = running.pop(future)
-                    try:
-                        value, seconds = future.result()
-                    except Exception as exc:  # e.g. an env refusing a sampled value: this trial fails, not the study
-                        finish(run, TrialState.FAIL, reason=failure(exc))
-                        continue
-                    progress.job_seconds += seconds
-                    if budgets[run.rung] is not None:
-                        timed(run.trial.report, value, budgets[run.rung])
-                    if run.rung == len(budgets) - 1:
-                        finish(run, TrialState.COMPLETE, value)
-                        continue
-                    if timed(run.trial.should_prune):
-                        finish(run, TrialState.PRUNED)  # Optuna keeps the last reported value
-                        continue
-                    run.rung += 1
-                    submit(run)
-        except KeyboardInterrupt:  # the second Ctrl-C: give up on the running trials, keep the finished ones
-            for future, run in running.items():
-                future.cancel()
-                finish(run, TrialState.FAIL, reason="interrupted")
-            running.clear()
+        while True:
+            while not stop.requested.is_set() and asked < n_trials and len(running) < executor.slots:
+                asked += 1
+                trial = timed(study.ask)
+                timed(trial.set_user_attr, WORKER, worker)
+                params = timed(suggest, trial, tune.space)
+                try:
+                    trial_config = with_params(data, params, source)
+                except ConfigError as exc:  # a combination the schema refuses (each value alone passed)
+                    finish(_Running(trial, config), TrialState.FAIL, reason=f"{exc.key}: {exc.message}")
+                    continue
+                submit(_Running(trial, trial_config))
+            if not running:
+                break
+            done, _ = wait(list(running), timeout=0.2, return_when=FIRST_COMPLETED)
+            if stop.requested.is_set() and not stop.told:
+                stop.told = True
+                on_stop(len(running) - len(done))
+            for future in done:
+                run = running.pop(future)
+                try:
+                    value, seconds = future.result()
+                except Exception as exc:  # e.g. an env refusing a sampled value: this trial fails, not the study
+                    finish(run, TrialState.FAIL, reason=failure(exc))
+                    continue
+                progress.job_seconds += seconds
+                if budgets[run.rung] is not None:
+                    timed(run.trial.report, value, budgets[run.rung])
+                if run.rung == len(budgets) - 1:
+                    finish(run, TrialState.COMPLETE, value)
+                    continue
+                if timed(run.trial.should_prune):
+                    finish(run, TrialState.PRUNED)  # Optuna keeps the last reported value
+                    continue
+                run.rung += 1
+                submit(run)
+            if stop.aborted.is_set():  # the second Ctrl-C: give up on the running trials, keep the finished ones
+                abandon(executor.stop(list(running)))  # Ray cancels its tasks; threads here stop at their next chunk
+                for run in running.values():
+                    finish(run, TrialState.FAIL, reason="interrupted")
+                running.clear()
         progress.interrupted = stop.requested.is_set()
     progress.wall_seconds = time.perf_counter() - begin
     return progress

@@ -230,9 +230,18 @@ def test_eval_imports_no_module_a_model_names_unless_allowed(model_zip, tmp_path
 
 
 # ------------------------------------------------------------------------------------------------ signals
-def interrupt(args: list[str], wait_for: str, sig: int, hook: str = "", again: bool = False, buffered: bool = False):
+def interrupt(
+    args: list[str],
+    wait_for: str,
+    sig: int,
+    hook: str = "",
+    again: bool = False,
+    buffered: bool = False,
+    then: str = "",
+) -> tuple[int, str]:
     """Start ``rltab``, wait for a line starting with ``wait_for`` (stdout or stderr), send ``sig`` (twice with
-    ``again``) and return (exit status, everything printed). ``buffered``: stdout buffered, as in a pipe."""
+    ``again``; again once a line starts with ``then``, with ``then``) and return (exit status, everything printed).
+    ``buffered``: stdout buffered, as in a pipe."""
     env = {**os.environ, "RLTAB_TEST_PAUSE": hook, "PYTHONUNBUFFERED": "" if buffered else "1"}
     process = subprocess.Popen(
         [sys.executable, "-m", "rltab", *args],
@@ -251,6 +260,11 @@ def interrupt(args: list[str], wait_for: str, sig: int, hook: str = "", again: b
     process.send_signal(sig)
     if again:
         process.send_signal(sig)
+    for line in process.stdout if then else ():
+        printed.append(line)
+        if line.startswith(then):
+            process.send_signal(sig)
+            break
     rest, _ = process.communicate(timeout=TIMEOUT)
     return process.returncode, "".join(printed) + rest
 
@@ -548,6 +562,23 @@ def test_an_interrupted_sweep_keeps_the_points_that_finished(tmp_path):
         rows = list(csv.DictReader(file))
     assert sorted(f"algo.learning_rate={row['algo.learning_rate']}" for row in rows) == sorted(kept * 2)  # 2 seeds
     assert (out / "study.png").stat().st_size > 0 and (out / "recording.rrd").stat().st_size > 0
+
+
+def test_a_second_ctrl_c_stops_the_running_points_of_a_sweep(tmp_path):
+    """The first Ctrl-C waits for the running point; a second one stops it at its next chunk: the sweep ends in
+    seconds (not after its 10^8 episodes) with the point that had finished."""
+    out = tmp_path / "sweep"
+    grid = "train.episodes=1000,100000000,100000001"
+    sweep = ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--grid", grid, "--out", str(out), "--no-plots"]
+    status, printed = interrupt(sweep, "  1/3 train.episodes=1000", signal.SIGINT, then="Interrupted: waiting for")
+    assert status == 130 and "Traceback" not in printed and "failed" not in printed, printed
+    assert "Interrupted again: stopping the " in printed and "Interrupted: saving the 1 of 3 points" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and [point["label"] for point in summary["points"]] == [
+        "train.episodes=1000"
+    ]
+    assert summary["points_not_run"] == ["train.episodes=100000000", "train.episodes=100000001"]
+    assert not (out / "INCOMPLETE").exists()
 
 
 def test_a_killed_run_is_visibly_incomplete(tmp_path):

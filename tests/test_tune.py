@@ -255,6 +255,48 @@ def test_ctrl_c_finishes_the_running_trial_keeps_the_study_and_exits_130(tmp_pat
     assert len(study.trials) == summary["trials_this_run"] >= 1
 
 
+LONG_SECOND_TRIAL = """\
+env: {id: FrozenLake-v1, kwargs: {map_name: 4x4, is_slippery: true}}
+algo: {name: q_learning, exploration: {decay: 0.99}}
+train: {episodes: 900, seed: 0}
+tune: {space: {train.episodes: {choices: [2000, 100000000]}}, pruner: none, seed: 10}
+"""  # this seed's first trial trains 2,000 episodes, its second 10^8
+
+
+def test_a_second_ctrl_c_stops_the_running_trial_and_the_command_ends_in_seconds(tmp_path):
+    from test_hardening import interrupt
+
+    run = tmp_path / "run"
+    config = write(tmp_path, LONG_SECOND_TRIAL)
+    args = ["tune", str(config), "--trials", "5", "--seeds", "2", "--jobs", "2", "--out", str(run)]  # 0, 1 at once
+    status, printed = interrupt(args, "  trial   0 complete", signal.SIGINT, then="Interrupted: waiting for the ")
+    assert status == 130 and "Traceback" not in printed, printed
+    assert "  trial   1 failed: interrupted  (train.episodes=100000000)" in printed
+    study = optuna.load_study(study_name="tune", storage=f"sqlite:///{run / 'study.db'}")
+    assert [(t.state.name, t.params) for t in study.trials[:2]] == [
+        ("COMPLETE", {"train.episodes": 2000}),
+        ("FAIL", {"train.episodes": 100_000_000}),
+    ]
+    assert {t.state.name for t in study.trials} <= {"COMPLETE", "FAIL"}  # a trial 2 asked as 0 ended: either
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and not (run / "INCOMPLETE").exists()
+
+
+def test_ctrl_c_before_the_first_trial_keeps_the_study(tmp_path):
+    """A Ctrl-C between the study's creation and the trials' own handling of Ctrl-C: the run is saved whole."""
+    from test_hardening import interrupt
+
+    run = tmp_path / "run"
+    status, printed = interrupt(["tune", str(write(tmp_path)), "--out", str(run)], "rltab-test: at trials",
+                                signal.SIGINT, hook="trials")  # fmt: skip
+    assert status == 130 and "Traceback" not in printed and "No trial completed yet." in printed, printed
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["status"], summary["trials_this_run"]) == ("interrupted", 0) and not (run / "INCOMPLETE").exists()
+    assert sorted(path.name for path in run.iterdir()) == [
+        "config.yaml", "recording.rrd", "study.db", "summary.json", "trials.csv"
+    ]  # fmt: skip
+
+
 NO_GOAL = """\
 env: {id: rltab/GridWorld-v0, kwargs: {layout: ["S..", "...", "..T"], rewards: {T: 5}}}
 algo: {name: q_learning, exploration: {decay: 0.99}}

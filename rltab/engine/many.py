@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rltab import planning
+from rltab import planning, signals
 from rltab.config import Config
 from rltab.engine import core
 from rltab.engine.compiled import Dynamics, run_chunk, why_not_simulable
@@ -97,6 +97,7 @@ def train_many(
         state, (rng, env_rng, _) = core.EnvState.start(starts[index]), core.generators(seeds[index])
         epsilon, done, total, returns, policies = exploration.initial, 0, 0, [], []
         while done < budget and total < steps and not stop.is_set():
+            signals.check_abandoned()
             upcoming = checkpoints[len(policies)] if len(policies) < len(checkpoints) else budget
             clock = core.Clock(total, done, float(episodes if by_episodes else steps), by_episodes)
             chunk = run_chunk(
@@ -115,7 +116,7 @@ def train_many(
     pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
     try:
         results = list(pool.map(one, range(len(seeds))))
-    except KeyboardInterrupt:
+    except BaseException:  # Ctrl-C, or a seed that raised (``signals.Abandoned``, say): the other seeds stop too
         stop.set()
         pool.shutdown(wait=True, cancel_futures=True)  # running seeds stop within a chunk, queued ones never start
         raise

@@ -189,11 +189,23 @@ def run_sweep(
     return run_dir
 
 
+def _waiting(running: int) -> None:
+    print(
+        f"\nInterrupted: waiting for the {running} running point(s) to finish (Ctrl-C again to stop them).",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def _abandoning(running: int) -> None:
+    print(
+        f"\nInterrupted again: stopping the {running} running point(s); they are not kept.", file=sys.stderr, flush=True
+    )
+
+
 def _finished_points(stop: MapInterrupted, total: int) -> list[PointResult]:
     """The points an interrupted sweep finished, saying what it waits for and what it keeps."""
-    if stop.running:
-        print(f"\nInterrupted: waiting for the {stop.running} running point(s) to finish.", file=sys.stderr, flush=True)
-    results = stop.finish()
+    results = stop.finish(_waiting, _abandoning)
     for error in stop.failed:
         print(f"rltab: warning: a point failed while the sweep stopped: {error}", file=sys.stderr)
     if results:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -13,10 +14,11 @@ from typing import TYPE_CHECKING, Any
 import msgspec
 import numpy as np
 
+from rltab import signals
 from rltab.config import Config, load_config
 from rltab.errors import ConfigError, RltabError, install_hint
 from rltab.rundir import create_run_dir, write_config, write_summary, write_yaml
-from rltab.scaleout import open_executor
+from rltab.scaleout import abandon, open_executor
 from rltab.tuning import (
     FAIL_REASON,
     WORKER,
@@ -172,27 +174,41 @@ def run_tune(
         if run_dir is not None:
             shutil.rmtree(run_dir, ignore_errors=True)
         raise
-    earlier = len(study.get_trials(deepcopy=False))
-    what = "exact success" if metric == "success" else "exact return"
-    where = f"Ray ({executor.slots} CPUs)" if ray is not None else f"{jobs} at a time"
-    print(f"=== tune {config.name}: {trials} trials, {where}, mean {what} over {n_seeds} seeds ===")
-    print(f"Study {name!r} in {_shown(url)}" + (f" (resumed: {earlier} trials so far)" if earlier else ""))
-    if budgets:
-        print(f"Pruning ({tune.pruner}) at episodes {', '.join(f'{b:,}' for b in budgets[:-1])}")
-    elif tune.pruner != "none":
-        print("No pruning: it needs a train.episodes budget that is not itself tuned")
+    default = None
     try:
-        progress = optimise(study, config, seeds, metric, executor, trials, config_path, _print_trial)
-        default = None
+        earlier = len(study.get_trials(deepcopy=False))
+        what = "exact success" if metric == "success" else "exact return"
+        where = f"Ray ({executor.slots} CPUs)" if ray is not None else f"{jobs} at a time"
+        print(f"=== tune {config.name}: {trials} trials, {where}, mean {what} over {n_seeds} seeds ===")
+        print(f"Study {name!r} in {_shown(url)}" + (f" (resumed: {earlier} trials so far)" if earlier else ""))
+        if budgets:
+            print(f"Pruning ({tune.pruner}) at episodes {', '.join(f'{b:,}' for b in budgets[:-1])}")
+        elif tune.pruner != "none":
+            print("No pruning: it needs a train.episodes budget that is not itself tuned")
+        signals.pause_for_test("trials")
+        progress = optimise(study, config, seeds, metric, executor, trials, config_path, _print_trial, _stopping)
         if not progress.interrupted:  # the config as given, for comparison: one more full-budget run
+            future = executor.submit(score, config, seeds, executor.threads, metric, config_path)
             try:
-                default = executor.submit(score, config, seeds, executor.threads, metric, config_path).result()[0]
+                default = future.result()[0]
             except KeyboardInterrupt:
                 progress.interrupted = True
+                abandon(executor.stop([future]))  # Ray cancels its task; a thread here stops
+    except KeyboardInterrupt:  # before optimise's own handling of Ctrl-C (or a third one): the study is kept
+        progress = Progress(interrupted=True)
     finally:
         executor.close()
     _write_outputs(run_dir, study, config, config_path, metric, seeds, url, progress, default)
     return progress.interrupted
+
+
+def _stopping(running: int) -> None:
+    if running:
+        print(
+            f"\nInterrupted: waiting for the {running} running trial(s) to finish (Ctrl-C again to stop them).",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def _params_text(params: dict[str, Any]) -> str:
@@ -299,7 +315,7 @@ def _plot(study: optuna.Study, run_dir: Path) -> list[str]:
     from optuna.visualization import matplotlib as plots
 
     complete = sum(t.state.name == "COMPLETE" for t in study.get_trials(deepcopy=False))
-    wanted = {"optimization_history": plots.plot_optimization_history}
+    wanted = {"optimization_history": plots.plot_optimization_history} if complete else {}  # else an empty plot
     if complete >= 2:  # importances from a single finished trial would be noise
         wanted["param_importances"] = plots.plot_param_importances
     written = []
