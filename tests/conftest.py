@@ -41,6 +41,7 @@ LONGEST_FIRST = (
     "test_cli_solve.py",
     "test_cli_train.py",
     "test_tune.py",
+    "test_readme.py",
     "test_sb3_spaces.py",
     "test_budgets.py",
     "test_masks.py",
