@@ -51,8 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"rltab {rltab.__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
-    def common(sub: argparse.ArgumentParser, records: bool = True) -> None:
-        sub.add_argument("config", metavar="CONFIG", help="YAML experiment config, e.g. configs/frozenlake.yaml")
+    def common(
+        sub: argparse.ArgumentParser, records: bool = True, example: str = "frozenlake.yaml", kind: str = ""
+    ) -> None:
+        sub.add_argument("config", metavar="CONFIG", help=f"YAML experiment config, e.g. configs/{example}")
         sub.add_argument(
             "--set",
             dest="overrides",
@@ -61,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
             metavar="KEY=VALUE",
             help="override a config value by its dotted key (repeatable), e.g. --set algo.learning_rate=0.05",
         )
-        sub.add_argument("--out", metavar="DIR", help="run directory (must not exist); default runs/<config>-<time>")
+        default = f"runs/<config>-{kind}<time>"
+        sub.add_argument("--out", metavar="DIR", help=f"run directory (must not exist); default {default}")
         if records:
             sub.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
             sub.add_argument("--spawn", action="store_true", help="also stream live to a Rerun viewer")
@@ -77,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = commands.add_parser(
         "sweep", help="train a grid of configs, each over many seeds, judge them exactly, tabulate and plot"
     )
-    common(sweep, records=False)
+    common(sweep, records=False, example="cliffwalking_study.yaml", kind="sweep-")
     sweep.add_argument(
         "--grid",
         dest="grid",
@@ -112,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     tune = commands.add_parser("tune", help="search the config's tune: space with Optuna, judging trials exactly")
-    common(tune, records=False)
+    common(tune, records=False, example="frozenlake8x8_tune.yaml", kind="tune-")
     tune.add_argument("--trials", type=int, default=20, metavar="N", help="trials to run here (default 20)")
     tune.add_argument("--storage", metavar="URL", help="Optuna storage URL (default: SQLite in the run directory)")
     tune.add_argument("--study-name", metavar="NAME", help="study to create or resume (default: the config's stem)")

@@ -105,6 +105,7 @@ def test_a_study_writes_its_outputs_and_best_yaml_reproduces_the_best_value(tmp_
     as_given = train_many(load_config(write(tmp_path)), summary["seeds"]).exact_success.mean()
     assert summary["default_value"] == as_given
     assert f"Best: trial {best['number']}" in out
+    assert ("The config as given did better" in out) == (as_given > summary["best_value"])
 
     # the recording holds the objective of every trial on the trial timeline, and the best so far
     verify(run / "recording.rrd")
@@ -253,6 +254,16 @@ def test_ctrl_c_finishes_the_running_trial_keeps_the_study_and_exits_130(tmp_pat
     states = {t.state for t in study.trials}
     assert states <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}  # none left running
     assert len(study.trials) == summary["trials_this_run"] >= 1
+
+
+def test_a_search_that_finds_nothing_better_says_so(tmp_path, capsys):
+    """A space of learning rates far below the config's own: the config as given wins, and the command says so."""
+    space = "tune: {space: {algo.learning_rate: {low: 0.0001, high: 0.0002}}, pruner: none, seed: 0}\n"
+    config = write(tmp_path, TUNE[: TUNE.index("tune:")] + space)
+    assert tune(str(config), "--trials", "2", "--seeds", "2", "--out", str(tmp_path / "run")) == 0
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["default_value"] > summary["best_value"]
+    assert "The config as given did better: keep it" in capsys.readouterr().out
 
 
 LONG_SECOND_TRIAL = """\

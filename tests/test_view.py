@@ -54,11 +54,18 @@ def test_native_command_opens_every_recording(solve_run: Path) -> None:
 
 def test_view_bad_input_is_one_line(tmp_path: Path, solve_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "empty").mkdir()
+    (tmp_path / "killed").mkdir()
+    (tmp_path / "killed" / "recording.rrd.partial").write_bytes(b"RRF2")
     (tmp_path / "zip.rrd").write_bytes(b"PK\x03\x04 a zip archive named .rrd")
     (tmp_path / "nothing.rrd").write_bytes(b"")
     for target, message in (
         (tmp_path / "missing", "no such run directory or file"),
-        (tmp_path / "empty", "no recording.rrd in this run directory"),
+        (tmp_path / "empty", "no recording.rrd in this run directory (was it run with --no-rerun?)"),
+        (
+            tmp_path / "killed",
+            "the run did not finish (it was killed, or is still running); what it recorded so "
+            "far is in recording.rrd.partial",
+        ),  # fmt: skip
         (solve_run / "summary.json", "not a Rerun recording"),
         (tmp_path / "zip.rrd", "not a Rerun recording (it does not start with the .rrd header b'RRF2')"),
         (tmp_path / "nothing.rrd", "not a Rerun recording (it does not start"),

@@ -300,6 +300,8 @@ def _write_outputs(
         so_far = " so far" if progress.interrupted else ""
         print(f"Best{so_far}: trial {best.number}, mean {what} {best.value:.4f}{versus}")
         print(f"  {_params_text(best.params)}")
+        if default is not None and default > best.value:
+            print("The config as given did better: keep it, or search longer (--trials) or elsewhere (tune.space).")
         print(f"Train it: rltab train {run_dir / 'best.yaml'}")
     if plots:
         print(f"Plots: {', '.join(plots)}")

@@ -26,6 +26,7 @@ from socketserver import TCPServer
 from urllib.parse import quote, unquote_to_bytes, urlsplit
 
 from rltab.errors import RltabError
+from rltab.rundir import PARTIAL
 
 WEB_PORT = 9090  # the web viewer's page (rerun's default)
 DATA_PORT = 9876  # the recordings the page loads (rerun's gRPC port, which users may have forwarded)
@@ -65,6 +66,11 @@ def recording_paths(targets: Sequence[str]) -> list[Path]:
         path = Path(target)
         if path.is_dir():
             path = path / "recording.rrd"
+            if not path.is_file() and path.with_name(path.name + PARTIAL).is_file():
+                raise ViewError(
+                    f"{target}: no recording.rrd in this run directory: the run did not finish (it was killed, or is "
+                    f"still running); what it recorded so far is in {path.name}{PARTIAL}"
+                )
             if not path.is_file():
                 raise ViewError(f"{target}: no recording.rrd in this run directory (was it run with --no-rerun?)")
         elif not path.is_file():
