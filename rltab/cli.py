@@ -25,7 +25,20 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_BAD_INPUT, f"rltab: error: {message} (see '{self.prog} --help')\n")
+        self.exit(EXIT_BAD_INPUT, f"rltab: error: {message}{_closest_choice(message)} (see '{self.prog} --help')\n")
+
+
+def _closest_choice(message: str) -> str:
+    """``; did you mean train?`` for argparse's ``invalid choice: 'trian' (choose from ...)``, if one is close."""
+    import difflib
+    import re
+
+    invalid = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)$", message)
+    if invalid is None:
+        return ""
+    choices = [choice.strip(" '\"") for choice in invalid[2].split(",")]
+    close = difflib.get_close_matches(invalid[1], choices, n=1, cutoff=0.6)
+    return f"; did you mean {close[0]}?" if close else ""
 
 
 def _seed(text: str) -> int:

@@ -196,7 +196,7 @@ class TuneConfig(_Section):
             if section is not None:
                 fields = _fields(section)
                 if parts[-1] not in fields:
-                    raise _Invalid(f"{key}: unknown key {parts[-1]!r}; allowed: {', '.join(fields)}", "space")
+                    raise _Invalid(f"{key}: {unknown_key(parts[-1], fields)}", "space")
                 if _section_of(fields[parts[-1]].type) is not None or _is_mapping(fields[parts[-1]].type):
                     raise _Invalid(f"{key}: is a section; give one of its keys", "space")
 
@@ -394,6 +394,17 @@ class _KeyProblem(Exception):
         self.key, self.message = key, message
 
 
+def unknown_key(name: str, allowed: Sequence[str], named: bool = True) -> str:
+    """The message for a key the schema does not know: the key (unless the path already names it), the allowed
+    key it is most likely a typo of, and every allowed key."""
+    import difflib  # only on this error's path
+
+    close = difflib.get_close_matches(name, list(allowed), n=1, cutoff=0.6)
+    said = f" {name!r}" if named else ""
+    hint = f" (did you mean {close[0]}?)" if close else ""
+    return f"unknown key{said}{hint}; allowed: {', '.join(allowed)}"
+
+
 def _section_at(parts: list[str]) -> type[_Section] | None:
     """The schema class at a dotted path, or None where the path leads into free-form data (env.kwargs)."""
     section: type[_Section] = Config
@@ -401,7 +412,7 @@ def _section_at(parts: list[str]) -> type[_Section] | None:
         key = ".".join(parts[: depth + 1])
         info = _fields(section).get(part)
         if info is None:
-            raise _KeyProblem(key, f"unknown key {part!r}; allowed: {', '.join(_fields(section))}")
+            raise _KeyProblem(key, unknown_key(part, _fields(section)))
         sub = _section_of(info.type)
         if sub is not None:
             section = sub
@@ -437,7 +448,7 @@ def dotted_key(key: str) -> list[str]:
     except _KeyProblem as problem:
         raise KeyError(problem.key, problem.message) from None
     if section is not None and parts[-1] not in _fields(section):
-        raise KeyError(".".join(parts), f"unknown key {parts[-1]!r}; allowed: {', '.join(_fields(section))}")
+        raise KeyError(".".join(parts), unknown_key(parts[-1], _fields(section)))
     return parts
 
 
@@ -587,10 +598,10 @@ def _describe(error: msgspec.ValidationError, data: Any, root: type[_Section]) -
         bad = next((k for k in value if not isinstance(k, str)), None) if isinstance(value, dict) else None
         return ".".join(keys), f"got the key {_short(bad)}; allowed: a mapping with string keys"
     if unknown := _UNKNOWN.match(message):
-        allowed = ", ".join(_fields(_section_of(annotation) or root))
+        allowed = _fields(_section_of(annotation) or root)
         if free:  # a section under a free key, maybe dotted (tune.space.algo.gamma): name the unknown key apart
-            return ".".join(keys), f"unknown key {unknown[1]!r}; allowed: {allowed}"
-        return ".".join([*keys, unknown[1]]), f"unknown key; allowed: {allowed}"
+            return ".".join(keys), unknown_key(unknown[1], allowed)
+        return ".".join([*keys, unknown[1]]), unknown_key(unknown[1], allowed, named=False)
     if missing := _MISSING.match(message):
         return ".".join([*keys, missing[1]]), "required key is missing"
     if annotation is Any:

@@ -247,8 +247,8 @@ BAD_INPUT = {
     "unknown-nested-key": (
         {"exp.yaml": GRID3.replace("threshold:", "treshold:")},
         ["solve", "exp.yaml"],
-        "rltab: error: exp.yaml: solve.treshold: unknown key; allowed: method, gamma, threshold, max_iterations, "
-        "sweep, horizon",
+        "rltab: error: exp.yaml: solve.treshold: unknown key (did you mean threshold?); allowed: method, gamma, "
+        "threshold, max_iterations, sweep, horizon",
     ),
     "wrong-type": (
         {"exp.yaml": GRID3.replace("gamma: 0.9", "gamma: high")},
@@ -313,8 +313,8 @@ BAD_INPUT = {
     "set-unknown-key": (
         {"exp.yaml": GRID3},
         ["solve", "exp.yaml", "--set", "solve.gama=0.5"],
-        "rltab: error: exp.yaml: solve.gama: unknown key 'gama'; allowed: method, gamma, threshold, max_iterations, "
-        "sweep, horizon (--set solve.gama=0.5)",
+        "rltab: error: exp.yaml: solve.gama: unknown key 'gama' (did you mean gamma?); allowed: method, gamma, "
+        "threshold, max_iterations, sweep, horizon (--set solve.gama=0.5)",
     ),
     "set-out-of-range": (
         {"exp.yaml": GRID3},
@@ -340,7 +340,8 @@ BAD_INPUT = {
     "train-unknown-key": (
         {"exp.yaml": FROZENLAKE.replace("episodes:", "episdes:", 1)},
         ["train", "exp.yaml"],
-        "rltab: error: exp.yaml: train.episdes: unknown key; allowed: episodes, timesteps, seed",
+        "rltab: error: exp.yaml: train.episdes: unknown key (did you mean episodes?); allowed: episodes, timesteps, "
+        "seed",
     ),
     "train-solve-only-config": (
         {"exp.yaml": GRID3},
@@ -357,7 +358,8 @@ BAD_INPUT = {
         {},
         ["sovle", "exp.yaml"],
         re.compile(
-            r"rltab: error: argument COMMAND: invalid choice: 'sovle' \(choose from .*\) \(see 'rltab --help'\)"
+            r"rltab: error: argument COMMAND: invalid choice: 'sovle' \(choose from .*\); did you mean solve\? "
+            r"\(see 'rltab --help'\)"
         ),
     ),
 }

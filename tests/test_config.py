@@ -226,7 +226,7 @@ def test_set_errors(tmp_path, override, expected):
         ("solve: {sweep: [0.9, true]}\n", "solve.sweep.1: got True; allowed: a number"),
         (
             "tune: {space: {gamma: {lo: 1}}}\n",  # a search space's keys are free: the unknown key is named apart
-            "tune.space.gamma: unknown key 'lo'; allowed: low, high, log, choices",
+            "tune.space.gamma: unknown key 'lo' (did you mean low?); allowed: low, high, log, choices",
         ),
         (
             "tune: {space: {algo.gamma: {choices: [0.9, null]}}}\n",

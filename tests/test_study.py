@@ -111,7 +111,7 @@ def test_cli_grid_merges_with_the_config_grid():
         ("sweep: {grid: {algo.learning_rate: 7}}", "sweep.grid", "allowed: a list of values"),
         ("sweep: {grid: {algo.learning_rate: 'log:0:1:3'}}", "sweep.grid", "START and STOP > 0"),
         ("sweep: {seeds: 0}", "sweep.seeds", r"allowed: an integer in \[1, "),
-        ("sweep: {grids: {}}", "sweep.grids", "unknown key; allowed: grid, seeds, metric"),
+        ("sweep: {grids: {}}", "sweep.grids", r"unknown key \(did you mean grid\?\); allowed: grid, seeds, metric"),
     ],
 )
 def test_sweep_section_is_validated(tmp_path, section, key, message):
