@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import shutil
 import subprocess
 import sys
@@ -50,3 +51,27 @@ def test_editing_the_core_takes_effect_in_the_compiled_engine_on_the_next_run(tm
     after, agree, hits = run()
     assert agree and hits == 0, "the compiled engine ran a stale kernel from the cache"
     assert after != before
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_a_cache_miss_on_a_terminal_says_once_that_the_kernel_compiles(monkeypatch):
+    """The first run after installing pauses while numba compiles: a terminal is told why, once per process. A
+    signature never compiled is a miss that costs nothing to look up."""
+    from numba import types
+
+    from rltab.engine import compiled
+
+    monkeypatch.setattr(compiled, "_compile_announced", False)
+    monkeypatch.setattr(sys, "stderr", _Terminal())
+    cache, unseen = compiled._segment_cumsum._cache, (types.float32[:], types.int16[:])
+    for _ in range(2):
+        assert cache.load_overload(unseen, compiled._segment_cumsum.targetctx) is None
+    assert sys.stderr.getvalue() == "rltab: compiling the engine's kernel (once after installing, about 10 s)\n"
+    monkeypatch.setattr(compiled, "_compile_announced", False)
+    monkeypatch.setattr(sys, "stderr", io.StringIO())  # a pipe, a log file: nothing
+    assert cache.load_overload(unseen, compiled._segment_cumsum.targetctx) is None
+    assert sys.stderr.getvalue() == ""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import inspect
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -218,7 +219,21 @@ class _KernelCache(FunctionCache):
         which running machine code never needs; a cache miss compiles, and compiling refreshes it."""
         rtsys.initialize(target_context)
         with self._guard_against_spurious_io_errors():
-            return self._load_overload(sig, target_context)
+            overload = self._load_overload(sig, target_context)
+        if overload is None:
+            _announce_compile()
+        return overload
+
+
+def _announce_compile() -> None:
+    """On a terminal, say once why the first run after installing pauses: numba compiles the kernel next."""
+    global _compile_announced
+    if not _compile_announced and sys.stderr.isatty():
+        _compile_announced = True
+        print("rltab: compiling the engine's kernel (once after installing, about 10 s)", file=sys.stderr, flush=True)
+
+
+_compile_announced = False
 
 
 _segment_cumsum._cache = _KernelCache(_segment_cumsum.py_func)  # keyed and loaded as the kernel is
