@@ -146,6 +146,9 @@ def run_sweep(
     run_dir = create_run_dir(out, resolved["out_dir"], f"{Path(config_path).stem}-sweep")
     try:
         write_config(run_dir, resolved)
+        where = f"on Ray ({executor.slots} CPUs)" if executor is not None else f"on {cores} core(s)"
+        n_seeds = len(jobs[0].seeds)
+        print(f"Training {len(jobs)} point(s) × {n_seeds} seeds = {len(jobs) * n_seeds:,} runs {where}", flush=True)
         started = time.perf_counter()
         try:
             results = run_jobs(jobs, map_fn or threaded_map(1 if len(jobs) == 1 else cores, report))
