@@ -59,18 +59,20 @@ class Series:
         )
 
 
-def _figure(size: tuple[float, float] = SIZE, rows: int = 1, columns: int = 1, **margins: float) -> tuple[Any, Any]:
+def _figure(
+    size: tuple[float, float] = SIZE, rows: int = 1, columns: int = 1, sharey: bool = True, **margins: float
+) -> tuple[Any, Any]:
     """A figure and its axes (an array when there are several), margins fixed in inches from the edges: a layout
     engine would measure every text twice and cost about as much as drawing."""
     from matplotlib.figure import Figure  # no pyplot: no global state, safe beside threads
 
     figure = Figure(figsize=size, dpi=DPI)
-    axes = figure.subplots(rows, columns, sharey=True, squeeze=rows * columns == 1)
+    axes = figure.subplots(rows, columns, sharey=sharey, squeeze=rows * columns == 1)
     inches = {"left": 0.75, "right": 0.2, "bottom": 0.55, "top": 0.65} | margins
     width, height = size
     figure.subplots_adjust(
         left=inches["left"] / width, right=1 - inches["right"] / width, bottom=inches["bottom"] / height,
-        top=1 - inches["top"] / height, wspace=0.06, hspace=0.3,
+        top=1 - inches["top"] / height, wspace=0.06 if sharey else 0.2, hspace=0.3,
     )  # fmt: skip
     return figure, axes
 
@@ -196,7 +198,7 @@ def study_figure(
         _clip_outliers(axis, np.array([p["values"][x_key] for p in points], dtype=float), mean)
         axis.set_xlabel(x_key)
         if others:
-            axis.legend(title=", ".join(others), fontsize="small", title_fontsize="small")
+            axis.legend(title=", ".join(others), fontsize="small", title_fontsize="small", handlelength=3.5)  # dashes
     optimum = points[0]["optimal_success_rate"] if metric == "exact_success" else points[0]["optimal_return"]
     if metric.startswith("exact") and optimum is not None:
         same = all(
@@ -245,7 +247,8 @@ def curves_figure(
     ylabel: str | None = None,
 ) -> None:
     """Learning curves, one line per series with its band. Many series that come in groups (``Series.group``)
-    get one panel per group, sharing the y axis; otherwise one panel, with a long legend beside it."""
+    get one panel per group, each with its own y axis (one diverging curve would flatten every other panel);
+    otherwise one panel, with a long legend beside it."""
     groups = list(dict.fromkeys(line.group for line in series))
     panels = len(series) > 10 and 1 < len(groups) <= 6 and None not in groups
     columns = min(len(groups), 3) if panels else 1
@@ -260,7 +263,7 @@ def curves_figure(
         "bottom": 0.7 if panels else 0.55,
         "top": (0.65 if panels else 0.5) + 0.2 * title.count("\n"),  # panels: room for their own titles
     } | ({"right": 2.8} if beside else {})
-    figure, axes = _figure(size, rows, columns, **margins)
+    figure, axes = _figure(size, rows, columns, sharey=not panels, **margins)
     axes = np.atleast_1d(axes).ravel()
     palette = _tab10()
     for index, axis in enumerate(axes):
