@@ -13,7 +13,7 @@ import logging
 import os
 import socket
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor, as_completed, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
 from typing import Any, Protocol, TypeVar
 
 from rltab import signals
@@ -156,7 +156,7 @@ class MapInterrupted(KeyboardInterrupt):
         try:
             if self.running:
                 waiting(self.running)
-            wait(pending)
+            signals.wait(pending)
         except KeyboardInterrupt:
             running = sum(any(not future.done() for future in group) for group in self._whole)
             abandon(pending, lambda: abandoning(running))
@@ -175,7 +175,7 @@ def abandon(futures: list[Future[Any]], announce: Callable[[], None] = lambda: N
     cancelled by ``stop``."""
     with signals.abandoning(), contextlib.suppress(KeyboardInterrupt):
         announce()
-        wait(futures, timeout=ABANDON_SECONDS)
+        signals.wait(futures, timeout=ABANDON_SECONDS)
 
 
 def cancel_queued(futures: list[Future[Any]]) -> list[Future[Any]]:
@@ -205,14 +205,17 @@ def run_pieces(
         owner = {future: index for index, group in enumerate(groups) for future in group}
         left = [len(group) for group in groups]
         merged: dict[int, R] = {}
-        for future in as_completed(owner):
-            future.result()  # a failed piece stops the map here
-            index = owner[future]
-            left[index] -= 1
-            if left[index] == 0:
-                merged[index] = merge([f.result() for f in groups[index]])
-                if report is not None:
-                    report(merged[index], len(merged), len(groups))
+        pending: set[Future[T]] = set(owner)
+        while pending:
+            done, pending = signals.wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                future.result()  # a failed piece stops the map here
+                index = owner[future]
+                left[index] -= 1
+                if left[index] == 0:
+                    merged[index] = merge([f.result() for f in groups[index]])
+                    if report is not None:
+                        report(merged[index], len(merged), len(groups))
     except KeyboardInterrupt:
         with signals.deferred():  # a second signal waits until the cancelling is done
             kept = set(stop(submitted))

@@ -18,13 +18,18 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from types import FrameType
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # concurrent.futures imports logging: not for every start-up (rltab --help)
+    from concurrent.futures import Future
 
 TEST_PAUSE_VARIABLE = "RLTAB_TEST_PAUSE"
 HELD = (signal.SIGINT, signal.SIGTERM)
 IMPORT_RETRY_SECONDS = 0.001  # a signal that arrives during an import is raised again after this
+POLL_SECONDS = 0.1  # how often ``wait`` wakes up to let Python handle a signal another thread caught
 IMPORTLIB = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>")
 _received: int | None = None
 _deferring = False
@@ -106,6 +111,26 @@ def deferred() -> Iterator[None]:
         yield
     finally:
         _deferring = outer
+
+
+def wait(
+    futures: Iterable[Future[Any]], timeout: float | None = None, return_when: str = "ALL_COMPLETED"
+) -> tuple[set[Future[Any]], set[Future[Any]]]:
+    """``concurrent.futures.wait`` that wakes up every ``POLL_SECONDS``. The kernel may hand a signal to any thread,
+    and Python runs its handler only once the main thread runs Python code again: a wait without a timeout would
+    leave a Ctrl-C unseen until a job finishes (minutes for a long one)."""
+    from concurrent.futures import FIRST_COMPLETED, FIRST_EXCEPTION
+    from concurrent.futures import wait as futures_wait
+
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while True:
+        left = POLL_SECONDS if deadline is None else min(POLL_SECONDS, max(0.0, deadline - time.monotonic()))
+        done, pending = futures_wait(futures, timeout=left, return_when=return_when)
+        over = deadline is not None and time.monotonic() >= deadline
+        first = return_when == FIRST_COMPLETED and done
+        failed = return_when == FIRST_EXCEPTION and any(not f.cancelled() and f.exception() for f in done)
+        if not pending or first or failed or over:
+            return done, pending
 
 
 class Abandoned(Exception):

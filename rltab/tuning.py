@@ -23,12 +23,13 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Future, wait
+from concurrent.futures import FIRST_COMPLETED, Future
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import msgspec
 
+from rltab import signals
 from rltab.config import SECTION_ALIASES, Config, ParamSpec, TuneConfig, integer_key, validate
 from rltab.errors import ConfigError
 from rltab.scaleout import Executor, abandon
@@ -277,7 +278,7 @@ def optimise(
                 submit(_Running(trial, trial_config))
             if not running:
                 break
-            done, _ = wait(list(running), timeout=0.2, return_when=FIRST_COMPLETED)
+            done, _ = signals.wait(list(running), timeout=0.2, return_when=FIRST_COMPLETED)
             if stop.requested.is_set() and not stop.told:
                 stop.told = True
                 on_stop(len(running) - len(done))

@@ -12,6 +12,8 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
+import time
 import warnings
 import zipfile
 from collections.abc import Iterator
@@ -562,6 +564,33 @@ def test_an_interrupted_sweep_keeps_the_points_that_finished(tmp_path):
         rows = list(csv.DictReader(file))
     assert sorted(f"algo.learning_rate={row['algo.learning_rate']}" for row in rows) == sorted(kept * 2)  # 2 seeds
     assert (out / "study.png").stat().st_size > 0 and (out / "recording.rrd").stat().st_size > 0
+
+
+class _Woken(Exception):
+    pass
+
+
+def test_a_wait_on_jobs_handles_a_signal_that_another_thread_caught():
+    """The kernel may hand a process's signal to any thread; Python runs the handler once the main thread runs
+    Python code. A sweep waiting on long points without waking up would not see a Ctrl-C until one finished."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise _Woken
+
+    previous = signal.signal(signal.SIGUSR1, handler)
+    release = threading.Event()
+    try:
+        with ThreadPoolExecutor(1) as pool:
+            worker = pool.submit(threading.get_ident).result()
+            job = pool.submit(release.wait, 120)
+            signal.pthread_kill(worker, signal.SIGUSR1)  # caught on the worker thread, handled by the main one
+            started = time.monotonic()
+            with pytest.raises(_Woken):
+                signals.wait([job], timeout=120)
+            assert not job.done() and time.monotonic() - started < 60  # seen while the job runs, not after it
+            release.set()
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
 
 
 def test_a_second_ctrl_c_stops_the_running_points_of_a_sweep(tmp_path):

@@ -11,7 +11,7 @@ import os
 import threading
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,7 +115,9 @@ def train_many(
     begin = time.perf_counter()
     pool = ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1)
     try:
-        results = list(pool.map(one, range(len(seeds))))
+        futures = [pool.submit(one, index) for index in range(len(seeds))]
+        signals.wait(futures, return_when=FIRST_EXCEPTION)  # a Ctrl-C is seen at once, a failed seed stops the rest
+        results = [future.result() for future in futures]
     except BaseException:  # Ctrl-C, or a seed that raised (``signals.Abandoned``, say): the other seeds stop too
         stop.set()
         pool.shutdown(wait=True, cancel_futures=True)  # running seeds stop within a chunk, queued ones never start

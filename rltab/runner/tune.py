@@ -190,6 +190,7 @@ def run_tune(
         if not progress.interrupted:  # the config as given, for comparison: one more full-budget run
             future = executor.submit(score, config, seeds, executor.threads, metric, config_path)
             try:
+                signals.wait([future])
                 default = future.result()[0]
             except KeyboardInterrupt:
                 progress.interrupted = True
