@@ -12,6 +12,7 @@ import contextlib
 import logging
 import os
 import socket
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
 from typing import Any, Protocol, TypeVar
@@ -21,7 +22,7 @@ from rltab.errors import RltabError, install_hint
 
 T = TypeVar("T")
 CONNECT_TIMEOUT = 5.0  # seconds to reach a Ray head before giving up
-ABANDON_SECONDS = 10.0  # how long a second Ctrl-C waits for the running jobs to stop
+ABANDON_SECONDS = 60.0  # how long a second Ctrl-C waits for the running jobs to stop (a chunk takes far less)
 
 
 class Executor(Protocol):
@@ -158,24 +159,30 @@ class MapInterrupted(KeyboardInterrupt):
                 waiting(self.running)
             signals.wait(pending)
         except KeyboardInterrupt:
-            running = sum(any(not future.done() for future in group) for group in self._whole)
-            abandon(pending, lambda: abandoning(running))
+            with signals.deferred():  # further signals: the jobs are already stopping
+                running = sum(any(not future.done() for future in group) for group in self._whole)
+                abandon(pending, lambda: abandoning(running))
         errors = {future: future.exception() for future in self._kept if future.done()}
         self.failed = [e for e in errors.values() if e is not None and not isinstance(e, signals.Abandoned)]
         return [
             self._merge([future.result() for future in group])
             for group in self._whole
-            if all(errors.get(future) is None for future in group)
+            if all(future in errors and errors[future] is None for future in group)  # done, and without an error
         ]
 
 
 def abandon(futures: list[Future[Any]], announce: Callable[[], None] = lambda: None) -> None:
     """Give up on running jobs: those running in this process stop at their next chunk of episodes, which is waited
-    for (up to ``ABANDON_SECONDS``; another signal stops the wait, or the ``announce`` of it). Ray's tasks are
-    cancelled by ``stop``."""
-    with signals.abandoning(), contextlib.suppress(KeyboardInterrupt):
-        announce()
-        signals.wait(futures, timeout=ABANDON_SECONDS)
+    for (up to ``ABANDON_SECONDS``) with the stop asked of them all along: a further signal meanwhile changes
+    nothing (the flag must not be cleared before every job has seen it). Ray's tasks are cancelled by ``stop``."""
+    deadline = time.monotonic() + ABANDON_SECONDS
+    with signals.abandoning():
+        with contextlib.suppress(KeyboardInterrupt):
+            announce()
+        pending = set(futures)
+        while pending and time.monotonic() < deadline:
+            with contextlib.suppress(KeyboardInterrupt):
+                _, pending = signals.wait(pending, timeout=max(0.0, deadline - time.monotonic()))
 
 
 def cancel_queued(futures: list[Future[Any]]) -> list[Future[Any]]:

@@ -197,7 +197,8 @@ class _Running:
 
 class _StopOnSignal:
     """The first Ctrl-C asks the loop to stop after the running trials; the second one to give up on them. The loop
-    looks at both between its steps, so no trial is left half told; a third Ctrl-C raises ``KeyboardInterrupt``."""
+    looks at both between its steps, so no trial is left half told; later ones change nothing (SIGTERM still
+    stops the command)."""
 
     def __init__(self) -> None:
         self.requested = threading.Event()
@@ -211,8 +212,6 @@ class _StopOnSignal:
         return self
 
     def _handle(self, signum: int, frame: object) -> None:
-        if self.aborted.is_set():
-            raise KeyboardInterrupt
         (self.aborted if self.requested.is_set() else self.requested).set()
 
     def __exit__(self, *exc_info: object) -> None:

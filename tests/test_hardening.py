@@ -240,10 +240,11 @@ def interrupt(
     again: bool = False,
     buffered: bool = False,
     then: str = "",
+    then_times: int = 1,
 ) -> tuple[int, str]:
     """Start ``rltab``, wait for a line starting with ``wait_for`` (stdout or stderr), send ``sig`` (twice with
-    ``again``; again once a line starts with ``then``, with ``then``) and return (exit status, everything printed).
-    ``buffered``: stdout buffered, as in a pipe."""
+    ``again``; ``then_times`` more once a line starts with ``then``, with ``then``) and return (exit status,
+    everything printed). ``buffered``: stdout buffered, as in a pipe."""
     env = {**os.environ, "RLTAB_TEST_PAUSE": hook, "PYTHONUNBUFFERED": "" if buffered else "1"}
     process = subprocess.Popen(
         [sys.executable, "-m", "rltab", *args],
@@ -265,7 +266,8 @@ def interrupt(
     for line in process.stdout if then else ():
         printed.append(line)
         if line.startswith(then):
-            process.send_signal(sig)
+            for _ in range(then_times):
+                process.send_signal(sig)
             break
     rest, _ = process.communicate(timeout=TIMEOUT)
     return process.returncode, "".join(printed) + rest
@@ -593,13 +595,17 @@ def test_a_wait_on_jobs_handles_a_signal_that_another_thread_caught():
         signal.signal(signal.SIGUSR1, previous)
 
 
-def test_a_second_ctrl_c_stops_the_running_points_of_a_sweep(tmp_path):
+@pytest.mark.parametrize("times", [1, 2], ids=["second", "second and third"])
+def test_a_second_ctrl_c_stops_the_running_points_of_a_sweep(tmp_path, times):
     """The first Ctrl-C waits for the running point; a second one stops it at its next chunk: the sweep ends in
-    seconds (not after its 10^8 episodes) with the point that had finished."""
+    seconds (not after its 10^8 episodes) with the point that had finished. A third on the heels of the second
+    changes nothing (it used to cut the stop short and leave the points running)."""
     out = tmp_path / "sweep"
     grid = "train.episodes=1000,100000000,100000001"
     sweep = ["sweep", "configs/frozenlake.yaml", "--seeds", "2", "--grid", grid, "--out", str(out), "--no-plots"]
-    status, printed = interrupt(sweep, "  1/3 train.episodes=1000", signal.SIGINT, then="Interrupted: waiting for")
+    status, printed = interrupt(
+        sweep, "  1/3 train.episodes=1000", signal.SIGINT, then="Interrupted: waiting for", then_times=times
+    )
     assert status == 130 and "Traceback" not in printed and "failed" not in printed, printed
     assert "Interrupted again: stopping the " in printed and "Interrupted: saving the 1 of 3 points" in printed
     summary = json.loads((out / "summary.json").read_text())

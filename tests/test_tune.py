@@ -274,13 +274,17 @@ tune: {space: {train.episodes: {choices: [2000, 100000000]}}, pruner: none, seed
 """  # this seed's first trial trains 2,000 episodes, its second 10^8
 
 
-def test_a_second_ctrl_c_stops_the_running_trial_and_the_command_ends_in_seconds(tmp_path):
+@pytest.mark.parametrize("times", [1, 2], ids=["second", "second and third"])
+def test_a_second_ctrl_c_stops_the_running_trial_and_the_command_ends_in_seconds(tmp_path, times):
+    """A third Ctrl-C on the heels of the second changes nothing: no trial is left RUNNING, no thread runs on."""
     from test_hardening import interrupt
 
     run = tmp_path / "run"
     config = write(tmp_path, LONG_SECOND_TRIAL)
     args = ["tune", str(config), "--trials", "5", "--seeds", "2", "--jobs", "2", "--out", str(run)]  # 0, 1 at once
-    status, printed = interrupt(args, "  trial   0 complete", signal.SIGINT, then="Interrupted: waiting for the ")
+    status, printed = interrupt(
+        args, "  trial   0 complete", signal.SIGINT, then="Interrupted: waiting for the ", then_times=times
+    )
     assert status == 130 and "Traceback" not in printed, printed
     assert "  trial   1 failed: interrupted  (train.episodes=100000000)" in printed
     study = optuna.load_study(study_name="tune", storage=f"sqlite:///{run / 'study.db'}")

@@ -219,6 +219,8 @@ def run_train(
             print("\nInterrupted: saving what was learned so far.", file=sys.stderr, flush=True)
         except StopTraining as exc:  # the run so far is saved, then the command exits 2 with the message
             stopped = exc
+        except RltabError:  # bad input or a run that cannot be saved: one line, as before training
+            raise
         except Exception as exc:  # the env (or a callback) raised: the run so far is saved, then the error goes on
             if _is_storage_error(exc):
                 raise
@@ -237,6 +239,8 @@ def run_train(
         except EnvContractError as exc:  # the env broke its contract when evaluated: the run is saved without it
             stopped = stopped or exc
             summary = {**_facts(config, algorithm), "final_evaluation": f"not run: {exc}"}
+        except RltabError:
+            raise
         except Exception as exc:  # the env raised while evaluated: the run is saved without it, then the error goes on
             if _is_storage_error(exc):
                 raise
