@@ -30,14 +30,14 @@ class _Parser(argparse.ArgumentParser):
 
 def _closest_choice(message: str) -> str:
     """``; did you mean train?`` for argparse's ``invalid choice: 'trian' (choose from ...)``, if one is close."""
-    import difflib
     import re
+
+    from rltab.errors import closest
 
     invalid = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)$", message)
     if invalid is None:
         return ""
-    choices = [choice.strip(" '\"") for choice in invalid[2].split(",")]
-    close = difflib.get_close_matches(invalid[1], choices, n=1, cutoff=0.6)
+    close = closest(invalid[1], [choice.strip(" '\"") for choice in invalid[2].split(",")])
     return f"; did you mean {close[0]}?" if close else ""
 
 

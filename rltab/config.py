@@ -22,7 +22,7 @@ import msgspec
 import yaml
 from msgspec import UNSET, Meta, Struct, UnsetType, field
 
-from rltab.errors import ConfigError
+from rltab.errors import ConfigError, closest
 
 SECTION_ALIASES = {"baseline": "solve"}  # DESIGN's other name for the exact-solution section
 MODULE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -397,9 +397,7 @@ class _KeyProblem(Exception):
 def unknown_key(name: str, allowed: Sequence[str], named: bool = True) -> str:
     """The message for a key the schema does not know: the key (unless the path already names it), the allowed
     key it is most likely a typo of, and every allowed key."""
-    import difflib  # only on this error's path
-
-    close = difflib.get_close_matches(name, list(allowed), n=1, cutoff=0.6)
+    close = closest(name, allowed)
     said = f" {name!r}" if named else ""
     hint = f" (did you mean {close[0]}?)" if close else ""
     return f"unknown key{said}{hint}; allowed: {', '.join(allowed)}"

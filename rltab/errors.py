@@ -1,6 +1,7 @@
 """Errors that the command line reports as one line and exit status 2."""
 
 import shlex
+from collections.abc import Iterable
 from pathlib import Path
 
 
@@ -36,6 +37,13 @@ class EnvContractError(StopTraining):
 
 class SaveError(RltabError):
     """A run could not be saved (a full disk, a read-only directory); its directory stays, marked incomplete."""
+
+
+def closest(name: str, options: Iterable[str], n: int = 1) -> list[str]:
+    """The ``n`` options ``name`` is most likely a typo of (difflib's close matches; none if none is close)."""
+    import difflib  # only on an error's path
+
+    return difflib.get_close_matches(name, list(options), n=n, cutoff=0.6)
 
 
 def install_hint(extra: str) -> str:

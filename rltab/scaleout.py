@@ -8,11 +8,10 @@ its result.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import socket
-import time
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
 from typing import Any, Protocol, TypeVar
@@ -155,13 +154,10 @@ class MapInterrupted(KeyboardInterrupt):
         chunk of episodes and are not kept. A job that failed, before or meanwhile, is in ``failed``."""
         pending = [future for group in self._whole for future in group]
         try:
-            if self.running:
-                waiting(self.running)
+            waiting(self.running)
             signals.wait(pending)
         except KeyboardInterrupt:
-            with signals.deferred():  # further signals: the jobs are already stopping
-                running = sum(any(not future.done() for future in group) for group in self._whole)
-                abandon(pending, lambda: abandoning(running))
+            abandon(pending, lambda: abandoning(sum(any(not f.done() for f in group) for group in self._whole)))
         errors = {future: future.exception() for future in self._kept if future.done()}
         self.failed = [e for e in errors.values() if e is not None and not isinstance(e, signals.Abandoned)]
         return [
@@ -173,16 +169,25 @@ class MapInterrupted(KeyboardInterrupt):
 
 def abandon(futures: list[Future[Any]], announce: Callable[[], None] = lambda: None) -> None:
     """Give up on running jobs: those running in this process stop at their next chunk of episodes, which is waited
-    for (up to ``ABANDON_SECONDS``) with the stop asked of them all along: a further signal meanwhile changes
-    nothing (the flag must not be cleared before every job has seen it). Ray's tasks are cancelled by ``stop``."""
-    deadline = time.monotonic() + ABANDON_SECONDS
-    with signals.abandoning():
-        with contextlib.suppress(KeyboardInterrupt):
-            announce()
-        pending = set(futures)
-        while pending and time.monotonic() < deadline:
-            with contextlib.suppress(KeyboardInterrupt):
-                _, pending = signals.wait(pending, timeout=max(0.0, deadline - time.monotonic()))
+    for (up to ``ABANDON_SECONDS``) with the stop asked of them all along; a further signal meanwhile waits (the
+    flag must not be cleared before every job has seen it). Ray's tasks are cancelled by ``stop``."""
+    with signals.abandoning(), signals.deferred():
+        announce()
+        signals.wait(futures, timeout=ABANDON_SECONDS)
+
+
+def waiting_for(what: str) -> Tell:
+    """What a first Ctrl-C prints while ``what`` (points, trials) run on: how many, and how to stop them."""
+
+    def tell(running: int) -> None:
+        if running:
+            print(
+                f"\nInterrupted: waiting for the {running} running {what}(s) to finish (Ctrl-C again to stop them).",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    return tell
 
 
 def cancel_queued(futures: list[Future[Any]]) -> list[Future[Any]]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import importlib
 import inspect
 import os
@@ -15,7 +14,7 @@ from gymnasium.envs.registration import EnvSpec, load_env_creator
 
 import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
 from rltab.config import EnvConfig
-from rltab.errors import ConfigError, RltabError, install_hint
+from rltab.errors import ConfigError, RltabError, closest, install_hint
 from rltab.model import DENSE_LIMIT, TabularModel, check_tabular, from_env, has_model
 
 
@@ -101,7 +100,7 @@ def make_env(
     if module:  # gymnasium's "package.module:Env-v0" form: importing the module registers the env
         import_env_modules([module], source, "env.id", trusted, purpose=f" for {name!r}")
     if name not in gym.registry:
-        close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
+        close = closest(name, gym.registry, n=3)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         raise ConfigError(source, "env.id", f"unknown environment {config.id!r}{hint}")
     kwargs = dict(config.kwargs)

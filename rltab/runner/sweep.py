@@ -33,7 +33,7 @@ from rltab.rundir import (
     write_config,
     write_summary,
 )
-from rltab.scaleout import MapInterrupted, Report, chunked_map, open_executor
+from rltab.scaleout import MapInterrupted, Report, chunked_map, open_executor, waiting_for
 from rltab.study import (
     CI_METHOD,
     CURVES,
@@ -192,14 +192,6 @@ def run_sweep(
     return run_dir
 
 
-def _waiting(running: int) -> None:
-    print(
-        f"\nInterrupted: waiting for the {running} running point(s) to finish (Ctrl-C again to stop them).",
-        file=sys.stderr,
-        flush=True,
-    )
-
-
 def _abandoning(running: int) -> None:
     print(
         f"\nInterrupted again: stopping the {running} running point(s); they are not kept.", file=sys.stderr, flush=True
@@ -208,7 +200,7 @@ def _abandoning(running: int) -> None:
 
 def _finished_points(stop: MapInterrupted, total: int) -> list[PointResult]:
     """The points an interrupted sweep finished, saying what it waits for and what it keeps."""
-    results = stop.finish(_waiting, _abandoning)
+    results = stop.finish(waiting_for("point"), _abandoning)
     for error in stop.failed:
         print(f"rltab: warning: a point failed while the sweep stopped: {error}", file=sys.stderr)
     if results:

@@ -219,10 +219,8 @@ def run_train(
             print("\nInterrupted: saving what was learned so far.", file=sys.stderr, flush=True)
         except StopTraining as exc:  # the run so far is saved, then the command exits 2 with the message
             stopped = exc
-        except RltabError:  # bad input or a run that cannot be saved: one line, as before training
-            raise
         except Exception as exc:  # the env (or a callback) raised: the run so far is saved, then the error goes on
-            if _is_storage_error(exc):
+            if _reported_apart(exc):
                 raise
             failed = exc
         train_seconds = time.perf_counter() - started - (evaluation.seconds if evaluation else 0.0)
@@ -239,10 +237,8 @@ def run_train(
         except EnvContractError as exc:  # the env broke its contract when evaluated: the run is saved without it
             stopped = stopped or exc
             summary = {**_facts(config, algorithm), "final_evaluation": f"not run: {exc}"}
-        except RltabError:
-            raise
         except Exception as exc:  # the env raised while evaluated: the run is saved without it, then the error goes on
-            if _is_storage_error(exc):
+            if _reported_apart(exc):
                 raise
             failed = exc
             summary = {**_facts(config, algorithm), "final_evaluation": f"not run: {_error_line(exc)}"}
@@ -296,10 +292,10 @@ def run_train(
     return interrupted
 
 
-def _is_storage_error(exc: Exception) -> bool:
-    """A full disk or a read-only one (SB3's CSV log writes during training): reported as a run that cannot be
-    saved, not as a failure of the env."""
-    return isinstance(exc, OSError) and exc.errno in STORAGE_ERRNOS
+def _reported_apart(exc: Exception) -> bool:
+    """rltab's own one-line errors (a bad value, a run that cannot be saved) and a full or read-only disk (SB3's CSV
+    log writes during training): not a failure of the env."""
+    return isinstance(exc, RltabError) or (isinstance(exc, OSError) and exc.errno in STORAGE_ERRNOS)
 
 
 def _error_line(exc: BaseException) -> str:

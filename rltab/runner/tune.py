@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -18,7 +17,7 @@ from rltab import signals
 from rltab.config import Config, load_config
 from rltab.errors import ConfigError, RltabError, install_hint
 from rltab.rundir import create_run_dir, write_config, write_summary, write_yaml
-from rltab.scaleout import abandon, open_executor
+from rltab.scaleout import abandon, open_executor, waiting_for
 from rltab.tuning import (
     FAIL_REASON,
     WORKER,
@@ -186,7 +185,9 @@ def run_tune(
         elif tune.pruner != "none":
             print("No pruning: it needs a train.episodes budget that is not itself tuned")
         signals.pause_for_test("trials")
-        progress = optimise(study, config, seeds, metric, executor, trials, config_path, _print_trial, _stopping)
+        progress = optimise(
+            study, config, seeds, metric, executor, trials, config_path, _print_trial, waiting_for("trial")
+        )
         if not progress.interrupted:  # the config as given, for comparison: one more full-budget run
             future = executor.submit(score, config, seeds, executor.threads, metric, config_path)
             try:
@@ -201,15 +202,6 @@ def run_tune(
         executor.close()
     _write_outputs(run_dir, study, config, config_path, metric, seeds, url, progress, default)
     return progress.interrupted
-
-
-def _stopping(running: int) -> None:
-    if running:
-        print(
-            f"\nInterrupted: waiting for the {running} running trial(s) to finish (Ctrl-C again to stop them).",
-            file=sys.stderr,
-            flush=True,
-        )
 
 
 def _params_text(params: dict[str, Any]) -> str:
