@@ -572,26 +572,39 @@ class _Woken(Exception):
     pass
 
 
+def _waiting_in(code: object, thread_id: int) -> bool:
+    frame = sys._current_frames().get(thread_id)
+    while frame is not None and frame.f_code is not code:
+        frame = frame.f_back
+    return frame is not None
+
+
 def test_a_wait_on_jobs_handles_a_signal_that_another_thread_caught():
     """The kernel may hand a process's signal to any thread; Python runs the handler once the main thread runs
-    Python code. A sweep waiting on long points without waking up would not see a Ctrl-C until one finished."""
+    Python code. A sweep waiting on long points without waking up would not see a Ctrl-C until one finished.
+    The job signals its own thread once the main thread is inside the wait, so the test does not race it."""
 
     def handler(signum: int, frame: object) -> None:
         raise _Woken
+
+    def job() -> None:
+        while not _waiting_in(signals.wait.__code__, threading.main_thread().ident):
+            time.sleep(0.01)
+        signal.pthread_kill(threading.get_ident(), signal.SIGUSR1)  # caught here, handled by the main thread
+        release.wait(30)
 
     previous = signal.signal(signal.SIGUSR1, handler)
     release = threading.Event()
     try:
         with ThreadPoolExecutor(1) as pool:
-            worker = pool.submit(threading.get_ident).result()
-            job = pool.submit(release.wait, 120)
-            signal.pthread_kill(worker, signal.SIGUSR1)  # caught on the worker thread, handled by the main one
+            running = pool.submit(job)
             started = time.monotonic()
             with pytest.raises(_Woken):
-                signals.wait([job], timeout=120)
-            assert not job.done() and time.monotonic() - started < 60  # seen while the job runs, not after it
+                signals.wait([running], timeout=30)
+            assert not running.done() and time.monotonic() - started < 20  # seen while the job runs, not after it
             release.set()
     finally:
+        release.set()
         signal.signal(signal.SIGUSR1, previous)
 
 
