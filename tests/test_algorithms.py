@@ -27,9 +27,7 @@ from rltab import SARSA, DoubleQLearning, ExpectedSARSA, QLearning, TabularPolic
 from rltab.errors import RltabError
 from rltab.planning import evaluate_policy_exact, value_iteration
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:Training and eval env are not of the same type", "ignore:Evaluation environment is not wrapped"
-)
+pytestmark = pytest.mark.filterwarnings("ignore:Evaluation environment is not wrapped")
 
 ALGOS = [QLearning, SARSA, DoubleQLearning, ExpectedSARSA]
 ENGINES = ["python", "compiled"]
@@ -146,6 +144,7 @@ def test_stop_training_on_max_episodes_and_callback_false(cls):
 
 
 @pytest.mark.parametrize("cls", ALGOS)
+@pytest.mark.filterwarnings("error:Training and eval env are not of the same type")  # TabularVecEnv is a DummyVecEnv
 def test_eval_and_checkpoint_callbacks(cls, tmp_path):
     model = cls("TabularPolicy", frozenlake(), seed=0)
     evaluation = EvalCallback(

@@ -20,7 +20,6 @@ def python_api_block() -> str:
 
 
 @pytest.mark.slow
-@pytest.mark.filterwarnings("ignore:Training and eval env are not of the same type")  # its comment says so
 @pytest.mark.filterwarnings("ignore::tqdm.TqdmExperimentalWarning")  # SB3 silences it; pytest's filters do not
 def test_the_python_api_block_runs_as_printed(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # it saves q.zip and run.rrd where it runs, and reads configs/

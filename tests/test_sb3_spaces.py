@@ -23,9 +23,7 @@ from rltab.errors import RltabError
 from rltab.evaluation import sample_policy
 from rltab.spaces import GrowingIndex, RadixIndex
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:Training and eval env are not of the same type", "ignore:Evaluation environment is not wrapped"
-)
+pytestmark = pytest.mark.filterwarnings("ignore:Evaluation environment is not wrapped")
 
 ENVS = {
     "blackjack": (lambda: gym.make("Blackjack-v1", sab=True), RadixIndex),
@@ -92,6 +90,7 @@ def test_stop_on_max_episodes_and_callback_false(kind):
     assert model.num_timesteps == 123
 
 
+@pytest.mark.filterwarnings("error:Training and eval env are not of the same type")  # indexed ones too
 def test_eval_checkpoint_save_load_and_continue(kind, tmp_path):
     model = QLearning("TabularPolicy", make(kind), seed=3, learning_rate=0.2)
     evaluation = EvalCallback(make(kind), n_eval_episodes=5, eval_freq=500, log_path=str(tmp_path / "eval"))

@@ -1,7 +1,9 @@
 """TabularVecEnv: a lean SB3 ``VecEnv`` for envs with integer states, tracking episode statistics itself.
 
-SB3's ``DummyVecEnv`` + ``Monitor`` cost more than a tabular env's own ``step``; this steps the same gymnasium
-envs with preallocated buffers and adds the ``info["episode"]`` records that ``Monitor``/``VecMonitor`` give.
+SB3's ``DummyVecEnv`` + ``Monitor`` cost more than a tabular env's own ``step``; this ``DummyVecEnv`` steps the same
+gymnasium envs with preallocated buffers and adds the ``info["episode"]`` records that ``Monitor``/``VecMonitor``
+give. Being a ``DummyVecEnv`` (whose attribute, method and render calls it inherits), it passes SB3's checks that
+the training and evaluation envs are of one type.
 It keeps its own seeds and options for the next reset rather than SB3's private ones. Given a ``StateIndex``
 (``rltab.spaces``), it turns any observation (a tuple, a dict, an image) into its row, and its observation space
 is ``Discrete(rows)``: the learners see integer states whatever the env gives.
@@ -15,14 +17,15 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvStepReturn
 
 from rltab.engine.core import env_seeds
 from rltab.model import BOOKKEEPING_WRAPPERS
 from rltab.spaces import StateIndex
 
 
-class TabularVecEnv(VecEnv):
+class TabularVecEnv(DummyVecEnv):
     """Steps ``n`` gymnasium envs in turn; auto-resets like ``DummyVecEnv`` (``terminal_observation`` in info)."""
 
     def __init__(
@@ -32,8 +35,8 @@ class TabularVecEnv(VecEnv):
         first = self.envs[0]
         self.index = index  # observations -> rows; None: the env's states are already rows 0..n-1
         space = first.observation_space if index is None else gym.spaces.Discrete(index.n_states)
-        super().__init__(len(self.envs), space, first.action_space)
-        self.render_mode = first.render_mode
+        VecEnv.__init__(self, len(self.envs), space, first.action_space)  # not DummyVecEnv's: its own buffers
+        self.metadata = first.metadata
         self._actions: list[int] = [0] * self.num_envs
         self._obs = np.zeros(self.num_envs, dtype=np.int64)
         self._returns = [0.0] * self.num_envs
@@ -120,28 +123,3 @@ class TabularVecEnv(VecEnv):
             infos[i] = info
             obs[i] = state
         return obs.copy(), np.array(rewards, dtype=np.float64), np.array(dones), infos
-
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
-    def _targets(self, indices: VecEnvIndices) -> list[gym.Env]:
-        return [self.envs[i] for i in self._get_indices(indices)]
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        return [env.get_wrapper_attr(attr_name) for env in self._targets(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        for env in self._targets(indices):
-            setattr(env, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
-        return [env.get_wrapper_attr(method_name)(*method_args, **method_kwargs) for env in self._targets(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
-        from stable_baselines3.common import env_util
-
-        return [env_util.is_wrapped(env, wrapper_class) for env in self._targets(indices)]
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        return [env.render() for env in self.envs]
