@@ -474,6 +474,8 @@ def test_bad_constructor_arguments_are_refused(kwargs, message):
 def test_an_algorithm_needs_an_env_unless_it_is_loaded(tmp_path):
     with pytest.raises(ValueError, match=r"^QLearning needs an env: .* \(a saved model: QLearning.load\)$"):
         QLearning("TabularPolicy", None)
+    with pytest.raises(TypeError, match=r"^QLearning's first argument is the policy, then the env: QLearning\("):
+        QLearning(frozenlake())  # SB3's order: the policy first
     QLearning("TabularPolicy", frozenlake()).save(tmp_path / "m.zip")
     assert QLearning.load(tmp_path / "m.zip").q_tables.shape == (1, 16, 4)  # without an env
 

@@ -159,14 +159,17 @@ class TabularAlgorithm(BaseAlgorithm):
         device: str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
+        name = type(self).__name__
+        if isinstance(policy, gym.Env | VecEnv):
+            usage = f'{name}("TabularPolicy", env)'
+            raise TypeError(f"{name}'s first argument is the policy, then the env: {usage}")
         if env is None and _init_setup_model:  # SB3's load makes the model without one, then sets its spaces
-            name = type(self).__name__
             raise ValueError(f"{name} needs an env: a gymnasium env, its id or a VecEnv (a saved model: {name}.load)")
         if isinstance(env, str):
             env = gym.make(env)
         env = self._indexed(env, max_states)
         if env is not None:
-            check_tabular(env, type(self).__name__)
+            check_tabular(env, name)
         if engine not in ("auto", "python", "compiled"):
             raise ValueError(f"engine must be 'auto', 'python' or 'compiled', got {engine!r}")
         if exploration_fraction is not None:
