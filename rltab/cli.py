@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     def common(
-        sub: argparse.ArgumentParser, records: bool = True, example: str = "frozenlake.yaml", kind: str = ""
+        sub: argparse.ArgumentParser, live: bool = True, example: str = "frozenlake.yaml", kind: str = ""
     ) -> None:
         sub.add_argument("config", metavar="CONFIG", help=f"YAML experiment config, e.g. configs/{example}")
         sub.add_argument(
@@ -78,8 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
         )
         default = f"runs/<config>-{kind}<time>"
         sub.add_argument("--out", metavar="DIR", help=f"run directory (must not exist); default {default}")
-        if records:
-            sub.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
+        sub.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
+        if live:
             sub.add_argument("--spawn", action="store_true", help="also stream live to a Rerun viewer")
 
     train = commands.add_parser("train", help="train a tabular agent and compare it with the exact optimum")
@@ -93,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = commands.add_parser(
         "sweep", help="train a grid of configs, each over many seeds, judge them exactly, tabulate and plot"
     )
-    common(sweep, records=False, example="cliffwalking_study.yaml", kind="sweep-")
+    common(sweep, live=False, example="cliffwalking_study.yaml", kind="sweep-")
     sweep.add_argument(
         "--grid",
         dest="grid",
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["exact_success", "exact_return", "train_return", "train_return_last100"],
         help="the metric that sorts the table and makes study.png (default sweep.metric, else exact success)",
     )
-    sweep.add_argument("--no-plots", action="store_true", help="write no PNGs and no recording.rrd")
+    sweep.add_argument("--no-plots", action="store_true", help="write no PNGs (and no recording.rrd)")
     ray_help = "run on Ray: a local instance, or the cluster at ADDRESS (e.g. auto, HOST:6379); needs rltab[ray]"
     sweep.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help=ray_help)
 
@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     tune = commands.add_parser("tune", help="search the config's tune: space with Optuna, judging trials exactly")
-    common(tune, records=False, example="frozenlake8x8_tune.yaml", kind="tune-")
+    common(tune, live=False, example="frozenlake8x8_tune.yaml", kind="tune-")
     tune.add_argument("--trials", type=int, default=20, metavar="N", help="trials to run here (default 20)")
     tune.add_argument("--storage", metavar="URL", help="Optuna storage URL (default: SQLite in the run directory)")
     tune.add_argument("--study-name", metavar="NAME", help="study to create or resume (default: the config's stem)")
@@ -338,6 +338,7 @@ def _run(args: argparse.Namespace) -> int:
                 args.grid,
                 args.metric,
                 plots=not args.no_plots,
+                rerun=not args.no_rerun,
                 ray=args.ray,
             )
         elif args.command == "plot":
@@ -349,7 +350,7 @@ def _run(args: argparse.Namespace) -> int:
 
             interrupted = run_tune(
                 args.config, args.overrides, args.trials, args.storage, args.study_name, args.jobs, args.seeds,
-                args.out, args.ray,
+                args.out, args.ray, rerun=not args.no_rerun,
             )  # fmt: skip
             return signals.exit_status() if interrupted else 0
         elif args.command == "view":

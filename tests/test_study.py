@@ -352,6 +352,17 @@ def test_a_grid_of_one_numeric_key_is_plotted_as_one_line(tmp_path):
     assert (out / "curves.png").exists() and (out / "recording.rrd").exists()
 
 
+@pytest.mark.parametrize("args", [["--no-rerun"], ["--set", "logging.rerun=false"]], ids=["flag", "config"])
+def test_a_sweep_without_rerun_writes_its_plots_but_no_recording(tmp_path, capsys, args):
+    out = tmp_path / "run"
+    argv = ["sweep", FROZEN, "--set", SMALL[0], "--seeds", "2", "--grid", "algo.learning_rate=0.1,0.5"]
+    assert main([*argv, "--out", str(out), *args]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "config.yaml", "curves.csv", "curves.png", "results.csv", "study.png", "summary.json"
+    ]  # fmt: skip
+    assert "\nPlots written in " in capsys.readouterr().out
+
+
 def test_intervals_are_clipped_to_what_the_metric_can_be():
     seeds = np.array([[0.0, 0.9], [0.05, 1.0], [0.1, 1.0]])  # three seeds at two checkpoints
     half = stats.t.ppf(0.975, 2) * seeds.std(axis=0, ddof=1) / np.sqrt(3)

@@ -152,8 +152,10 @@ def test_same_storage_and_study_name_resume_the_study(tmp_path, capsys):
     config = str(write(tmp_path))
     common = ["--storage", storage, "--seeds", "2", "--set", "tune.pruner=none"]
     assert tune(config, "--trials", "3", "--out", str(tmp_path / "a"), *common) == 0
-    assert tune(config, "--trials", "2", "--out", str(tmp_path / "b"), *common) == 0
+    assert tune(config, "--trials", "2", "--out", str(tmp_path / "b"), "--no-rerun", *common) == 0
     assert "resumed: 3 trials so far" in capsys.readouterr().out
+    assert (tmp_path / "a" / "recording.rrd").is_file() and not (tmp_path / "b" / "recording.rrd").exists()
+    assert (tmp_path / "b" / "optimization_history.png").is_file()  # --no-rerun keeps the plots
     table = trials_csv(tmp_path / "b")
     assert [int(r["number"]) for r in table] == list(range(5))
     assert trials_csv(tmp_path / "a") == table[:3]  # the first run's trials, unchanged

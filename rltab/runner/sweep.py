@@ -123,10 +123,12 @@ def run_sweep(
     map_fn: MapFn | None = None,
     plots: bool = True,
     ray: str | None = None,
+    rerun: bool = True,
 ) -> Path:
     """The whole ``sweep`` command; returns the run directory. ``map_fn`` runs the points (see ``run_jobs``);
     ``ray`` runs them as Ray tasks instead (``""``: Ray's default instance, else a cluster's address), with the
-    same results."""
+    same results. ``plots`` False writes no pictures at all; ``rerun`` False (or ``logging.rerun: false``) only
+    no recording."""
     if workers is not None and workers < 1:
         raise ConfigError("--workers", "", f"got {workers}; allowed: an integer >= 1")
     resolved, grid, jobs, primary = plan(config_path, overrides, grid_options or [], seeds, metric)
@@ -175,10 +177,11 @@ def run_sweep(
         )
         if plots:
             started = time.perf_counter()
+            record = rerun and resolved["logging"]["rerun"]
             with saving(run_dir):
-                write_pictures(run_dir, resolved, summary)
+                write_pictures(run_dir, resolved, summary, record)
             summary["plot_seconds"] = time.perf_counter() - started
-            print(f"Plots and recording written in {summary['plot_seconds']:.2f} s")
+            print(f"{'Plots and recording' if record else 'Plots'} written in {summary['plot_seconds']:.2f} s")
         write_summary(run_dir, summary, "interrupted" if interrupted else "complete")
     except SaveError:  # the run stays, marked incomplete, as a train or solve run that could not be saved
         raise
@@ -238,8 +241,8 @@ def _joined(results: list[PointResult]) -> PointResult:
     )
 
 
-def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any]) -> None:
-    """study.png, curves.png and recording.rrd, from the sweep's summary."""
+def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any], record: bool = True) -> None:
+    """study.png, curves.png and (``record``) recording.rrd, from the sweep's summary."""
     from rltab import plots
     from rltab.study_recording import record_study
 
@@ -253,8 +256,9 @@ def write_pictures(run_dir: Path, config: dict[str, Any], summary: dict[str, Any
     plots.curves_figure(
         series, curve, run_dir / "curves.png", f"{title}: mean over {n_seeds} seeds, 95% interval", ", ".join(grid)
     )
-    record_study(recording_path(run_dir), config, summary, [line.color for line in series])
-    check_recording(run_dir)
+    if record:
+        record_study(recording_path(run_dir), config, summary, [line.color for line in series])
+        check_recording(run_dir)
 
 
 def _stats(samples: np.ndarray, bounds: tuple[float, float]) -> dict[str, Any]:

@@ -125,8 +125,10 @@ def run_tune(
     n_seeds: int,
     out: str | None,
     ray: str | None,
+    rerun: bool = True,
 ) -> bool:
-    """The whole ``tune`` command; returns whether it was interrupted."""
+    """The whole ``tune`` command; returns whether it was interrupted. ``rerun`` False (or ``logging.rerun:
+    false``): no recording.rrd."""
     for flag, value in (("--trials", trials), ("--jobs", jobs), ("--seeds", n_seeds)):
         if value < 1:
             raise ConfigError(flag, "", f"got {value}; allowed: an integer >= 1")
@@ -200,7 +202,8 @@ def run_tune(
         progress = Progress(interrupted=True)
     finally:
         executor.close()
-    _write_outputs(run_dir, study, config, config_path, metric, seeds, url, progress, default)
+    record = rerun and config.logging.rerun
+    _write_outputs(run_dir, study, config, config_path, metric, seeds, url, progress, default, record)
     return progress.interrupted
 
 
@@ -231,8 +234,10 @@ def _write_outputs(
     url: str,
     progress: Progress,
     default: float | None,
+    record: bool,
 ) -> None:
-    """trials.csv, summary.json, best.yaml, the plots and the recording, for the whole study; the best printed."""
+    """trials.csv, summary.json, best.yaml, the plots and (``record``) the recording, for the whole study; the
+    best printed."""
     from optuna.trial import TrialState
 
     trials = study.get_trials(deepcopy=False)
@@ -281,7 +286,8 @@ def _write_outputs(
         data["name"] = f"{config.name}, tuned (trial {best.number})"
         write_yaml(run_dir / "best.yaml", data)
     plots = _plot(study, run_dir)
-    _record(run_dir / "recording.rrd", study.study_name, trials, keys)
+    if record:
+        _record(run_dir / "recording.rrd", study.study_name, trials, keys)
     write_summary(run_dir, summary, "interrupted" if progress.interrupted else "complete")  # last: the run is whole
     what = "exact success" if metric == "success" else "exact return"
     share = summary["optuna_share"]
