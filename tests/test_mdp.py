@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -165,6 +166,11 @@ def test_bad_files_are_one_line(tmp_path):
             f"mdp.yaml: env.kwargs: rltab/MDP-v0 rejected its arguments: file '{tmp_path}"
         )
         assert message in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(ConfigError) as info:  # a config run from elsewhere: say where the path was looked for
+        make_model(EnvConfig(id="rltab/MDP-v0", kwargs={"file": "configs/nope.npz"}), "mdp.yaml")
+    assert str(info.value).endswith(
+        f"file 'configs/nope.npz': no such file (a relative path is read from the current directory, {Path.cwd()})"
+    )
     with pytest.raises(ConfigError, match="give either file or the arrays P and R, not both"):
         make_model(EnvConfig(id="rltab/MDP-v0", kwargs={"file": "x.npz", "P": [[[1]]], "R": [0]}), "mdp.yaml")
     np.savez(tmp_path / "goal.npz", P=np.ones((1, 1, 1)), R=np.zeros(1), terminal=[0], goal=[0])

@@ -148,7 +148,8 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
     except FileNotFoundError:
-        raise ValueError(f"file {str(path)!r}: no such file") from None
+        where = "" if path.is_absolute() else f" (a relative path is read from the current directory, {Path.cwd()})"
+        raise ValueError(f"file {str(path)!r}: no such file{where}") from None
     except (OSError, ValueError) as exc:
         raise ValueError(f"file {str(path)!r}: not a readable .npz archive ({exc})") from None
     unknown = sorted(set(arrays) - set(ARRAY_KEYS))
