@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rltab.errors import RltabError
 from rltab.model import TabularModel
 
 SweepCallback = Callable[[int, np.ndarray, float], None]
@@ -95,15 +96,19 @@ def value_iteration(
     max_iterations: int = 100_000,
     on_sweep: SweepCallback | None = None,
 ) -> Solution:
-    """Synchronous value iteration; stops after the first sweep whose largest change is below ``threshold``."""
+    """Synchronous value iteration; stops after the first sweep whose largest change is below ``threshold``.
+    Values that pass float64's range (rewards near it) are an ``RltabError``, not sweeps of NaN."""
     values = np.zeros(model.n_states)
     reward, continuing = model.expected_reward, model.continuing
     shape = (model.n_states, model.n_actions)
     deltas = []
     converged = False
     for sweep in range(1, max_iterations + 1):
-        new_values = best_values(reward + gamma * (continuing @ values).reshape(shape), model.mask)
-        delta = float(np.max(np.abs(new_values - values)))
+        with np.errstate(over="ignore", invalid="ignore"):  # checked below, once, with a message that says why
+            new_values = best_values(reward + gamma * (continuing @ values).reshape(shape), model.mask)
+            delta = float(np.max(np.abs(new_values - values)))
+        if not np.isfinite(delta):
+            raise _overflow("value iteration", f"sweep {sweep}", model, gamma)
         values = new_values
         deltas.append(delta)
         if on_sweep is not None:
@@ -113,6 +118,14 @@ def value_iteration(
             break
     q_values = q_from_values(model, values, gamma)
     return Solution(values, q_values, greedy(q_values, model.mask), len(deltas), converged, np.asarray(deltas))
+
+
+def _overflow(method: str, where: str, model: TabularModel, gamma: float) -> RltabError:
+    largest = float(np.max(np.abs(model.expected_reward)))
+    return RltabError(
+        f"{method} diverged at {where}: the values passed float64's range (expected rewards up to {largest:.3g} "
+        f"in size, gamma {gamma:g}); scale the rewards down"
+    )
 
 
 def evaluate_stationary(model: TabularModel, policy: np.ndarray, gamma: float) -> np.ndarray:
@@ -138,7 +151,10 @@ def policy_iteration(
     changes = []
     converged = False
     for iteration in range(1, max_iterations + 1):
-        values = evaluate_stationary(model, policy, gamma)
+        with np.errstate(over="ignore", invalid="ignore"):
+            values = evaluate_stationary(model, policy, gamma)
+        if not np.isfinite(values).all():
+            raise _overflow("policy iteration", f"iteration {iteration}", model, gamma)
         q_values = q_from_values(model, values, gamma)
         best = greedy(q_values, model.mask)
         current = q_values[np.arange(model.n_states), policy]

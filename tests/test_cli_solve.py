@@ -461,6 +461,29 @@ def test_out_pointing_at_a_non_empty_directory_is_refused_and_left_alone(tmp_pat
     assert not (tmp_path / "runs").exists()
 
 
+OVERFLOWING = """\
+name: rewards at float64's edge
+env:
+  id: rltab/MDP-v0
+  kwargs: {P: [[[0.5, 0.5], [0, 1]]], R: [1.0e+308, 0], terminal: [1]}
+solve: {gamma: 1.0}
+train: {episodes: 10}
+"""
+
+
+@pytest.mark.parametrize("command", ["solve", "train"])
+def test_values_past_float64s_range_are_one_line_and_no_run_dir(tmp_path, command):
+    """They used to run max_iterations sweeps of NaN behind numpy's warnings, and print a value function of NaN."""
+    (tmp_path / "edge.yaml").write_text(OVERFLOWING, encoding="utf-8")
+    result = run_here(command, "edge.yaml", "--out", "run", cwd=tmp_path)  # with its recording: closed, removed
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr == (
+        "rltab: error: value iteration diverged at sweep 4: the values passed float64's range (expected rewards up "
+        "to 1e+308 in size, gamma 1); scale the rewards down\n"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["edge.yaml"]
+
+
 def test_out_may_be_an_existing_empty_directory(tmp_path, capsys):
     out = tmp_path / "empty"
     out.mkdir()

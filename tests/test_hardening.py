@@ -887,8 +887,8 @@ def test_non_finite_results_are_written_as_strict_json(tmp_path):
     config = tmp_path / "huge.yaml"
     config.write_text(
         "env: {id: rltab/GridWorld-v0, kwargs: {layout: ['S.G'], rewards: {G: 1.0e308, '.': 1.0e308}},"
-        " max_episode_steps: 20}\nalgo: {gamma: 0.5}\n"
-    )
+        " max_episode_steps: 20}\nalgo: {gamma: 0.01}\n"
+    )  # the discounted values stay finite (about 1.01e308); 20 steps of 1e308 undiscounted do not
     result = run_here("solve", str(config), "--out", str(tmp_path / "run"), "--no-rerun")
     assert result.returncode == 0, result.stderr
     text = (tmp_path / "run" / "summary.json").read_text()

@@ -442,3 +442,21 @@ def test_batched_exact_evaluation_and_reachability_agree_with_the_single_version
     reached = planning.reachable(model, left)
     assert reached[0] and reached[4] and not reached[15]
     assert not reached[5]  # a hole is entered by a last transition, never acted in
+
+
+@pytest.mark.parametrize(
+    ("solve", "gamma", "where"),
+    [
+        (value_iteration, 1.0, "value iteration diverged at sweep 4"),
+        (policy_iteration, 0.9, "policy iteration diverged at iteration 1"),
+    ],
+)
+def test_values_past_float64s_range_are_refused_not_nan(solve, gamma, where):
+    from rltab.envs import TabularMDP
+    from rltab.errors import RltabError
+
+    # state 0 pays 1e308 and stays with probability 1/2: V(0) = 2e308 at gamma 1, 1.8e308 at gamma 0.9
+    model = from_env(TabularMDP(np.array([[[0.5, 0.5], [0.0, 1.0]]]), np.array([1e308, 0.0]), terminal=[1]))
+    with pytest.raises(RltabError, match=rf"^{where}: the values passed float64's range .* gamma {gamma:g}\)"):
+        solve(model, gamma)
+    assert np.isfinite(value_iteration(model, 0.5).values).all()  # 1.33e308: near the edge, and fine

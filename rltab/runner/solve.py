@@ -11,6 +11,7 @@ import numpy as np
 from rltab import display, planning, startup
 from rltab.config import Config, load_config
 from rltab.envs.factory import make_model
+from rltab.errors import SaveError
 from rltab.model import TabularModel
 from rltab.rundir import (
     create_run_dir,
@@ -137,13 +138,15 @@ def run_solve(
                 recorder.log_solution(solution, summary)
                 finish_recording(recorder, run_dir)
             write_summary(run_dir, summary)
-    except KeyboardInterrupt:  # interrupted before the result: there is nothing worth keeping
+    except SaveError:  # the run stays, marked incomplete
+        raise
+    except OSError as exc:
+        raise save_error(run_dir, exc) from None
+    except BaseException:  # interrupted or refused (a planner that diverged) before the result: nothing to keep
         if recorder is not None:
             recorder.close()
         remove_run_dir(run_dir)
         raise
-    except OSError as exc:
-        raise save_error(run_dir, exc) from None
     finally:
         if recorder is not None:
             recorder.close()
