@@ -157,6 +157,9 @@ def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp
         (lambda d: d.update(use_sde=True), "use_sde"),
         (lambda d: d.update(chunk_episodes=0), "chunk_episodes"),
         (lambda d: d.pop("policy_class"), "'policy_class' is missing"),
+        (lambda d: d.update(mask_rows=[[16, 0]]), "mask_rows is not a list of [state, allowed actions...]"),
+        (lambda d: d.update(mask_rows=[[0, 4]]), "mask_rows is not a list of [state, allowed actions...]"),
+        (lambda d: d.update(reported_masks="all"), "reported_masks is not a list of [state, allowed actions...]"),
         (lambda d: (d.clear(), d.update(algorithm=[1, 2])), "not a model saved by rltab"),
     ],
 )

@@ -276,6 +276,33 @@ def test_masks_an_env_reports_train_the_python_engine_and_are_saved(tmp_path):
     assert unmasked.allowed_actions() is None and unmasked.q_tables[0, 1:4, 2].min() < -10
 
 
+def test_a_model_loaded_without_an_env_acts_on_its_saved_mask_and_never_makes_the_env(tmp_path, monkeypatch):
+    """An SB3 model predicts from its file alone: the mask comes from the file, not from a rebuilt env (whose id
+    another process may not have registered)."""
+    model = QLearning("TabularPolicy", gym.make("Taxi-v4"), action_mask="info", seed=0)
+    model.learn(2000)
+    model.save(tmp_path / "taxi.zip")
+    mask = from_env(gym.make("Taxi-v4"), action_mask="info").mask
+    monkeypatch.setattr(gym, "make", lambda *args, **kwargs: pytest.fail("predict made the env"))
+    for loaded in (QLearning.load(tmp_path / "taxi.zip"), load_model(tmp_path / "taxi.zip")):
+        assert np.array_equal(loaded.allowed_actions(), mask)
+        greedy = loaded.predict(np.arange(500), deterministic=True)[0]
+        assert mask[np.arange(500), greedy].all() and np.array_equal(greedy, model.greedy_policy())
+        sampled = loaded.predict(np.repeat(np.arange(500), 4), deterministic=False)[0]
+        assert mask[np.repeat(np.arange(500), 4), sampled].all()
+
+
+def test_a_model_of_an_env_id_this_process_never_registered_still_predicts(tmp_path):
+    gym.register("rltab-test/Lake-v0", entry_point="gymnasium.envs.toy_text.frozen_lake:FrozenLakeEnv")
+    try:
+        model = QLearning("TabularPolicy", gym.make("rltab-test/Lake-v0"), seed=0).learn(3000)
+        model.save(tmp_path / "lake.zip")
+    finally:
+        del gym.registry["rltab-test/Lake-v0"]
+    loaded = QLearning.load(tmp_path / "lake.zip")
+    assert loaded.predict(np.arange(16), deterministic=True)[0].tolist() == model.greedy_policy().tolist()
+
+
 # ----------------------------------------------------------------------------------------------- no action
 def test_only_states_episodes_end_in_may_allow_no_action():
     P = np.array([[[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]] * 2)

@@ -208,6 +208,8 @@ class TabularAlgorithm(BaseAlgorithm):
         self.action_mask = action_mask
         self.reported_masks: list[list[int]] | None = None  # the masks of ``info["action_mask"]`` as saved
         self._reported_mask: np.ndarray | None = None
+        self.mask_rows: list[list[int]] | None = None  # the mask acting used, as saved: predict needs no env
+        self._saved_mask: np.ndarray | None = None
         self.state_index: StateIndex | None = getattr(self.env, "index", None) if self.env is not None else None
         self.index_state: dict[str, Any] | None = None  # the index as saved (``save``)
         self.engine_used: str | None = None
@@ -288,10 +290,9 @@ class TabularAlgorithm(BaseAlgorithm):
         if getattr(self, "state_index", None) is not None and isinstance(self.env, TabularVecEnv):
             self.env.index = self.state_index  # after load: the env grows the index the table was saved with
         if self.action_mask == "info":
-            self._reported_mask = np.ones(self.q_tables.shape[1:], dtype=bool)
-            for row, *allowed in self.reported_masks or ():  # after load: [row, allowed actions...] per entry
-                self._reported_mask[row] = False
-                self._reported_mask[row, allowed] = True
+            self._reported_mask = _mask_of(self.reported_masks or [], self.q_tables.shape[1:])
+        if self.mask_rows is not None:
+            self._saved_mask = _mask_of(self.mask_rows, self.q_tables.shape[1:])
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """Seed SB3's generators, the env and rltab's own generator (behaviour policy and simulation)."""
@@ -308,17 +309,19 @@ class TabularAlgorithm(BaseAlgorithm):
         # The running episodes belong to the env they ran in, which is not saved.
         # The state index is saved as plain JSON (``index_state``), never pickled.
         transient = [
-            "_tabular_model", "_env_state", "_env_state_engine", "_open_step", "episode_history", "_reported_mask"
+            "_tabular_model", "_env_state", "_env_state_engine", "_open_step", "episode_history", "_reported_mask",
+            "_saved_mask",
         ]  # fmt: skip
         return [*super()._excluded_save_params(), *transient, "state_index"]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         """SB3's ``save``, with the state index as plain data that ``load`` rebuilds."""
         self.index_state = self.state_index.state() if self.state_index is not None else None
-        reported = self._reported_mask
-        if reported is not None:  # plain JSON: each row some action is masked in, with its allowed actions
-            rows = np.flatnonzero(~reported.all(axis=1))
-            self.reported_masks = [[int(row), *np.flatnonzero(reported[row]).tolist()] for row in rows]
+        if self._reported_mask is not None:
+            self.reported_masks = _rows_of(self._reported_mask)
+        if self.action_mask != "none":  # a model loaded without an env acts on it, with no env to rebuild
+            allowed = self.allowed_actions()
+            self.mask_rows = [] if allowed is None else _rows_of(allowed)
         super().save(path, exclude, include)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
@@ -348,6 +351,8 @@ class TabularAlgorithm(BaseAlgorithm):
         without a model, the masks it reported in ``info["action_mask"]`` so far; None: every action."""
         if self.action_mask == "none":
             return None
+        if self.env is None and self._saved_mask is not None:
+            return self._saved_mask
         model = self.tabular_model
         if model is not None:
             return model.mask
@@ -574,3 +579,17 @@ class TabularAlgorithm(BaseAlgorithm):
         self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         self.logger.dump(step=self.num_timesteps)
+
+
+def _rows_of(mask: np.ndarray) -> list[list[int]]:
+    """A mask as plain JSON: [row, allowed actions...] for each row some action is masked in."""
+    return [[int(row), *np.flatnonzero(mask[row]).tolist()] for row in np.flatnonzero(~mask.all(axis=1))]
+
+
+def _mask_of(rows: list[list[int]], shape: tuple[int, ...]) -> np.ndarray:
+    """The (S, A) mask that ``_rows_of`` wrote."""
+    mask = np.ones(shape, dtype=bool)
+    for row, *allowed in rows:
+        mask[row] = False
+        mask[row, allowed] = True
+    return mask

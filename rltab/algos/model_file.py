@@ -175,11 +175,11 @@ def check(path: Path, classes: dict[str, type]) -> tuple[type, dict[str, Any]]:
 
 
 def _check_masks(data: dict[str, Any], n_states: int, n_actions: int) -> None:
-    """``action_mask`` names a mask source, and ``reported_masks`` lists [state, allowed actions...] in the table."""
+    """``action_mask`` names a mask source; ``reported_masks`` and ``mask_rows`` list [state, allowed actions...]
+    within the table."""
     source = data.get("action_mask", "auto")
     if source not in MASK_SOURCES:
         raise RltabError(f"action_mask is {str(source)[:40]!r}, not one of {', '.join(MASK_SOURCES)}")
-    reported = data.get("reported_masks")
 
     def entry(item: Any) -> bool:
         return (
@@ -187,5 +187,7 @@ def _check_masks(data: dict[str, Any], n_states: int, n_actions: int) -> None:
             and 0 <= item[0] < n_states and all(0 <= v < n_actions for v in item[1:])
         )  # fmt: skip
 
-    if reported is not None and (not isinstance(reported, list) or not all(map(entry, reported))):
-        raise RltabError("reported_masks is not a list of [state, allowed actions...] within the table")
+    for field in ("reported_masks", "mask_rows"):
+        rows = data.get(field)
+        if rows is not None and (not isinstance(rows, list) or not all(map(entry, rows))):
+            raise RltabError(f"{field} is not a list of [state, allowed actions...] within the table")
