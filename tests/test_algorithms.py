@@ -532,3 +532,35 @@ def test_ctrl_c_as_a_compiled_chunk_returns_still_counts_that_chunk(monkeypatch)
     assert model.num_timesteps == reference.num_timesteps
     assert model.exploration_rate == reference.exploration_rate
     assert np.array_equal(model.q_tables, reference.q_tables)
+
+
+def test_the_episode_records_of_a_monitor_inside_the_env_are_kept_as_sb3_keeps_them():
+    """SB3 reads ``info["episode"]`` from the Monitor, before any wrapper outside it changes the rewards."""
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    def scaled() -> gym.Env:
+        return gym.wrappers.TransformReward(Monitor(frozenlake()), lambda r: 10 * r)
+
+    ours = QLearning("TabularPolicy", scaled(), engine="python", seed=0).learn(3000)
+    theirs = QLearning("TabularPolicy", DummyVecEnv([scaled]), engine="python", seed=0).learn(3000)
+    for model in (ours, theirs):
+        assert {ep["r"] for ep in model.ep_info_buffer} == {0.0, 1.0}  # the Monitor's returns, not 10×
+    assert np.array_equal(ours.q_tables, theirs.q_tables)  # the learner still sees the scaled rewards
+    assert ours.q_tables.max() > 1.0
+
+
+class _SaysSuccess(gym.Wrapper):
+    """Reports ``info["is_success"]`` at episode ends, as goal-conditioned envs do."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:
+            info = {**info, "is_success": reward > 0}
+        return obs, reward, terminated, truncated, info
+
+
+def test_an_env_that_reports_is_success_counts_each_episode_once():
+    model = QLearning("TabularPolicy", _SaysSuccess(frozenlake()), stats_window_size=10**6, seed=0).learn(3000)
+    assert model.engine_used == "python" and len(model.ep_success_buffer) == model._episode_num
+    assert sum(model.ep_success_buffer) == sum(ep["r"] for ep in model.ep_info_buffer)

@@ -162,7 +162,7 @@ class PythonEngine:
                         episodes += 1
                         episode_return, length, td_mean, success = finish_episode(state, i)
                         history.append(episode_return, length, epsilon, alpha, td_mean)
-                        if goal is not None:
+                        if goal is not None and infos[i].get("is_success") is None:  # else SB3 takes the env's
                             model.ep_success_buffer.append(success)
                         epsilon = core.epsilon_after_episode(exploration, epsilon)
                         obs[i] = next_states[i]

@@ -111,11 +111,12 @@ class TabularVecEnv(DummyVecEnv):
                 info = dict(info)
                 info["TimeLimit.truncated"] = truncated and not terminated
                 info["terminal_observation"] = state
-                info["episode"] = {
-                    "r": self._returns[i],
-                    "l": self._lengths[i],
-                    "t": round(time.time() - self._t_start, 6),
-                }
+                if "episode" not in info:  # a Monitor inside has its own: the returns before outer wrappers
+                    info["episode"] = {
+                        "r": self._returns[i],
+                        "l": self._lengths[i],
+                        "t": round(time.time() - self._t_start, 6),
+                    }
                 self._returns[i], self._lengths[i] = 0.0, 0
                 state, self.reset_infos[i] = self.envs[i].reset()
                 if self.index is not None:
