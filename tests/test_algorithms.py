@@ -564,3 +564,24 @@ def test_an_env_that_reports_is_success_counts_each_episode_once():
     model = QLearning("TabularPolicy", _SaysSuccess(frozenlake()), stats_window_size=10**6, seed=0).learn(3000)
     assert model.engine_used == "python" and len(model.ep_success_buffer) == model._episode_num
     assert sum(model.ep_success_buffer) == sum(ep["r"] for ep in model.ep_info_buffer)
+
+
+def test_a_file_of_another_algorithm_is_refused_by_name(tmp_path):
+    """SARSA.load on a Q-learning file used to train SARSA's target under Q-learning's name; Double Q's two
+    tables against one failed inside torch."""
+    import io
+
+    from stable_baselines3 import DQN
+
+    QLearning("TabularPolicy", frozenlake(), seed=0).save(tmp_path / "q.zip")
+    for cls in (SARSA, DoubleQLearning):
+        expected = f"holds a QLearning model, not a {cls.__name__} one: load it with QLearning.load, or rltab"
+        with pytest.raises(ValueError, match=rf"^{tmp_path / 'q.zip'} {expected}"):
+            cls.load(tmp_path / "q.zip")
+    stream = io.BytesIO((tmp_path / "q.zip").read_bytes())
+    with pytest.raises(ValueError, match=r"^the file holds a QLearning model, not a SARSA one"):
+        SARSA.load(stream)
+    assert QLearning.load(stream).q_tables.shape == (1, 16, 4)  # the stream, read from where it was
+    DQN("MlpPolicy", "CartPole-v1").save(tmp_path / "dqn.zip")
+    with pytest.raises(ValueError, match=r"dqn.zip is not a model saved by rltab \(its data names no algorithm\)$"):
+        QLearning.load(tmp_path / "dqn.zip")

@@ -10,11 +10,14 @@ fully described by its model and every callback is chunk-safe.
 
 from __future__ import annotations
 
+import io
+import json
 import math
 import numbers
 import os
 import sys
 import time
+import zipfile
 from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
@@ -22,7 +25,7 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import HumanOutputFormat, Logger
-from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
@@ -252,7 +255,17 @@ class TabularAlgorithm(BaseAlgorithm):
 
     @classmethod
     def load(cls, path: Any, env: GymEnv | None = None, **kwargs: Any) -> TabularAlgorithm:  # type: ignore[override]
-        """SB3's ``load``; an env with observations to index is indexed by the saved model's ``state_index``."""
+        """SB3's ``load``; an env with observations to index is indexed by the saved model's ``state_index``.
+        A file of another algorithm is a ``ValueError`` (it would train with this class's target under the
+        other's name, or fail on the tables' shape)."""
+        saved = _saved_algorithm(path)
+        if saved is None:
+            raise ValueError(f"{_shown_path(path)} is not a model saved by rltab (its data names no algorithm)")
+        if saved != cls.__name__ and saved is not _UNREADABLE:
+            raise ValueError(
+                f"{_shown_path(path)} holds a {saved} model, not a {cls.__name__} one: load it with {saved}.load, "
+                "or rltab.algos.load_model, which picks the class"
+            )
         if env is not None and needs_index(env.observation_space):
             data, _, _ = load_from_zip_file(path, device=kwargs.get("device", "auto"))
             saved = data.get("index_state")
@@ -593,3 +606,30 @@ def _mask_of(rows: list[list[int]], shape: tuple[int, ...]) -> np.ndarray:
         mask[row] = False
         mask[row, allowed] = True
     return mask
+
+
+_UNREADABLE = object()  # not a zip with a JSON data entry: SB3's load says what is wrong
+
+
+def _saved_algorithm(path: Any) -> Any:
+    """The class name in a model file's ``data`` entry (None where there is none), or ``_UNREADABLE``."""
+    try:
+        file = open_path(path, "r", verbose=0, suffix="zip")
+    except (OSError, ValueError):
+        return _UNREADABLE
+    start = file.tell()
+    try:
+        with zipfile.ZipFile(file) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return _UNREADABLE
+    finally:
+        if isinstance(path, io.IOBase):
+            file.seek(start)  # the caller's stream, for SB3's load to read from the start
+        else:
+            file.close()
+    return data.get("algorithm") if isinstance(data, dict) else None
+
+
+def _shown_path(path: Any) -> str:
+    return str(path) if isinstance(path, str | os.PathLike) else "the file"
