@@ -21,6 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from conftest import run_here
 from rerun.chunk import RrdReader
@@ -135,6 +136,22 @@ def test_every_pickled_field_an_algorithm_saves_is_one_the_safe_loader_knows(tmp
     pickled_fields = {key for key, value in data.items() if isinstance(value, dict) and ":serialized:" in value}
     assert pickled_fields <= model_file.PICKLED | model_file.REBUILT, "teach rltab/algos/model_file.py the new field"
     assert load_model(tmp_path / "m.zip").q_tables.tolist() == model.q_tables.tolist()
+
+
+def test_env_kwargs_holding_numpy_arrays_are_saved_as_plain_data_the_safe_loader_reads(tmp_path):
+    """gymnasium keeps a ``desc`` array as given; SB3 pickled the spec, and load_model refused rltab's own file."""
+    desc = np.asarray(["SFFF", "FHFH", "FFFH", "HFFG"], dtype="c")
+    model = QLearning("TabularPolicy", gym.make("FrozenLake-v1", desc=desc, is_slippery=np.bool_(False)), seed=0)
+    model.learn(total_timesteps=200)
+    model.save(tmp_path / "m.zip")
+    with zipfile.ZipFile(tmp_path / "m.zip") as archive:
+        spec = json.loads(archive.read("data"))["env_spec"]
+    assert spec["kwargs"]["desc"] == [list(row) for row in ("SFFF", "FHFH", "FFFH", "HFFG")]
+    assert spec["kwargs"]["is_slippery"] is False
+    loaded = load_model(tmp_path / "m.zip")
+    rebuilt, trained = loaded.tabular_model, model.tabular_model
+    assert np.array_equal(rebuilt.next_states, trained.next_states) and np.array_equal(rebuilt.probs, trained.probs)
+    assert rebuilt.probs.tolist() == [1.0] * 64  # not slippery, as saved
 
 
 @pytest.mark.parametrize(

@@ -287,7 +287,8 @@ class TabularAlgorithm(BaseAlgorithm):
             return None
         if spec is None:
             return None
-        return {"id": spec.id, "kwargs": dict(spec.kwargs), "max_episode_steps": spec.max_episode_steps}
+        kwargs = {key: _plain(value) for key, value in spec.kwargs.items()}  # JSON, not a pickle load_model refuses
+        return {"id": spec.id, "kwargs": kwargs, "max_episode_steps": spec.max_episode_steps}
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
@@ -633,3 +634,16 @@ def _saved_algorithm(path: Any) -> Any:
 
 def _shown_path(path: Any) -> str:
     return str(path) if isinstance(path, str | os.PathLike) else "the file"
+
+
+def _plain(value: Any) -> Any:
+    """NumPy arrays and numbers in env kwargs (a FrozenLake ``desc``) as the lists, numbers and text JSON holds."""
+    if isinstance(value, np.ndarray | np.generic):
+        return _plain(value.tolist())
+    if isinstance(value, bytes):  # a char array's cells: b"S" is "S" to the env's np.asarray(desc, dtype="c")
+        return value.decode("latin-1")
+    if isinstance(value, list | tuple):
+        return [_plain(item) for item in value]
+    if isinstance(value, dict):
+        return {key: _plain(item) for key, item in value.items()}
+    return value
