@@ -585,3 +585,35 @@ def test_a_file_of_another_algorithm_is_refused_by_name(tmp_path):
     DQN("MlpPolicy", "CartPole-v1").save(tmp_path / "dqn.zip")
     with pytest.raises(ValueError, match=r"dqn.zip is not a model saved by rltab \(its data names no algorithm\)$"):
         QLearning.load(tmp_path / "dqn.zip")
+
+
+@pytest.mark.parametrize(
+    ("given", "message"),
+    [
+        ({"gamma": 5.0}, r"gamma must be a number in \[0, 1\], got 5.0"),
+        ({"custom_objects": {"gamma": 5.0}}, r"gamma must be a number in \[0, 1\], got 5.0"),
+        ({"engine": "bogus"}, "engine must be one of 'auto', 'python', 'compiled', got 'bogus'"),
+        ({"learning_rate": float("nan")}, "learning_rate must be a number, got nan"),
+        ({"action_mask": "some"}, "action_mask must be one of"),
+        ({"chunk_episodes": 0}, "chunk_episodes must be an integer >= 1, got 0"),
+    ],
+)
+def test_what_load_is_given_is_checked_as_the_constructor_checks_it(tmp_path, given, message):
+    """SB3's load sets these on the model without the constructor: gamma 5 trained to Q of 1e36."""
+    QLearning("TabularPolicy", frozenlake(), seed=0).save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match=f"^{message}"):
+        QLearning.load(tmp_path / "m.zip", env=frozenlake(), **given)
+    assert QLearning.load(tmp_path / "m.zip", chunk_episodes=1e3).chunk_episodes == 1000  # a whole float: an int
+
+
+@pytest.mark.parametrize("schedule", [lambda remaining: float("nan"), lambda remaining: 5.0 * remaining + 0.1])
+def test_a_learning_rate_schedule_outside_0_1_is_refused_before_training(schedule):
+    model = QLearning("TabularPolicy", frozenlake(), learning_rate=schedule, seed=0)
+    with pytest.raises(ValueError, match=r"^the learning_rate schedule gives .* at progress_remaining 1; it must"):
+        model.learn(1000)
+    assert not model.q_tables.any()
+
+
+def test_an_initial_value_that_is_not_finite_is_refused():
+    with pytest.raises(ValueError, match="^initial_value must be a finite number, got nan$"):
+        QLearning("TabularPolicy", frozenlake(), policy_kwargs={"initial_value": float("nan")})

@@ -18,7 +18,7 @@ import os
 import sys
 import time
 import zipfile
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +43,7 @@ from rltab.model import MASK_SOURCES, TabularModel, check_tabular, from_env, no_
 from rltab.spaces import StateIndex, batch_size, index_from_state, is_single, make_index, needs_index
 
 Engine = Literal["auto", "python", "compiled"]
+ENGINE_NAMES = get_args(Engine)
 MAX_STATES = 100_000  # default cap of the growing state index (observations that are not finite)
 ENGINES = {engine.name: engine for engine in (PythonEngine(), CompiledEngine())}
 
@@ -97,6 +98,31 @@ def check_hyperparameters(
     # 2**32: rltab.config.SEED_LIMIT, not imported here, so that the algorithms load without the config's parser
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**32):
         raise ValueError(f"seed must be None or an integer in [0, 2**32), got {seed!r}")
+
+
+def _choice(name: str, value: Any, allowed: tuple[str, ...] | set[str]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+
+
+def check_overrides(given: dict[str, Any]) -> dict[str, Any]:
+    """The arguments a user gives ``load`` (or its ``custom_objects``), checked one by one as the constructor
+    checks them, since SB3 sets them on the loaded model without it; counts come back as ints."""
+    checked = dict(given)
+    for name, value in given.items():
+        if name == "learning_rate" and not callable(value):
+            _fraction(name, value, above_zero=True)
+        elif name in ("gamma", "exploration_initial_eps", "exploration_final_eps"):
+            _fraction(name, value)
+        elif name in ("exploration_decay", "exploration_fraction") and value is not None:
+            _fraction(name, value, above_zero=True)
+        elif name == "engine":
+            _choice(name, value, ENGINE_NAMES)
+        elif name == "action_mask":
+            _choice(name, value, MASK_SOURCES)
+        elif name in ("chunk_episodes", "max_states"):
+            checked[name] = _count(name, value)
+    return checked
 
 
 def _count(name: str, value: Any) -> int:
@@ -173,8 +199,7 @@ class TabularAlgorithm(BaseAlgorithm):
         env = self._indexed(env, max_states)
         if env is not None:
             check_tabular(env, name)
-        if engine not in ("auto", "python", "compiled"):
-            raise ValueError(f"engine must be 'auto', 'python' or 'compiled', got {engine!r}")
+        _choice("engine", engine, ENGINE_NAMES)
         if exploration_fraction is not None:
             exploration_decay = None
         check_hyperparameters(
@@ -184,8 +209,7 @@ class TabularAlgorithm(BaseAlgorithm):
         )  # fmt: skip
         chunk_episodes, max_states = _count("chunk_episodes", chunk_episodes), _count("max_states", max_states)
         seed = None if seed is None else int(seed)  # numpy's integers are seeds SB3's random.seed refuses
-        if action_mask not in MASK_SOURCES:
-            raise ValueError(f"action_mask must be one of {', '.join(map(repr, MASK_SOURCES))}, got {action_mask!r}")
+        _choice("action_mask", action_mask, MASK_SOURCES)
         super().__init__(
             policy,
             env,
@@ -258,6 +282,9 @@ class TabularAlgorithm(BaseAlgorithm):
         """SB3's ``load``; an env with observations to index is indexed by the saved model's ``state_index``.
         A file of another algorithm is a ``ValueError`` (it would train with this class's target under the
         other's name, or fail on the tables' shape)."""
+        kwargs = check_overrides(kwargs)
+        if kwargs.get("custom_objects"):
+            kwargs["custom_objects"] = check_overrides(kwargs["custom_objects"])
         saved = _saved_algorithm(path)
         if saved is None:
             raise ValueError(f"{_shown_path(path)} is not a model saved by rltab (its data names no algorithm)")
@@ -554,6 +581,7 @@ class TabularAlgorithm(BaseAlgorithm):
         if reset_num_timesteps:
             self.exploration_rate = self.exploration_initial_eps
             self.episode_history = EpisodeHistory()
+        self._check_schedule()
         self._episode_budget = self._episode_num + max_episodes if max_episodes is not None else 0
         self._current_progress_remaining = 1.0 - core.PYTHON.progress(self._clock(), 0, 0)
         self.engine_used = self._select_engine(callback)
@@ -566,6 +594,18 @@ class TabularAlgorithm(BaseAlgorithm):
         finally:  # also on Ctrl-C: callbacks flush and close what they hold
             callback.on_training_end()
         return self
+
+    def _check_schedule(self) -> None:
+        """A learning-rate schedule's values at both ends of training are rates the TD update can use."""
+        if not callable(self.learning_rate):
+            return
+        for remaining in (1.0, 0.0):
+            rate = self.lr_schedule(remaining)
+            if not is_finite_number(rate) or not 0.0 < rate <= 1.0:
+                raise ValueError(
+                    f"the learning_rate schedule gives {rate!r} at progress_remaining {remaining:g}; it must give "
+                    "numbers in (0, 1]"
+                )
 
     # ----------------------------------------------------------------------------------------------- logging
     def _maybe_dump(self, log_interval: int) -> None:

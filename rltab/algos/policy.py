@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from numbers import Real
 from typing import Any
 
 import numpy as np
@@ -30,6 +32,8 @@ class TabularPolicy(BasePolicy):
         **kwargs: Any,
     ) -> None:
         super().__init__(observation_space, action_space, **kwargs)
+        if isinstance(initial_value, bool) or not isinstance(initial_value, Real) or not math.isfinite(initial_value):
+            raise ValueError(f"initial_value must be a finite number, got {initial_value!r}")
         self.n_tables = n_tables
         self.initial_value = initial_value
         shape = (n_tables, int(observation_space.n), int(action_space.n))
