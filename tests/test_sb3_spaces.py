@@ -23,7 +23,10 @@ from rltab.errors import RltabError
 from rltab.evaluation import sample_policy
 from rltab.spaces import GrowingIndex, RadixIndex
 
-pytestmark = pytest.mark.filterwarnings("ignore:Evaluation environment is not wrapped")
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:Evaluation environment is not wrapped",
+    "ignore:the observations .* are continuous",  # cartpole's, told
+)
 
 ENVS = {
     "blackjack": (lambda: gym.make("Blackjack-v1", sab=True), RadixIndex),

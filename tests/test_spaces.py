@@ -188,3 +188,32 @@ def test_continuous_spaces_are_told_apart():
     assert is_continuous(spaces.Sequence(spaces.Box(0.0, 1.0))) and not is_continuous(
         spaces.Sequence(spaces.Discrete(3))
     )
+
+
+def test_an_algorithm_on_continuous_observations_warns_where_the_model_is_made():
+    """CartPole trains without error, filling rows of states never seen twice: say so at once, not silently."""
+    import warnings
+
+    import gymnasium as gym
+
+    from rltab import QLearning
+
+    with pytest.warns(UserWarning, match=r"^the observations \(Box holding real numbers\) are continuous") as caught:
+        QLearning("TabularPolicy", gym.make("CartPole-v1"))
+    assert caught[0].filename == __file__  # pointed at the caller's line
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        QLearning("TabularPolicy", gym.make("Blackjack-v1"))  # finite: indexed exactly, nothing to warn of
+
+
+def test_observations_to_index_in_a_vec_env_that_is_not_a_dummy_one_are_refused_with_the_way_out():
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    from rltab import QLearning
+
+    env = VecMonitor(DummyVecEnv([lambda: gym.make("Blackjack-v1")]))
+    with pytest.raises(ValueError, match=r"^observations of a Tuple space are turned into table rows only in a plain"):
+        QLearning("TabularPolicy", env)
+    model = QLearning("TabularPolicy", DummyVecEnv([lambda: gym.make("Blackjack-v1")] * 1), seed=0)
+    assert model.env.observation_space.n == model.state_index.n_states  # indexed, as the message says

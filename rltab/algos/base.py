@@ -17,6 +17,7 @@ import numbers
 import os
 import sys
 import time
+import warnings
 import zipfile
 from typing import Any, ClassVar, Literal, get_args
 
@@ -40,7 +41,15 @@ from rltab.engine.compiled import why_not_simulable
 from rltab.engine.vec_env import TabularVecEnv
 from rltab.errors import RltabError
 from rltab.model import MASK_SOURCES, TabularModel, check_tabular, from_env, no_model_reason
-from rltab.spaces import StateIndex, batch_size, index_from_state, is_single, make_index, needs_index
+from rltab.spaces import (
+    StateIndex,
+    batch_size,
+    index_from_state,
+    is_continuous,
+    is_single,
+    make_index,
+    needs_index,
+)
 
 Engine = Literal["auto", "python", "compiled"]
 ENGINE_NAMES = get_args(Engine)
@@ -196,9 +205,17 @@ class TabularAlgorithm(BaseAlgorithm):
             raise ValueError(f"{name} needs an env: a gymnasium env, its id or a VecEnv (a saved model: {name}.load)")
         if isinstance(env, str):
             env = gym.make(env)
+        observed = env.observation_space if env is not None else None
         env = self._indexed(env, max_states)
         if env is not None:
             check_tabular(env, name)
+        if observed is not None and is_continuous(observed):
+            warnings.warn(
+                f"the observations ({observed.__class__.__name__} holding real numbers) are continuous: each "
+                f"distinct one is a state of its own (up to max_states={max_states:,}), so little of what is "
+                "learned carries over; discretise them first (an ObservationWrapper that rounds or bins them)",
+                stacklevel=2,
+            )
         _choice("engine", engine, ENGINE_NAMES)
         if exploration_fraction is not None:
             exploration_decay = None
@@ -269,13 +286,17 @@ class TabularAlgorithm(BaseAlgorithm):
         """An env whose observations are not integer states, in a ``TabularVecEnv`` that indexes them."""
         if env is None:
             return None
-        if isinstance(env, VecEnv):
-            if isinstance(env, DummyVecEnv) and needs_index(env.observation_space):
-                return TabularVecEnv(env.envs, index or make_index(env.observation_space, max_states))
+        space = env.observation_space
+        if not needs_index(space):
             return env
-        if needs_index(env.observation_space):
-            return TabularVecEnv([env], index or make_index(env.observation_space, max_states))
-        return env
+        if isinstance(env, VecEnv) and not isinstance(env, DummyVecEnv):
+            raise ValueError(
+                f"observations of a {space.__class__.__name__} space are turned into table rows only in a plain env "
+                f"or a DummyVecEnv, not in a {type(env).__name__}: pass the env, or make_vec_env(..., "
+                "vec_env_cls=DummyVecEnv) (for episode records, a Monitor inside each env instead of a VecMonitor)"
+            )
+        envs = env.envs if isinstance(env, DummyVecEnv) else [env]
+        return TabularVecEnv(envs, index or make_index(space, max_states))
 
     @classmethod
     def load(cls, path: Any, env: GymEnv | None = None, **kwargs: Any) -> TabularAlgorithm:  # type: ignore[override]
