@@ -617,3 +617,14 @@ def test_a_learning_rate_schedule_outside_0_1_is_refused_before_training(schedul
 def test_an_initial_value_that_is_not_finite_is_refused():
     with pytest.raises(ValueError, match="^initial_value must be a finite number, got nan$"):
         QLearning("TabularPolicy", frozenlake(), policy_kwargs={"initial_value": float("nan")})
+
+
+def test_stepping_envs_never_reset_is_gymnasiums_reset_needed_not_an_error_inside_the_env(tmp_path):
+    """load(force_reset=False) keeps the saved observation; the new envs were never reset (DQN's OrderEnforcing
+    says so; rltab's lean steps skip that wrapper and met FrozenLake's missing state instead)."""
+    QLearning("TabularPolicy", frozenlake(), engine="python", seed=0).learn(500).save(tmp_path / "m.zip")
+    model = QLearning.load(tmp_path / "m.zip", env=frozenlake(), force_reset=False, engine="python")
+    with pytest.raises(gym.error.ResetNeeded, match="load with force_reset=True, the default"):
+        model.learn(1000, reset_num_timesteps=False)
+    resumed = QLearning.load(tmp_path / "m.zip", env=frozenlake(), engine="python")
+    assert resumed.learn(1000, reset_num_timesteps=False).num_timesteps >= 1500

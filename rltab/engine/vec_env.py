@@ -47,6 +47,7 @@ class TabularVecEnv(DummyVecEnv):
         # Where the only wrappers are gymnasium's bookkeeping ones, step the base env and apply the time
         # limit here: the same dynamics without three Python layers per step.
         self._steppers = [self._fast_step(env) for env in self.envs]
+        self._reset_done = False  # the fast steps skip gymnasium's OrderEnforcing: a step first is refused here
 
     @staticmethod
     def _fast_step(env: gym.Env) -> tuple[Callable[[int], tuple], int | None]:
@@ -85,12 +86,18 @@ class TabularVecEnv(DummyVecEnv):
             self._obs[i] = state if self.index is None else self.index.index(state)
             self._returns[i], self._lengths[i] = 0.0, 0
         self._next_seeds, self._next_options = [None] * self.num_envs, [{}] * self.num_envs
+        self._reset_done = True
         return self._obs.copy()
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions.tolist() if isinstance(actions, np.ndarray) else list(actions)
 
     def step_wait(self) -> VecEnvStepReturn:
+        if not self._reset_done:
+            raise gym.error.ResetNeeded(
+                "Cannot step the envs before they are reset (a model loaded with force_reset=False continues from "
+                "its saved observation, which these envs never reached: load with force_reset=True, the default)"
+            )
         n = self.num_envs
         rewards = [0.0] * n
         dones = [False] * n
