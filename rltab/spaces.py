@@ -116,8 +116,12 @@ def _one(space: spaces.Space, observation: Any) -> Any:
 
 def is_single(space: spaces.Space, observation: Any) -> bool:
     """Whether ``observation`` is one observation of the space (by its structure and shape), not a batch."""
-    if isinstance(space, spaces.Tuple):
-        return isinstance(observation, tuple) and all(map(is_single, space.spaces, observation))
+    if isinstance(space, spaces.Tuple):  # a list too: [20, 5, 0] is Blackjack's (20, 5, 0), as JSON writes it
+        return (
+            isinstance(observation, tuple | list)
+            and len(observation) == len(space.spaces)
+            and all(map(is_single, space.spaces, observation))
+        )
     if isinstance(space, spaces.Dict):
         return isinstance(observation, dict) and all(is_single(p, observation[k]) for k, p in space.spaces.items())
     if isinstance(space, spaces.Text):

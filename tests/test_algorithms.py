@@ -628,3 +628,15 @@ def test_stepping_envs_never_reset_is_gymnasiums_reset_needed_not_an_error_insid
         model.learn(1000, reset_num_timesteps=False)
     resumed = QLearning.load(tmp_path / "m.zip", env=frozenlake(), engine="python")
     assert resumed.learn(1000, reset_num_timesteps=False).num_timesteps >= 1500
+
+
+def test_max_episodes_is_a_count_and_a_model_file_may_be_named_without_zip(tmp_path):
+    from rltab.algos import load_model
+
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    for bad in (1.5, "5", 0):
+        with pytest.raises(ValueError, match=f"^max_episodes must be an integer >= 1, got {bad!r}$"):
+            model.learn(10**6, max_episodes=bad)
+    assert model.learn(10**6, max_episodes=1e2)._episode_num == 100  # a whole float, as 1e5 elsewhere
+    model.save(tmp_path / "model")  # SB3 writes model.zip
+    assert np.array_equal(load_model(tmp_path / "model").q_tables, model.q_tables)

@@ -15,6 +15,7 @@ from rltab.spaces import (
     RadixIndex,
     StateCapError,
     index_from_state,
+    is_single,
     make_index,
 )
 
@@ -152,7 +153,7 @@ def test_a_saved_index_must_fit_the_space():
 
 
 def test_single_observations_are_told_from_batches_by_shape():
-    from rltab.spaces import batch_size, is_single
+    from rltab.spaces import batch_size
 
     box = spaces.Box(-1.0, 1.0, (4,))
     assert is_single(box, np.full(4, 9.0)) and not is_single(box, np.zeros((3, 4)))  # outside the bounds: still one
@@ -217,3 +218,18 @@ def test_observations_to_index_in_a_vec_env_that_is_not_a_dummy_one_are_refused_
         QLearning("TabularPolicy", env)
     model = QLearning("TabularPolicy", DummyVecEnv([lambda: gym.make("Blackjack-v1")] * 1), seed=0)
     assert model.env.observation_space.n == model.state_index.n_states  # indexed, as the message says
+
+
+def test_a_tuple_observation_given_as_a_list_is_one_observation():
+    """Blackjack's (20, 5, 0) as JSON or a user writes it: [20, 5, 0] was read as a batch and failed in len()."""
+    import gymnasium as gym
+
+    from rltab import QLearning
+
+    model = QLearning("TabularPolicy", gym.make("Blackjack-v1"), seed=0).learn(3000)
+    for observation in [(20, 5, 0), (12, 10, 1), (4, 1, 0)]:
+        assert (
+            model.predict(list(observation), deterministic=True)[0] == model.predict(observation, deterministic=True)[0]
+        )
+        assert model.predict(list(observation), deterministic=True)[0].shape == ()
+    assert not is_single(spaces.Tuple((spaces.Discrete(2), spaces.Discrete(2))), [0, 1, 0])  # wrong length

@@ -31,6 +31,8 @@ def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
     that check is not the file's and is not reported as one.
     """
     path = Path(path)
+    if not path.is_file() and path.suffix != ".zip" and path.with_name(path.name + ".zip").is_file():
+        path = path.with_name(path.name + ".zip")  # as SB3's load: "model" names model.zip
     cls, custom_objects = _checked(path)
     return cls.load(path, env=env, device="cpu", custom_objects=custom_objects)
 

@@ -591,8 +591,8 @@ class TabularAlgorithm(BaseAlgorithm):
 
         ``log_interval`` is in episodes. Returns ``self`` like every SB3 algorithm.
         """
-        if max_episodes is not None and max_episodes < 1:
-            raise ValueError(f"max_episodes must be at least 1, got {max_episodes}")
+        if max_episodes is not None:
+            max_episodes = _count("max_episodes", max_episodes)
         env_resets = reset_num_timesteps or self._last_obs is None
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
