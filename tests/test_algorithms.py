@@ -640,3 +640,10 @@ def test_max_episodes_is_a_count_and_a_model_file_may_be_named_without_zip(tmp_p
     assert model.learn(10**6, max_episodes=1e2)._episode_num == 100  # a whole float, as 1e5 elsewhere
     model.save(tmp_path / "model")  # SB3 writes model.zip
     assert np.array_equal(load_model(tmp_path / "model").q_tables, model.q_tables)
+
+
+def test_set_env_with_another_kind_of_observation_says_so():
+    model = QLearning("TabularPolicy", frozenlake(), seed=0)
+    with pytest.raises(ValueError, match=r"^the model's table rows are the states of Discrete\(16\), and the env obs"):
+        model.set_env(gym.make("Blackjack-v1"))
+    model.set_env(frozenlake(map_name="4x4"))  # the same kind: fine

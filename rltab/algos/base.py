@@ -387,6 +387,11 @@ class TabularAlgorithm(BaseAlgorithm):
         super().save(path, exclude, include)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        if self.state_index is None and needs_index(env.observation_space):  # not "Discrete(16) != Discrete(1e5)"
+            raise ValueError(
+                f"the model's table rows are the states of {self.observation_space}, and the env observes "
+                f"{type(env.observation_space).__name__} values: give it an env of the kind it was trained on"
+            )
         env = self._indexed(env, self.max_states, self.state_index)
         check_tabular(env, type(self).__name__)
         super().set_env(env, force_reset)
