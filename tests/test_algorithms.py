@@ -582,6 +582,13 @@ def test_a_file_of_another_algorithm_is_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match=r"^the file holds a QLearning model, not a SARSA one"):
         SARSA.load(stream)
     assert QLearning.load(stream).q_tables.shape == (1, 16, 4)  # the stream, read from where it was
+
+    class MyQ(QLearning):  # a user's subclass loads the files of the algorithm it extends, and its own
+        pass
+
+    assert type(MyQ.load(tmp_path / "q.zip")) is MyQ
+    MyQ("TabularPolicy", frozenlake()).save(tmp_path / "myq.zip")
+    assert type(QLearning.load(tmp_path / "myq.zip")) is QLearning
     DQN("MlpPolicy", "CartPole-v1").save(tmp_path / "dqn.zip")
     with pytest.raises(ValueError, match=r"dqn.zip is not a model saved by rltab \(its data names no algorithm\)$"):
         QLearning.load(tmp_path / "dqn.zip")
@@ -603,7 +610,25 @@ def test_what_load_is_given_is_checked_as_the_constructor_checks_it(tmp_path, gi
     QLearning("TabularPolicy", frozenlake(), seed=0).save(tmp_path / "m.zip")
     with pytest.raises(ValueError, match=f"^{message}"):
         QLearning.load(tmp_path / "m.zip", env=frozenlake(), **given)
-    assert QLearning.load(tmp_path / "m.zip", chunk_episodes=1e3).chunk_episodes == 1000  # a whole float: an int
+    assert type(QLearning.load(tmp_path / "m.zip", chunk_episodes=1e3).chunk_episodes) is int  # 1e3: 1000
+
+
+@pytest.mark.parametrize(
+    ("given", "message"),
+    [
+        ({"exploration_decay": None}, "exploration_decay must be a number, got None"),
+        ({"exploration_initial_eps": 0.001}, r"exploration_final_eps \(0.01\) must not exceed exploration_init"),
+        (
+            {"custom_objects": {"exploration_final_eps": 0.5}, "exploration_initial_eps": 0.2},
+            r"exploration_final_eps \(0.5\) must not",
+        ),
+    ],
+)
+def test_what_load_is_given_is_judged_with_the_files_other_values(tmp_path, given, message):
+    QLearning("TabularPolicy", frozenlake(), seed=0).save(tmp_path / "m.zip")  # epsilon 1.0 to 0.01, decay 0.999
+    with pytest.raises(ValueError, match=f"^{message}"):
+        QLearning.load(tmp_path / "m.zip", **given)
+    assert QLearning.load(tmp_path / "m.zip", exploration_fraction=0.5, exploration_decay=None).exploration_fraction
 
 
 @pytest.mark.parametrize("schedule", [lambda remaining: float("nan"), lambda remaining: 5.0 * remaining + 0.1])
@@ -624,7 +649,7 @@ def test_stepping_envs_never_reset_is_gymnasiums_reset_needed_not_an_error_insid
     says so; rltab's lean steps skip that wrapper and met FrozenLake's missing state instead)."""
     QLearning("TabularPolicy", frozenlake(), engine="python", seed=0).learn(500).save(tmp_path / "m.zip")
     model = QLearning.load(tmp_path / "m.zip", env=frozenlake(), force_reset=False, engine="python")
-    with pytest.raises(gym.error.ResetNeeded, match="load with force_reset=True, the default"):
+    with pytest.raises(gym.error.ResetNeeded, match=r"before they are reset: call reset\(\) first"):
         model.learn(1000, reset_num_timesteps=False)
     resumed = QLearning.load(tmp_path / "m.zip", env=frozenlake(), engine="python")
     assert resumed.learn(1000, reset_num_timesteps=False).num_timesteps >= 1500
@@ -642,8 +667,20 @@ def test_max_episodes_is_a_count_and_a_model_file_may_be_named_without_zip(tmp_p
     assert np.array_equal(load_model(tmp_path / "model").q_tables, model.q_tables)
 
 
-def test_set_env_with_another_kind_of_observation_says_so():
-    model = QLearning("TabularPolicy", frozenlake(), seed=0)
-    with pytest.raises(ValueError, match=r"^the model's table rows are the states of Discrete\(16\), and the env obs"):
-        model.set_env(gym.make("Blackjack-v1"))
-    model.set_env(frozenlake(map_name="4x4"))  # the same kind: fine
+def test_an_env_of_another_kind_of_observation_is_refused_both_ways_by_set_env_and_load(tmp_path):
+    """Not SB3's "Discrete(16) != Discrete(704)", and never a Blackjack index put on FrozenLake's states."""
+    lake, blackjack = QLearning("TabularPolicy", frozenlake(), seed=0), QLearning("TabularPolicy", "Blackjack-v1")
+    lake.save(tmp_path / "lake.zip")
+    blackjack.save(tmp_path / "blackjack.zip")
+    trained_on_states = r"^the model was trained on observations of Discrete\(16\), and the env observes Tuple"
+    trained_on_tuples = r"^the model was trained on observations of Tuple\(.*\), and the env observes Discrete\(16\)"
+    with pytest.raises(ValueError, match=trained_on_states):
+        lake.set_env(gym.make("Blackjack-v1"))
+    with pytest.raises(ValueError, match=trained_on_states):
+        QLearning.load(tmp_path / "lake.zip", env=gym.make("Blackjack-v1"))
+    with pytest.raises(ValueError, match=trained_on_tuples):
+        blackjack.set_env(frozenlake())
+    with pytest.raises(ValueError, match=trained_on_tuples):
+        QLearning.load(tmp_path / "blackjack.zip", env=frozenlake())
+    lake.set_env(frozenlake(map_name="4x4"))  # the same kind: fine
+    assert QLearning.load(tmp_path / "blackjack.zip", env=gym.make("Blackjack-v1")).state_index is not None

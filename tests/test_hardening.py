@@ -608,7 +608,7 @@ def test_a_wait_on_jobs_handles_a_signal_that_another_thread_caught():
         raise _Woken
 
     def job() -> None:
-        while not _waiting_in(signals.wait.__code__, threading.main_thread().ident):
+        while not release.is_set() and not _waiting_in(signals.wait.__code__, threading.main_thread().ident):
             time.sleep(0.01)
         signal.pthread_kill(threading.get_ident(), signal.SIGUSR1)  # caught here, handled by the main thread
         release.wait(30)
@@ -617,14 +617,15 @@ def test_a_wait_on_jobs_handles_a_signal_that_another_thread_caught():
     release = threading.Event()
     try:
         with ThreadPoolExecutor(1) as pool:
-            running = pool.submit(job)
-            started = time.monotonic()
-            with pytest.raises(_Woken):
-                signals.wait([running], timeout=30)
-            assert not running.done() and time.monotonic() - started < 20  # seen while the job runs, not after it
-            release.set()
+            try:
+                running = pool.submit(job)
+                started = time.monotonic()
+                with pytest.raises(_Woken):
+                    signals.wait([running], timeout=30)
+                assert not running.done() and time.monotonic() - started < 20  # seen while the job runs
+            finally:
+                release.set()  # the job ends whatever failed, so the pool's exit cannot wait for ever
     finally:
-        release.set()
         signal.signal(signal.SIGUSR1, previous)
 
 

@@ -300,6 +300,7 @@ def test_a_model_of_an_env_id_this_process_never_registered_still_predicts(tmp_p
     finally:
         del gym.registry["rltab-test/Lake-v0"]
     loaded = QLearning.load(tmp_path / "lake.zip")
+    assert loaded.allowed_actions() is None  # every action, as the live model's own mask says
     assert loaded.predict(np.arange(16), deterministic=True)[0].tolist() == model.greedy_policy().tolist()
 
 

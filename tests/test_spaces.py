@@ -216,7 +216,7 @@ def test_observations_to_index_in_a_vec_env_that_is_not_a_dummy_one_are_refused_
     env = VecMonitor(DummyVecEnv([lambda: gym.make("Blackjack-v1")]))
     with pytest.raises(ValueError, match=r"^observations of a Tuple space are turned into table rows only in a plain"):
         QLearning("TabularPolicy", env)
-    model = QLearning("TabularPolicy", DummyVecEnv([lambda: gym.make("Blackjack-v1")] * 1), seed=0)
+    model = QLearning("TabularPolicy", DummyVecEnv([lambda: gym.make("Blackjack-v1")]), seed=0)
     assert model.env.observation_space.n == model.state_index.n_states  # indexed, as the message says
 
 

@@ -30,9 +30,7 @@ def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
     wrote, or that carries a pickled field rltab does not write, is a one-line ``RltabError``. An error after
     that check is not the file's and is not reported as one.
     """
-    path = Path(path)
-    if not path.is_file() and path.suffix != ".zip" and path.with_name(path.name + ".zip").is_file():
-        path = path.with_name(path.name + ".zip")  # as SB3's load: "model" names model.zip
+    path = _model_path(path)
     cls, custom_objects = _checked(path)
     return cls.load(path, env=env, device="cpu", custom_objects=custom_objects)
 
@@ -40,11 +38,21 @@ def load_model(path: str | Path, env: Any = None) -> TabularAlgorithm:
 def saved_env(path: str | Path) -> tuple[Any, Any]:
     """The env spec and the ``action_mask`` a model file was saved with (plain JSON), once the file is known to
     be a model rltab wrote: what ``rltab eval`` builds the env from before loading the model with it."""
-    path = Path(path)
+    path = _model_path(path)
     _checked(path)
     with zipfile.ZipFile(path) as archive:
         data = json.loads(archive.read("data"))
     return data.get("env_spec"), data.get("action_mask", "auto")
+
+
+def _model_path(path: str | Path) -> Path:
+    """The file a path names, as for SB3's load: "model" is model.zip where only that exists."""
+    path = Path(path)
+    if path.name and path.suffix != ".zip" and not path.is_file():
+        zipped = path.with_name(path.name + ".zip")
+        if zipped.is_file():
+            return zipped
+    return path
 
 
 def _checked(path: Path) -> tuple[type[TabularAlgorithm], dict[str, Any]]:

@@ -10,28 +10,33 @@ fully described by its model and every callback is chunk-safe.
 
 from __future__ import annotations
 
-import io
-import json
-import math
-import numbers
+import inspect
 import os
 import sys
 import time
 import warnings
-import zipfile
-from typing import Any, ClassVar, Literal, get_args
+from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import HumanOutputFormat, Logger
-from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from rltab import planning
+from rltab.algos import saved
+from rltab.algos.arguments import (
+    ENGINE_NAMES,
+    check_given,
+    check_hyperparameters,
+    check_loaded,
+    choice,
+    count,
+    is_finite_number,
+)
 from rltab.algos.engines import CompiledEngine, PythonEngine
 from rltab.algos.history import EpisodeHistory
 from rltab.algos.policy import TabularPolicy
@@ -49,97 +54,12 @@ from rltab.spaces import (
     is_single,
     make_index,
     needs_index,
+    space_from_data,
 )
 
-Engine = Literal["auto", "python", "compiled"]
-ENGINE_NAMES = get_args(Engine)
+Engine = Literal["auto", "python", "compiled"]  # arguments.ENGINE_NAMES
 MAX_STATES = 100_000  # default cap of the growing state index (observations that are not finite)
 ENGINES = {engine.name: engine for engine in (PythonEngine(), CompiledEngine())}
-
-
-def is_finite_number(value: Any) -> bool:
-    """A finite real number, numpy's included, and not a bool."""
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def whole_number(value: Any) -> int | None:
-    """``value`` as an int where it is a finite whole number (``1e5`` too), else None."""
-    return int(value) if is_finite_number(value) and value == int(value) else None
-
-
-def _fraction(name: str, value: Any, above_zero: bool = False, ranges: bool = True) -> None:
-    """``value`` is a finite real number, in [0, 1] (or (0, 1] with ``above_zero``) where ``ranges``; else
-    ``ValueError``."""
-    if not is_finite_number(value):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if ranges and (not (value > 0.0 if above_zero else value >= 0.0) or value > 1.0):
-        raise ValueError(f"{name} must be a number in {'(0, 1]' if above_zero else '[0, 1]'}, got {value!r}")
-
-
-def check_hyperparameters(
-    learning_rate: Any,
-    gamma: Any,
-    exploration_initial_eps: Any,
-    exploration_final_eps: Any,
-    exploration_decay: Any,
-    exploration_fraction: Any,
-    seed: Any,
-    ranges: bool = True,
-) -> None:
-    """Refuse what the TD core cannot use (``ValueError`` naming the argument): numbers that are not finite, a seed
-    numpy cannot take and, with ``ranges`` (at construction), values outside the config schema's ranges. A model
-    file is judged without ``ranges`` (``rltab.algos.model_file``): a model trained before these ranges were
-    checked still loads."""
-    if not callable(learning_rate):  # an SB3 schedule is the user's
-        _fraction("learning_rate", learning_rate, above_zero=True, ranges=ranges)
-    _fraction("gamma", gamma, ranges=ranges)
-    _fraction("exploration_initial_eps", exploration_initial_eps, ranges=ranges)
-    _fraction("exploration_final_eps", exploration_final_eps, ranges=ranges)
-    if ranges and exploration_final_eps > exploration_initial_eps:
-        raise ValueError(
-            f"exploration_final_eps ({exploration_final_eps}) must not exceed exploration_initial_eps "
-            f"({exploration_initial_eps}): epsilon only falls (for a fixed epsilon, give both the same value)"
-        )
-    if exploration_fraction is not None:
-        _fraction("exploration_fraction", exploration_fraction, above_zero=True, ranges=ranges)
-    else:
-        _fraction("exploration_decay", exploration_decay, above_zero=True, ranges=ranges)
-    # 2**32: rltab.config.SEED_LIMIT, not imported here, so that the algorithms load without the config's parser
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**32):
-        raise ValueError(f"seed must be None or an integer in [0, 2**32), got {seed!r}")
-
-
-def _choice(name: str, value: Any, allowed: tuple[str, ...] | set[str]) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
-
-
-def check_overrides(given: dict[str, Any]) -> dict[str, Any]:
-    """The arguments a user gives ``load`` (or its ``custom_objects``), checked one by one as the constructor
-    checks them, since SB3 sets them on the loaded model without it; counts come back as ints."""
-    checked = dict(given)
-    for name, value in given.items():
-        if name == "learning_rate" and not callable(value):
-            _fraction(name, value, above_zero=True)
-        elif name in ("gamma", "exploration_initial_eps", "exploration_final_eps"):
-            _fraction(name, value)
-        elif name in ("exploration_decay", "exploration_fraction") and value is not None:
-            _fraction(name, value, above_zero=True)
-        elif name == "engine":
-            _choice(name, value, ENGINE_NAMES)
-        elif name == "action_mask":
-            _choice(name, value, MASK_SOURCES)
-        elif name in ("chunk_episodes", "max_states"):
-            checked[name] = _count(name, value)
-    return checked
-
-
-def _count(name: str, value: Any) -> int:
-    """A count >= 1 as an int (a whole float such as 1e5 too); else ``ValueError``."""
-    count = whole_number(value)
-    if count is None or count < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return count
 
 
 class TabularAlgorithm(BaseAlgorithm):
@@ -203,6 +123,7 @@ class TabularAlgorithm(BaseAlgorithm):
             raise TypeError(f"{name}'s first argument is the policy, then the env: {usage}")
         if env is None and _init_setup_model:  # SB3's load makes the model without one, then sets its spaces
             raise ValueError(f"{name} needs an env: a gymnasium env, its id or a VecEnv (a saved model: {name}.load)")
+        chunk_episodes, max_states = count("chunk_episodes", chunk_episodes), count("max_states", max_states)
         if isinstance(env, str):
             env = gym.make(env)
         observed = env.observation_space if env is not None else None
@@ -216,7 +137,7 @@ class TabularAlgorithm(BaseAlgorithm):
                 "learned carries over; discretise them first (an ObservationWrapper that rounds or bins them)",
                 stacklevel=2,
             )
-        _choice("engine", engine, ENGINE_NAMES)
+        choice("engine", engine, ENGINE_NAMES)
         if exploration_fraction is not None:
             exploration_decay = None
         check_hyperparameters(
@@ -224,9 +145,8 @@ class TabularAlgorithm(BaseAlgorithm):
             exploration_final_eps=exploration_final_eps, exploration_decay=exploration_decay,
             exploration_fraction=exploration_fraction, seed=seed,
         )  # fmt: skip
-        chunk_episodes, max_states = _count("chunk_episodes", chunk_episodes), _count("max_states", max_states)
         seed = None if seed is None else int(seed)  # numpy's integers are seeds SB3's random.seed refuses
-        _choice("action_mask", action_mask, MASK_SOURCES)
+        choice("action_mask", action_mask, MASK_SOURCES)
         super().__init__(
             policy,
             env,
@@ -300,29 +220,39 @@ class TabularAlgorithm(BaseAlgorithm):
 
     @classmethod
     def load(cls, path: Any, env: GymEnv | None = None, **kwargs: Any) -> TabularAlgorithm:  # type: ignore[override]
-        """SB3's ``load``; an env with observations to index is indexed by the saved model's ``state_index``.
-        A file of another algorithm is a ``ValueError`` (it would train with this class's target under the
-        other's name, or fail on the tables' shape)."""
-        kwargs = check_overrides(kwargs)
-        if kwargs.get("custom_objects"):
-            kwargs["custom_objects"] = check_overrides(kwargs["custom_objects"])
-        saved = _saved_algorithm(path)
-        if saved is None:
-            raise ValueError(f"{_shown_path(path)} is not a model saved by rltab (its data names no algorithm)")
-        if saved != cls.__name__ and saved is not _UNREADABLE:
-            raise ValueError(
-                f"{_shown_path(path)} holds a {saved} model, not a {cls.__name__} one: load it with {saved}.load, "
-                "or rltab.algos.load_model, which picks the class"
-            )
-        if env is not None and needs_index(env.observation_space):
-            data, _, _ = load_from_zip_file(path, device=kwargs.get("device", "auto"))
-            saved = data.get("index_state")
-            index = index_from_state(env.observation_space, saved) if saved is not None else None
-            env = cls._indexed(env, data.get("max_states", MAX_STATES), index)
+        """SB3's ``load``, after reading the file's plain data: a file of another algorithm (one with another TD
+        target) is refused by name, what is given is checked before SB3 sets it without the constructor, and an
+        env with observations to index is indexed by the saved ``state_index``."""
+        data = saved.read_data(path)
+        kwargs = check_given(kwargs)
+        custom = kwargs["custom_objects"] = check_given(kwargs.get("custom_objects") or {})
+        if data is not None:
+            cls._check_file(data, path)
+            check_loaded(data, {**custom, **kwargs}, HYPERPARAMETERS)
+        if env is not None and data is not None:
+            index_state = data.get("index_state")
+            _same_kind(index_state is not None, env.observation_space, _file_space(data))
+            if index_state is not None:
+                index = index_from_state(env.observation_space, index_state)
+                env = cls._indexed(env, data.get("max_states", MAX_STATES), index)
         model = super().load(path, env=env, **kwargs)
         if model.state_index is None and getattr(model, "index_state", None) is not None:
             model.state_index = index_from_state(None, model.index_state)  # no env: on the space saved with it
         return model
+
+    @classmethod
+    def _check_file(cls, data: dict[str, Any], path: Any) -> None:
+        """A file's algorithm is this class, a subclass's or one with the same TD target; else ``ValueError``."""
+        name = data.get("algorithm")
+        if not isinstance(name, str):
+            raise ValueError(f"{saved.shown(path)} is not a model saved by rltab (its data names no algorithm)")
+        known = {c.__name__: c for c in _subclasses(TabularAlgorithm)}
+        other = known.get(name)
+        if other is not None and other.target is not cls.target:
+            raise ValueError(
+                f"{saved.shown(path)} holds a {name} model, not a {cls.__name__} one: load it with {name}.load, "
+                "or rltab.algos.load_model, which picks the class"
+            )
 
     @staticmethod
     def _spec_of(env: VecEnv | None) -> dict[str, Any] | None:
@@ -335,7 +265,9 @@ class TabularAlgorithm(BaseAlgorithm):
             return None
         if spec is None:
             return None
-        kwargs = {key: _plain(value) for key, value in spec.kwargs.items()}  # JSON, not a pickle load_model refuses
+        kwargs = {
+            key: saved.plain(value) for key, value in spec.kwargs.items()
+        }  # JSON, not a pickle load_model refuses
         return {"id": spec.id, "kwargs": kwargs, "max_episode_steps": spec.max_episode_steps}
 
     def _setup_model(self) -> None:
@@ -352,9 +284,9 @@ class TabularAlgorithm(BaseAlgorithm):
         if getattr(self, "state_index", None) is not None and isinstance(self.env, TabularVecEnv):
             self.env.index = self.state_index  # after load: the env grows the index the table was saved with
         if self.action_mask == "info":
-            self._reported_mask = _mask_of(self.reported_masks or [], self.q_tables.shape[1:])
-        if self.mask_rows is not None:
-            self._saved_mask = _mask_of(self.mask_rows, self.q_tables.shape[1:])
+            self._reported_mask = saved.mask_from_rows(self.reported_masks or [], self.q_tables.shape[1:])
+        if self.mask_rows:  # [] (every action allowed) stays None, as the model's own mask would
+            self._saved_mask = saved.mask_from_rows(self.mask_rows, self.q_tables.shape[1:])
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """Seed SB3's generators, the env and rltab's own generator (behaviour policy and simulation)."""
@@ -380,18 +312,15 @@ class TabularAlgorithm(BaseAlgorithm):
         """SB3's ``save``, with the state index as plain data that ``load`` rebuilds."""
         self.index_state = self.state_index.state() if self.state_index is not None else None
         if self._reported_mask is not None:
-            self.reported_masks = _rows_of(self._reported_mask)
+            self.reported_masks = saved.mask_rows(self._reported_mask)
         if self.action_mask != "none":  # a model loaded without an env acts on it, with no env to rebuild
             allowed = self.allowed_actions()
-            self.mask_rows = [] if allowed is None else _rows_of(allowed)
+            self.mask_rows = [] if allowed is None else saved.mask_rows(allowed)
         super().save(path, exclude, include)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        if self.state_index is None and needs_index(env.observation_space):  # not "Discrete(16) != Discrete(1e5)"
-            raise ValueError(
-                f"the model's table rows are the states of {self.observation_space}, and the env observes "
-                f"{type(env.observation_space).__name__} values: give it an env of the kind it was trained on"
-            )
+        index = self.state_index
+        _same_kind(index is not None, env.observation_space, index.space if index else self.observation_space)
         env = self._indexed(env, self.max_states, self.state_index)
         check_tabular(env, type(self).__name__)
         super().set_env(env, force_reset)
@@ -414,11 +343,12 @@ class TabularAlgorithm(BaseAlgorithm):
         return planning.greedy(self.q_tables.sum(axis=0), self.allowed_actions())
 
     def allowed_actions(self) -> np.ndarray | None:
-        """The actions each state allows, shape (S, A), as ``action_mask`` says: the model's mask or, for an env
-        without a model, the masks it reported in ``info["action_mask"]`` so far; None: every action."""
+        """The actions each state allows, shape (S, A), as ``action_mask`` says: the model's mask; for an env
+        without a model, the masks it reported in ``info["action_mask"]`` so far; loaded without an env, the mask
+        saved with the file. None: every action."""
         if self.action_mask == "none":
             return None
-        if self.env is None and self._saved_mask is not None:
+        if self.env is None and self.mask_rows is not None:  # loaded without an env: never rebuild it to act
             return self._saved_mask
         model = self.tabular_model
         if model is not None:
@@ -526,7 +456,7 @@ class TabularAlgorithm(BaseAlgorithm):
         if self.tabular_model is None:
             name = self.env_spec["id"] if self.env_spec else "the env"
             return no_model_reason(name) + " (no P table) to simulate"
-        if not isinstance(self.env, TabularVecEnv | DummyVecEnv):
+        if not isinstance(self.env, DummyVecEnv):  # a TabularVecEnv is one
             return f"{type(self.env).__name__} is not a TabularVecEnv or DummyVecEnv"
         return why_not_simulable(self.env.envs)
 
@@ -597,7 +527,7 @@ class TabularAlgorithm(BaseAlgorithm):
         ``log_interval`` is in episodes. Returns ``self`` like every SB3 algorithm.
         """
         if max_episodes is not None:
-            max_episodes = _count("max_episodes", max_episodes)
+            max_episodes = count("max_episodes", max_episodes)
         env_resets = reset_num_timesteps or self._last_obs is None
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
@@ -651,7 +581,7 @@ class TabularAlgorithm(BaseAlgorithm):
             self.logger.record("train/td_error", float(np.mean(recent["td_errors"])))
             self.logger.record("train/learning_rate", float(recent["learning_rates"][-1]))
         self.logger.record("rollout/exploration_rate", float(self.exploration_rate))
-        if self.ep_success_buffer:  # as SB3 does; rltab counts an episode a success once it enters a goal state
+        if self.ep_success_buffer:  # as SB3 does: the env's is_success, else whether a goal state was entered
             self.logger.record("rollout/success_rate", sum(self.ep_success_buffer) / len(self.ep_success_buffer))
         elapsed = max((time.time_ns() - self.start_time) / 1e9, 1e-9)
         self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
@@ -661,55 +591,37 @@ class TabularAlgorithm(BaseAlgorithm):
         self.logger.dump(step=self.num_timesteps)
 
 
-def _rows_of(mask: np.ndarray) -> list[list[int]]:
-    """A mask as plain JSON: [row, allowed actions...] for each row some action is masked in."""
-    return [[int(row), *np.flatnonzero(mask[row]).tolist()] for row in np.flatnonzero(~mask.all(axis=1))]
+# The hyper-parameters ``check_hyperparameters`` judges, with the default a file without one loads with.
+HYPERPARAMETERS = {
+    name: inspect.signature(TabularAlgorithm).parameters[name].default
+    for name in inspect.signature(check_hyperparameters).parameters
+    if name != "ranges"
+}
 
 
-def _mask_of(rows: list[list[int]], shape: tuple[int, ...]) -> np.ndarray:
-    """The (S, A) mask that ``_rows_of`` wrote."""
-    mask = np.ones(shape, dtype=bool)
-    for row, *allowed in rows:
-        mask[row] = False
-        mask[row, allowed] = True
-    return mask
+def _subclasses(cls: type) -> list[type]:
+    return [cls, *(c for sub in cls.__subclasses__() for c in _subclasses(sub))]
 
 
-_UNREADABLE = object()  # not a zip with a JSON data entry: SB3's load says what is wrong
+def _file_space(data: dict[str, Any]) -> str:
+    """The observation space a file's table rows stand for, as an error names it."""
+    index_state = data.get("index_state")
+    if isinstance(index_state, dict):
+        try:
+            return str(space_from_data(index_state.get("space")))
+        except (RltabError, TypeError, ValueError, KeyError):
+            return "the space its state index was saved with"
+    space = data.get("observation_space")
+    n = space.get("n") if isinstance(space, dict) else None
+    return f"Discrete({n})" if n is not None else "Discrete states"
 
 
-def _saved_algorithm(path: Any) -> Any:
-    """The class name in a model file's ``data`` entry (None where there is none), or ``_UNREADABLE``."""
-    try:
-        file = open_path(path, "r", verbose=0, suffix="zip")
-    except (OSError, ValueError):
-        return _UNREADABLE
-    start = file.tell()
-    try:
-        with zipfile.ZipFile(file) as archive:
-            data = json.loads(archive.read("data"))
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
-        return _UNREADABLE
-    finally:
-        if isinstance(path, io.IOBase):
-            file.seek(start)  # the caller's stream, for SB3's load to read from the start
-        else:
-            file.close()
-    return data.get("algorithm") if isinstance(data, dict) else None
-
-
-def _shown_path(path: Any) -> str:
-    return str(path) if isinstance(path, str | os.PathLike) else "the file"
-
-
-def _plain(value: Any) -> Any:
-    """NumPy arrays and numbers in env kwargs (a FrozenLake ``desc``) as the lists, numbers and text JSON holds."""
-    if isinstance(value, np.ndarray | np.generic):
-        return _plain(value.tolist())
-    if isinstance(value, bytes):  # a char array's cells: b"S" is "S" to the env's np.asarray(desc, dtype="c")
-        return value.decode("latin-1")
-    if isinstance(value, list | tuple):
-        return [_plain(item) for item in value]
-    if isinstance(value, dict):
-        return {key: _plain(item) for key, item in value.items()}
-    return value
+def _same_kind(indexed: bool, space: gym.Space, trained_on: Any) -> None:
+    """A model whose rows are a ``Discrete`` env's states takes envs of such states; one whose rows index other
+    observations takes envs of those (not SB3's "Discrete(16) != Discrete(100000)")."""
+    if indexed == needs_index(space):
+        return
+    raise ValueError(
+        f"the model was trained on observations of {trained_on}, and the env observes {space}: give it an env of "
+        "the kind it was trained on"
+    )

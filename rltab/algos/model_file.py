@@ -12,7 +12,6 @@ by an unpickler that knows only those types, the learning-rate schedule is rebui
 from __future__ import annotations
 
 import base64
-import inspect
 import io
 import json
 import pickle
@@ -26,7 +25,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from rltab.algos.base import TabularAlgorithm, check_hyperparameters, whole_number
+from rltab.algos.arguments import check_hyperparameters, whole_number
+from rltab.algos.base import HYPERPARAMETERS
 from rltab.algos.policy import TabularPolicy
 from rltab.errors import RltabError
 from rltab.model import MASK_SOURCES
@@ -54,12 +54,6 @@ SAFE_GLOBALS = {
     ("numpy.random._pcg64", "PCG64"),
     ("numpy.random.bit_generator", "SeedSequence"),
     ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
-}
-# The hyper-parameters ``check_hyperparameters`` judges, with the constructor's default a file without one loads.
-HYPERPARAMETERS = {
-    name: inspect.signature(TabularAlgorithm).parameters[name].default
-    for name in inspect.signature(check_hyperparameters).parameters
-    if name != "ranges"
 }
 EXPECTED_TYPES = {
     "_last_obs": (np.ndarray, type(None)),

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-from numbers import Real
 from typing import Any
 
 import numpy as np
@@ -13,6 +11,7 @@ from stable_baselines3.common.policies import BasePolicy
 from torch import nn
 
 from rltab import planning
+from rltab.algos.arguments import is_finite_number
 
 
 class TabularPolicy(BasePolicy):
@@ -32,7 +31,7 @@ class TabularPolicy(BasePolicy):
         **kwargs: Any,
     ) -> None:
         super().__init__(observation_space, action_space, **kwargs)
-        if isinstance(initial_value, bool) or not isinstance(initial_value, Real) or not math.isfinite(initial_value):
+        if not is_finite_number(initial_value):
             raise ValueError(f"initial_value must be a finite number, got {initial_value!r}")
         self.n_tables = n_tables
         self.initial_value = initial_value

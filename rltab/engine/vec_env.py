@@ -2,8 +2,9 @@
 
 SB3's ``DummyVecEnv`` + ``Monitor`` cost more than a tabular env's own ``step``; this ``DummyVecEnv`` steps the same
 gymnasium envs with preallocated buffers and adds the ``info["episode"]`` records that ``Monitor``/``VecMonitor``
-give. Being a ``DummyVecEnv`` (whose attribute, method and render calls it inherits), it passes SB3's checks that
-the training and evaluation envs are of one type.
+give (where no ``Monitor`` inside the env gave its own). Being a ``DummyVecEnv`` (whose attribute, method and render
+calls it inherits), it passes SB3's checks that the training and evaluation envs are of one type; it has none of
+``DummyVecEnv``'s own buffers (``buf_obs``, ``buf_rews``, ``keys``, ``actions``).
 It keeps its own seeds and options for the next reset rather than SB3's private ones. Given a ``StateIndex``
 (``rltab.spaces``), it turns any observation (a tuple, a dict, an image) into its row, and its observation space
 is ``Discrete(rows)``: the learners see integer states whatever the env gives.
@@ -95,8 +96,8 @@ class TabularVecEnv(DummyVecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         if not self._reset_done:
             raise gym.error.ResetNeeded(
-                "Cannot step the envs before they are reset (a model loaded with force_reset=False continues from "
-                "its saved observation, which these envs never reached: load with force_reset=True, the default)"
+                "Cannot step the envs before they are reset: call reset() first (a model given them by load or "
+                "set_env with force_reset=False continues from its saved observation, which they never reached)"
             )
         n = self.num_envs
         rewards = [0.0] * n

@@ -2,7 +2,8 @@
 
 The run directory gets ``config.yaml``, ``results.csv`` (one row per point and seed), ``summary.json``
 (statistics per point), ``curves.csv`` (learning curves per point: mean and 95% interval over seeds),
-``study.png``, ``curves.png`` and ``recording.rrd``. Everything the user can get wrong is refused before the
+``study.png``, ``curves.png`` and ``recording.rrd`` (``--no-plots``: none of the three; ``--no-rerun`` or
+``logging.rerun: false``: no recording). Everything the user can get wrong is refused before the
 run directory exists.
 """
 
