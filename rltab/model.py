@@ -299,14 +299,25 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: str = "auto")
     except (TypeError, ValueError):
         raise RltabError(f"{name}: P entries must be (probability, next_state, reward, terminated) tuples") from None
     offsets = np.concatenate([[0], np.cumsum(lengths)])
+
+    def entry(k: int) -> str:  # the k-th entry of the flat table, as the env's P names it
+        s, a = divmod(int(np.searchsorted(offsets, k, side="right")) - 1, n_actions)
+        return f"P[{s}][{a}] has the entry {flat[k]!r}"
+
+    bad = ~np.isfinite(data).all(axis=1)
+    if bad.any():
+        raise RltabError(f"{name}: {entry(int(np.argmax(bad)))}, with a value that is not finite")
     probs, next_states = data[:, 0], data[:, 1].astype(np.int64)
-    if (probs < 0).any() or (next_states < 0).any() or (next_states >= n_states).any():
-        raise RltabError(f"{name}: P has negative probabilities or next states outside 0..{n_states - 1}")
+    bad = (probs < 0) | (next_states != data[:, 1]) | (next_states < 0) | (next_states >= n_states)
+    if bad.any():
+        raise RltabError(
+            f"{name}: {entry(int(np.argmax(bad)))}; a probability must be >= 0 and a next state in 0..{n_states - 1}"
+        )
     sums = np.add.reduceat(probs, offsets[:-1])
     worst = int(np.argmax(np.abs(sums - 1.0)))
     if abs(sums[worst] - 1.0) > 1e-9:
         s, a = divmod(worst, n_actions)
-        raise RltabError(f"{name}: probabilities of P[{s}][{a}] sum to {float(sums[worst])!r}, not 1")
+        raise RltabError(f"{name}: probabilities of P[{s}][{a}] sum to {float(sums[worst]):.12g}, not 1")
     terminated = data[:, 3].astype(bool)
 
     start = np.asarray(getattr(unwrapped, "initial_state_distrib", np.zeros(0)), dtype=np.float64).ravel()

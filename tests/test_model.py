@@ -189,6 +189,23 @@ def test_refuses_a_table_that_is_not_a_distribution():
     assert from_env(BadTable(scale=2.0), "good").probs.tolist() == [1.0] * 8
 
 
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ((1.0, 1, float("nan"), False), r"P\[1\]\[1\] has the entry \(1.0, 1, nan, False\), with a value that is not"),
+        ((1.0, 1, float("inf"), False), r"P\[1\]\[1\] has the entry \(1.0, 1, inf, False\), with a value that is not"),
+        ((1.0, 99, 0.0, False), r"P\[1\]\[1\] has the entry \(1.0, 99, 0.0, False\); a probability must be >= 0 and"),
+        ((1.0, 1.5, 0.0, False), r"P\[1\]\[1\] has the entry \(1.0, 1.5, 0.0, False\); a probability must be"),
+    ],
+)
+def test_a_bad_entry_of_a_table_is_named(entry, message):
+    """A nan reward used to pass, and value iteration then blamed rewards too large; the rest named no entry."""
+    env = gym.make("FrozenLake-v1")
+    env.unwrapped.P[1][1] = [entry]
+    with pytest.raises(RltabError, match=f"^lake: {message}"):
+        from_env(env, "lake")
+
+
 def test_refuses_discrete_with_offset():
     class Shifted(NoTable):
         observation_space = spaces.Discrete(4, start=1)
@@ -228,7 +245,8 @@ def test_make_env_accepts_gymnasiums_module_form():
         (
             "FrozenLake-v1",
             {"success_rate": 5},  # taken, but its P table is then no model: the kwargs are to blame, not the id
-            "env.kwargs: FrozenLake-v1 made with them: P has negative probabilities or next states outside 0..15",
+            "env.kwargs: FrozenLake-v1 made with them: P[0][0] has the entry (-2.0, 0, 0, False); a probability "
+            "must be >= 0 and a next state in 0..15",
         ),
         (
             "rltab/GridWorld-v0",

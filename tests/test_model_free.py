@@ -18,7 +18,7 @@ from rltab.algos import load_model
 from rltab.envs import blackjack
 from rltab.evaluation import report, sample_policy
 from rltab.spaces import RadixIndex, make_index
-from tests.envs import PLAIN_GRID_ID
+from tests.envs import HIDDEN_CHAIN_ID, PLAIN_GRID_ID
 
 GRID_RUN = ["--set", "train.episodes=300", "--set", "eval.every=150", "--set", "eval.final_episodes=300"]
 UNAVAILABLE = f"not available: {PLAIN_GRID_ID} has no transition model"
@@ -182,3 +182,23 @@ def test_without_goals_success_is_a_reward_for_arriving():
     path = np.zeros(16, dtype=int)
     path[[0, 4, 9]], path[[8, 13, 14]] = 1, 2  # down, down, right, down, right, right
     assert sample_policy(lake, path, None, 5, 0) == (1.0, 1.0, 6.0)
+
+
+def test_a_discrete_env_without_a_model_trains_and_evaluates(tmp_path):
+    """Its states are the rows themselves (no index): eval refused the run, and the summary said nothing of
+    the rows."""
+    config = tmp_path / "chain.yaml"
+    config.write_text(
+        f"env: {{id: {HIDDEN_CHAIN_ID}, import: [tests.envs]}}\ntrain: {{episodes: 300}}\n"
+        "eval: {every: 300, final_episodes: 50}\n",
+        encoding="utf-8",
+    )
+    out = tmp_path / "run"
+    trained = run_here("train", str(config), "--out", str(out), "--no-rerun", cwd=ROOT)
+    assert trained.returncode == 0, trained.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exact_unavailable"] == f"{HIDDEN_CHAIN_ID} has no transition model"
+    assert summary["state_index"] == "discrete" and 2 <= summary["states_seen"] <= 5  # the goal is never acted in
+    evaluated = run_here("eval", str(out), "--episodes", "20", "--allow-import", cwd=ROOT)
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "Sampled mean return (20 episodes): " in evaluated.stdout and "not available" in evaluated.stdout

@@ -72,7 +72,7 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
         env.close()
         raise
     index = getattr(algorithm, "state_index", None)
-    rows = model.n_states if model is not None else (index.n_states if index is not None else None)
+    rows = model.n_states if model is not None else index.n_states if index is not None else env.observation_space.n
     if (rows, env.action_space.n) != algorithm.q_tables.shape[1:]:
         env.close()
         raise RltabError(f"{path}: the model's table does not fit {env_config.id}'s spaces")

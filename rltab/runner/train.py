@@ -37,7 +37,7 @@ from rltab.rundir import (
     write_summary,
 )
 from rltab.runner.solve import solve_model
-from rltab.spaces import StateCapError, StateIndex, is_continuous, make_index, needs_index
+from rltab.spaces import DiscreteIndex, StateCapError, StateIndex, is_continuous, make_index, needs_index
 
 if TYPE_CHECKING:  # torch, SB3 and numba load only once the config, the env and --out have been checked
     from rltab.algos import TabularAlgorithm
@@ -384,10 +384,9 @@ def _finish(
         "policy_agreement": float(np.mean(policy == baseline.policy)) if baseline else None,
         **extra,
     }
-    if model is None:
+    if model is None:  # the rows: an index of the env's observations, or its Discrete states themselves
         summary["exact_unavailable"] = no_model_reason(config.env.id)
-    if index is not None:
-        summary["state_index"] = index.kind
+        summary["state_index"] = index.kind if index is not None else DiscreteIndex.kind
         seen = getattr(index, "size", None)  # a growing index knows; else the rows learning changed
         summary["states_seen"] = int(seen if seen is not None else _visited(algorithm).sum())
     return summary

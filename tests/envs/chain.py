@@ -22,7 +22,7 @@ class SlipperyChain(gym.Env):
         self.n, self.slip = int(n), float(slip)
         self.observation_space = spaces.Discrete(self.n)
         self.action_space = spaces.Discrete(2)
-        self.P = {s: {a: self._outcomes(s, a) for a in (0, 1)} for s in range(self.n)}
+        self.P = self.table = {s: {a: self._outcomes(s, a) for a in (0, 1)} for s in range(self.n)}
         self.s = 0
 
     def _outcomes(self, s: int, a: int) -> list[tuple[float, int, float, bool]]:
@@ -41,9 +41,19 @@ class SlipperyChain(gym.Env):
         return self.s, {}
 
     def step(self, action: int) -> tuple[int, float, bool, bool, dict]:
-        outcomes = self.P[self.s][int(action)]
+        outcomes = self.table[self.s][int(action)]
         u = self.np_random.random()
         cumulative = np.cumsum([p for p, *_ in outcomes])
         pick = min(int(np.searchsorted(cumulative, u, side="right")), len(outcomes) - 1)
         _, self.s, reward, terminated = outcomes[pick]
         return self.s, reward, terminated, False, {}
+
+
+class HiddenChain(SlipperyChain):
+    """The same chain without its ``P`` attribute: a plain ``Discrete`` env that rltab has no model of."""
+
+    follows_p_table = False
+
+    def __init__(self, n: int = 6, slip: float = 0.2) -> None:
+        super().__init__(n, slip)
+        del self.P
