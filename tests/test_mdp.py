@@ -334,3 +334,53 @@ def test_training_where_episodes_never_end_is_refused(tmp_path):
     )  # fmt: skip
     assert limited.returncode == 0, limited.stderr
     assert json.loads((out / "summary.json").read_text())["episodes"] == 5
+
+
+# --- episodes that could never end ------------------------------------------------------------------------
+TRAP_P = [
+    [[0, 1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+    [[0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "stuck"),
+    [
+        ({}, [1]),  # action 0 from the start leads into state 1, which only loops
+        ({"start": [0, 0, 1, 0]}, []),  # starting in 2, the trap is never reached
+        ({"mask": [[0, 1], [1, 1], [1, 1], [1, 1]]}, []),  # the start may not take the action into it
+        ({"time_limit": 50}, None),  # a time limit ends every episode: nothing to refuse
+    ],
+)
+def test_a_state_the_start_reaches_and_no_policy_leaves_is_refused_without_a_time_limit(tmp_path, kwargs, stuck):
+    """Training there ran for ever (10 billion steps in ten minutes): epsilon-greedy walks in sooner or later."""
+    from rltab.envs.factory import check_episodes_end, stuck_states
+
+    env = TabularMDP(np.array(TRAP_P, dtype=float), np.zeros(4), terminal=[2, 3], **kwargs)
+    model = from_env(env)
+    if stuck is None:
+        check_episodes_end(model, "trap.yaml")
+        return
+    assert np.flatnonzero(stuck_states(model)).tolist() == stuck
+    if stuck:
+        with pytest.raises(ConfigError) as info:
+            check_episodes_end(model, "trap.yaml")
+        assert str(info.value) == (
+            "trap.yaml: env.max_episode_steps: TabularMDP has no time limit, and from state 1 (one of 1 the start "
+            "can reach) no actions lead to the end of an episode, so a training episode that gets there would "
+            "never end; give env.max_episode_steps"
+        )
+    else:
+        check_episodes_end(model, "trap.yaml")
+
+
+def test_rltab_train_refuses_a_trap_with_one_line_and_no_run_dir(tmp_path):
+    config = tmp_path / "trap.yaml"
+    config.write_text(
+        f"env: {{id: rltab/MDP-v0, kwargs: {{P: {TRAP_P}, R: [0, 0, 0, 0], terminal: [2, 3]}}}}\n"
+        "train: {episodes: 200}\n",
+        encoding="utf-8",
+    )
+    result = run_here("train", str(config), "--out", str(tmp_path / "run"))
+    assert result.returncode == 2 and result.stderr.count("\n") == 1 and "from state 1 (one of 1" in result.stderr
+    assert not (tmp_path / "run").exists()

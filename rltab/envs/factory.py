@@ -10,6 +10,7 @@ import warnings
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.envs.registration import EnvSpec, load_env_creator
 
 import rltab.envs  # noqa: F401  (registers rltab/GridWorld-v0)
@@ -192,11 +193,44 @@ def make_model(
 
 
 def check_episodes_end(model: TabularModel, source: str) -> None:
-    """Refuse to train on an env whose episodes can never end: no time limit and no terminating transition."""
-    if model.time_limit is None and not model.terminated.any():
+    """Refuse to train on an env whose episodes may never end: no time limit, and a state the start can reach
+    from which no actions lead to a terminating transition (epsilon-greedy reaches it sooner or later)."""
+    if model.time_limit is not None:
+        return
+    if not model.terminated.any():
         raise ConfigError(
             source,
             "env.max_episode_steps",
             f"{model.env_id} has no time limit and no terminal states, so a training episode would never end; "
             "give env.max_episode_steps",
         )
+    stuck = np.flatnonzero(stuck_states(model))
+    if stuck.size:
+        raise ConfigError(
+            source,
+            "env.max_episode_steps",
+            f"{model.env_id} has no time limit, and from state {int(stuck[0])} (one of {stuck.size} the start can "
+            "reach) no actions lead to the end of an episode, so a training episode that gets there would never "
+            "end; give env.max_episode_steps",
+        )
+
+
+def stuck_states(model: TabularModel) -> np.ndarray:
+    """The states (S,) bool that some policy reaches from the start and from which no policy ends the episode:
+    two graph searches, each a matrix-vector product per step over the non-terminating transitions."""
+    shape, allowed, continuing = (model.n_states, model.n_actions), model.allowed, model.continuing
+    ends = (1.0 - np.asarray(continuing.sum(axis=1)).ravel()).reshape(shape) > 1e-12
+    can_end = (ends & allowed).any(axis=1)
+    while True:  # backwards: a state can end where one of its actions may lead to a state that can
+        grown = can_end | ((np.asarray(continuing @ can_end.astype(float)).reshape(shape) > 0) & allowed).any(axis=1)
+        if (grown == can_end).all():
+            break
+        can_end = grown
+    reached = model.start > 0
+    while True:  # forwards: every state an allowed action may lead to, without the episode ending
+        weights = (reached[:, None] & allowed).ravel().astype(float)
+        grown = reached | (np.asarray(continuing.T @ weights).ravel() > 0)
+        if (grown == reached).all():
+            break
+        reached = grown
+    return reached & ~can_end
