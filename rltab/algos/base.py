@@ -265,10 +265,11 @@ class TabularAlgorithm(BaseAlgorithm):
             return None
         if spec is None:
             return None
-        kwargs = {
-            key: saved.plain(value) for key, value in spec.kwargs.items()
-        }  # JSON, not a pickle load_model refuses
-        return {"id": spec.id, "kwargs": kwargs, "max_episode_steps": spec.max_episode_steps}
+        kwargs = {key: saved.plain(value) for key, value in spec.kwargs.items()}  # JSON: no pickle to refuse
+        entry_point = spec.entry_point if isinstance(spec.entry_point, str) else None  # its module registers the id
+        return {
+            "id": spec.id, "kwargs": kwargs, "max_episode_steps": spec.max_episode_steps, "entry_point": entry_point
+        }  # fmt: skip
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()

@@ -21,10 +21,19 @@ def _env_config(spec: object, source: str, action_mask: object) -> EnvConfig:
         raise RltabError(f"{source}: the model's env spec is not a mapping")
     fields = {key: spec.get(key) for key in ("id", "kwargs", "max_episode_steps")}
     fields["action_mask"] = action_mask
+    entry_point = spec.get("entry_point")
+    if isinstance(entry_point, str) and ":" in entry_point and not _registered(fields["id"]):
+        fields["import"] = [entry_point.partition(":")[0]]  # a user's env: its module registers it (--allow-import)
     try:
         return check(fields, EnvConfig, source)
     except ConfigError as exc:
         raise RltabError(f"{source}: the model's env spec has a bad {exc.key}: {exc.message}") from None
+
+
+def _registered(env_id: object) -> bool:
+    import gymnasium as gym
+
+    return isinstance(env_id, str) and env_id in gym.registry
 
 
 def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = False) -> dict:
