@@ -176,6 +176,23 @@ def test_kwargs_are_checked_against_the_constructor_of_a_user_env(kwargs, messag
     assert str(caught.value) == f"exp.yaml: {message}"
 
 
+def test_a_keyword_for_an_env_that_takes_none_says_so(monkeypatch):
+    class Fixed(gym.Env):
+        observation_space, action_space = gym.spaces.Discrete(2), gym.spaces.Discrete(2)
+
+        def __init__(self) -> None:
+            pass
+
+    monkeypatch.setitem(
+        gym.registry, "rltab-test/Fixed-v0", gym.envs.registration.EnvSpec("rltab-test/Fixed-v0", Fixed)
+    )
+    with pytest.raises(ConfigError) as caught:
+        make_env(EnvConfig(id="rltab-test/Fixed-v0", kwargs={"size": 3}), "exp.yaml")
+    assert str(caught.value) == (
+        "exp.yaml: env.kwargs.size: rltab-test/Fixed-v0 takes no such keyword; it takes no keyword arguments"
+    )  # not "allowed: " and nothing
+
+
 def test_a_whole_number_for_an_integer_keyword_arrives_as_an_integer():
     env = make_env(EnvConfig(id=SLIPPERY_CHAIN_ID, kwargs={"n": 4.0, "slip": 0}), "exp.yaml")
     assert type(env.unwrapped.n) is int and env.unwrapped.n == 4 and env.unwrapped.slip == 0.0

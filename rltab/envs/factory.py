@@ -74,7 +74,8 @@ def _checked_kwargs(kwargs: dict[str, Any], env_id: str, source: str, spec: EnvS
         key = f"env.kwargs.{name}"
         if name not in named:
             if not takes_any and name not in MAKE_KEYWORDS:
-                raise ConfigError(source, key, f"{env_id} takes no such keyword; allowed: {', '.join(named)}")
+                allowed = f"allowed: {', '.join(named)}" if named else "it takes no keyword arguments"
+                raise ConfigError(source, key, f"{env_id} takes no such keyword; {allowed}")
             continue
         default = spec.kwargs.get(name, parameters[name].default)
         if isinstance(default, bool) and not isinstance(value, bool):
