@@ -88,6 +88,14 @@ def test_a_bare_model_file_of_a_users_env_names_the_module_that_registers_it(gri
     assert "Sampled success rate (20 episodes): " in result.stdout
 
 
+def test_plot_draws_the_sampled_success_of_a_run_without_a_model(grid_run, tmp_path):
+    """Its successes are sampled (no exact ones): plot took the env for one without goals and drew returns."""
+    _, out = grid_run
+    result = run_here("plot", str(out), "--metric", "success", "--out", str(tmp_path / "p.png"))
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "p.png").stat().st_size > 0
+
+
 def test_the_recording_has_the_table_and_a_heat_map_over_the_parts(grid_run):
     _, out = grid_run
     path = out / "recording.rrd"

@@ -49,7 +49,7 @@ def read_run(path: Path) -> dict[str, Any]:
 def _has_goals(summary: dict[str, Any]) -> bool:
     if summary["command"] == "sweep":
         return "exact_success" in summary["metrics"]
-    return summary.get("exact_success_rate") is not None
+    return summary.get("success_rate") is not None or summary.get("exact_success_rate") is not None  # sampled too
 
 
 def _train_series(path: Path, summary: dict[str, Any], metric: str) -> Any:
