@@ -118,7 +118,7 @@ BAD_ARRAYS = {
     ),
     "start-sum": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], start=[0.5, 0.6]), "start sums to 1.1, not 1"),
     "start-state": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], start=2), "start must be a state in 0..1"),
-    "terminal": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[5]), "terminal[0] is 5.0"),
+    "terminal": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[5]), "terminal[0] is 5"),
     "terminal-flags": (
         dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[True]),
         "terminal as booleans has shape (1,); expected (S,) = (2,)",
@@ -128,10 +128,10 @@ BAD_ARRAYS = {
         dict(P=[[[1, 0], [0, 1]], [[1, 0], [0, 1]]], R=[0, 1], mask=[[1, 0], [0, 0]]),
         "mask allows no action in state 1 (mask[1] is all 0)",
     ),
-    "mask-values": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], mask=[[2], [1]]), "mask[0, 0] is 2.0"),
+    "mask-values": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], mask=[[2], [1]]), "mask[0, 0] is 2"),
     "no-arrays": (dict(), "needs the arrays P (A, S, S) and R, or file: path/to/mdp.npz"),
     "time-limit": (dict(P=[[[1]]], R=[0], time_limit=0), "time_limit must be an integer >= 1, got 0"),
-    "goal": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[1], goal=[2]), "goal[0] is 2.0"),
+    "goal": (dict(P=[[[1, 0], [0, 1]]], R=[0, 1], terminal=[1], goal=[2]), "goal[0] is 2"),
     "goal-as-0/1": (  # S flags as integers read as indices would make state 0 a goal
         dict(P=[[[1, 0, 0], [0, 1, 0], [0, 0, 1]]], R=[0, 0, 1], terminal=[2], goal=[0, 0, 1]),
         "goal lists state 0 more than once; to give S flags, use true/false",
