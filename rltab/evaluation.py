@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -192,6 +194,22 @@ def with_horizon(env: gym.Env, horizon: int) -> gym.Env:
     return env if time_limit_wrapper(env) is not None else gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
 
 
+AGREEMENT_SIGMAS = 6.0  # beyond this many standard deviations, chance is about one in a billion
+
+
+def _check_agreement(sampled: float, exact: float, episodes: int, env_id: str) -> None:
+    """Warn where the sampled success rate is not what the model's exact one allows by chance: the env's ``step``
+    does not do what its ``P`` table says (a ``follows_p_table`` claim that is false)."""
+    successes, expected = round(sampled * episodes), exact * episodes
+    spread = math.sqrt(episodes * exact * (1.0 - exact))
+    if abs(successes - expected) - 0.5 > max(AGREEMENT_SIGMAS * spread, 1e-6 * episodes):
+        warnings.warn(
+            f"{env_id}: {successes} of {episodes} sampled episodes succeeded, where its model gives a success rate of "
+            f"{exact:.4f} ({expected:.1f} expected): the env's step does not follow its P table",
+            stacklevel=3,
+        )
+
+
 def report(
     env: gym.Env,
     model: TabularModel | None,
@@ -209,6 +227,8 @@ def report(
         return PolicyReport(sampled.success_rate, sampled.mean_return, None, None, sampled.mean_length)
     exact = planning.evaluate_policy_exact(model, policy, horizon)
     has_goals = model.has_goals
+    if has_goals:
+        _check_agreement(sampled.success_rate, exact.success, episodes, model.env_id)
     return PolicyReport(
         sampled.success_rate if has_goals else None,
         sampled.mean_return,

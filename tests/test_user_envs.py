@@ -76,6 +76,23 @@ def test_the_opt_in_env_steps_as_its_p_table_says():
     assert not step_matches_p_table(wrong)  # the check catches an env whose claim is false
 
 
+def test_sampled_success_that_chance_cannot_explain_warns_that_step_does_not_follow_p():
+    """A false follows_p_table claim: training printed sampled and exact figures far apart without a word."""
+    import warnings
+
+    from rltab.evaluation import report
+
+    right = np.ones(6, dtype=np.int64)  # always right: success about 0.998 within 40 steps at slip 0.3
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        honest = report(gym.wrappers.TimeLimit(SlipperyChain(slip=0.3), 40), from_env(SlipperyChain(slip=0.3)),
+                        right, 1000, 40, 0)  # fmt: skip
+    assert abs(honest.success_rate - honest.exact_success_rate) < 0.01
+    liar = WrongSlip(slip=0.3)
+    with pytest.warns(UserWarning, match=r"^WrongSlip: 9\d\d of 1000 sampled episodes succeeded, where its model"):
+        report(gym.wrappers.TimeLimit(liar, 40), from_env(liar), right, 1000, 40, 0)
+
+
 def test_the_opt_in_lets_the_compiled_engine_and_exact_evaluation_in():
     from rltab import QLearning
 

@@ -22,7 +22,8 @@ def _env_config(spec: object, source: str, action_mask: object) -> EnvConfig:
     fields = {key: spec.get(key) for key in ("id", "kwargs", "max_episode_steps")}
     fields["action_mask"] = action_mask
     entry_point = spec.get("entry_point")
-    if isinstance(entry_point, str) and ":" in entry_point and not _registered(fields["id"]):
+    env_id = fields["id"]
+    if isinstance(entry_point, str) and ":" in entry_point and ":" not in str(env_id) and not _registered(env_id):
         fields["import"] = [entry_point.partition(":")[0]]  # a user's env: its module registers it (--allow-import)
     try:
         return check(fields, EnvConfig, source)
