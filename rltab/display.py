@@ -6,6 +6,7 @@ import os
 import sys
 
 import numpy as np
+from gymnasium import spaces
 
 from rltab.model import TabularModel
 from rltab.spaces import RadixIndex, StateIndex
@@ -54,7 +55,8 @@ def index_policy_lines(
     count of the states seen and of the actions chosen."""
     sizes = index.sizes if isinstance(index, RadixIndex) else ()
     seen = np.asarray(visited, dtype=bool)
-    if len(sizes) in (2, 3) and len(getattr(index.space, "spaces", ())) == len(sizes) and seen.any():
+    names = _part_names(index.space)
+    if len(sizes) in (2, 3) and names is not None and len(names) == len(sizes) and seen.any():
         shape = (*sizes, 1) if len(sizes) == 2 else sizes
         grid, mask = np.asarray(policy).reshape(shape), seen.reshape(shape)
         rows, cols = np.flatnonzero(mask.any(axis=(1, 2))), np.flatnonzero(mask.any(axis=(0, 2)))
@@ -62,16 +64,27 @@ def index_policy_lines(
         lines = []
         for third in np.flatnonzero(mask.any(axis=(0, 1))):
             if len(sizes) == 3:
-                lines.append(f"{indent}part 3 = {lows[2] + third}:")
+                lines.append(f"{indent}{names[2]} = {lows[2] + third}:")
             width = max(len(str(lows[1] + cols[-1])), max(len(label) for label in labels))
             lines.append(indent + " " * 4 + " ".join(f"{lows[1] + c:>{width}}" for c in cols))
             for r in rows:
                 cells = [labels[grid[r, c, third]] if mask[r, c, third] else "·" for c in cols]
                 lines.append(indent + f"{lows[0] + r:>3} " + " ".join(f"{cell:>{width}}" for cell in cells))
-        return lines
+        return [*lines, f"{indent}(rows: {names[0]}, columns: {names[1]})"]
     counts = np.bincount(np.asarray(policy)[seen], minlength=len(labels))
     tally = ", ".join(f"{labels[a]} {counts[a]}" for a in range(len(labels)))
     return [indent + f"({int(seen.sum())} states seen, not a map; actions chosen: {tally})"]
+
+
+def _part_names(space: spaces.Space) -> list[str] | None:
+    """What each part of a structured observation is called: a Dict's keys, else "part 1", "part 2", ..."""
+    if isinstance(space, spaces.Dict):
+        return list(space.spaces)
+    if isinstance(space, spaces.Tuple):
+        return [f"part {i + 1}" for i in range(len(space.spaces))]
+    if isinstance(space, spaces.MultiDiscrete) and space.nvec.ndim == 1:
+        return [f"part {i + 1}" for i in range(len(space.nvec))]
+    return None
 
 
 def value_list(values: np.ndarray) -> str:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
+
 from rltab import display, planning
 from rltab.config import load_config
 from rltab.envs.factory import make_model
@@ -42,3 +44,19 @@ def test_side_by_side_keeps_the_coloured_block_aligned() -> None:
     lines = display.policy_and_values(model, solution.policy, solution.values, color=True)
     plain = display.policy_and_values(model, solution.policy, solution.values, color=False)
     assert [ANSI.sub("", line) for line in lines[: len(plain)]] == plain
+
+
+def test_a_policy_over_structured_observations_is_a_grid_that_names_its_axes():
+    """A Dict's parts come sorted by key (col before row) and MultiDiscrete ones printed no map at all."""
+    from gymnasium import spaces
+
+    from rltab.display import index_policy_lines
+    from rltab.spaces import make_index
+
+    labels = ("←", "↓", "→", "↑")
+    lake = make_index(spaces.Dict({"row": spaces.Discrete(2), "col": spaces.Discrete(3)}), 100)
+    lines = index_policy_lines(lake, np.arange(6) % 4, labels, np.ones(6, dtype=bool))
+    assert lines == ["      0 1", "    0 ← ↓", "    1 → ↑", "    2 ← ↓", "  (rows: col, columns: row)"]
+    pair = make_index(spaces.MultiDiscrete([2, 2], start=[1, 0]), 100)
+    lines = index_policy_lines(pair, np.array([0, 1, 2, 3]), labels, np.ones(4, dtype=bool))
+    assert lines == ["      0 1", "    1 ← ↓", "    2 → ↑", "  (rows: part 1, columns: part 2)"]
