@@ -224,3 +224,17 @@ def test_a_discrete_env_without_a_model_trains_and_evaluates(tmp_path):
     evaluated = run_here("eval", str(out), "--episodes", "20", "--allow-import", cwd=ROOT)
     assert evaluated.returncode == 0, evaluated.stderr
     assert "Sampled mean return (20 episodes): " in evaluated.stdout and "not available" in evaluated.stdout
+
+
+def test_a_policy_over_discrete_states_from_a_start_prints_as_one_line():
+    from gymnasium import spaces
+
+    from rltab.runner.train import _policy_lines
+    from rltab.spaces import DiscreteIndex
+
+    class Stub:  # the learner's table, as _policy_lines reads it
+        q_tables = np.zeros((1, 3, 2))
+
+    env = gym.make("FrozenLake-v1")  # any env: the labels come from its action count alone
+    lines = _policy_lines(None, Stub(), np.array([1, 0, 1]), DiscreteIndex(spaces.Discrete(3, start=10)), env)
+    assert lines == ["  1 0 1"]  # it said "(3 states seen, not a map ...)"

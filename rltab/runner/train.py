@@ -406,7 +406,7 @@ def _policy_lines(
     if blackjack.is_blackjack(index):
         return ["  (S stick, H hit; rows: player sum, columns: dealer's card)", *blackjack.policy_grids(index, policy)]
     names, arrows = action_labels(env, algorithm.q_tables.shape[2])
-    if index is None:
+    if index is None or isinstance(index, DiscreteIndex):  # Discrete states, from 0 or from the space's start
         return ["  " + " ".join((arrows or names)[int(a)] for a in policy)]
     return display.index_policy_lines(index, policy, arrows or names, _visited(algorithm))
 
