@@ -194,20 +194,40 @@ def with_horizon(env: gym.Env, horizon: int) -> gym.Env:
     return env if time_limit_wrapper(env) is not None else gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
 
 
-AGREEMENT_SIGMAS = 6.0  # beyond this many standard deviations, chance is about one in a billion
+AGREEMENT_CHANCE = 1e-9  # a sampled success count less likely than this, by chance, is not chance
 
 
 def _check_agreement(sampled: float, exact: float, episodes: int, env_id: str) -> None:
-    """Warn where the sampled success rate is not what the model's exact one allows by chance: the env's ``step``
-    does not do what its ``P`` table says (a ``follows_p_table`` claim that is false)."""
+    """Warn where the sampled success count is one the model's exact rate gives by chance less than once in a
+    billion (binomial tails): the env's ``step`` or ``reset`` does not do what its ``P`` table and start say (a
+    ``follows_p_table`` claim that is false)."""
     successes, expected = round(sampled * episodes), exact * episodes
     spread = math.sqrt(episodes * exact * (1.0 - exact))
-    if abs(successes - expected) - 0.5 > max(AGREEMENT_SIGMAS * spread, 1e-6 * episodes):
+    if abs(successes - expected) <= 4.0 * spread + 0.5:  # well within chance: no tail to sum
+        return
+    if _binomial_tail(successes, episodes, exact) < AGREEMENT_CHANCE:
         warnings.warn(
             f"{env_id}: {successes} of {episodes} sampled episodes succeeded, where its model gives a success rate of "
-            f"{exact:.4f} ({expected:.1f} expected): the env's step does not follow its P table",
+            f"{exact:.4f} ({expected:.1f} expected): the env's step or reset does not follow its P table and start",
             stacklevel=3,
         )
+
+
+def _binomial_tail(k: int, n: int, p: float) -> float:
+    """P(X >= k) for k above the mean of X ~ Binomial(n, p), else P(X <= k): summed outwards from k, where the
+    terms only fall."""
+    if p <= 0.0 or p >= 1.0:
+        return 0.0 if k != round(n * p) else 1.0
+    upper = k > n * p
+    log_p, log_q = math.log(p), math.log1p(-p)
+    total, j = 0.0, k
+    while 0 <= j <= n:
+        term = math.exp(math.lgamma(n + 1) - math.lgamma(j + 1) - math.lgamma(n - j + 1) + j * log_p + (n - j) * log_q)
+        total += term
+        if term < 1e-18 * total or term == 0.0:
+            break
+        j += 1 if upper else -1
+    return total
 
 
 def report(

@@ -300,9 +300,10 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: str = "auto")
         raise RltabError(f"{name}: P entries must be (probability, next_state, reward, terminated) tuples") from None
     offsets = np.concatenate([[0], np.cumsum(lengths)])
 
-    def entry(k: int) -> str:  # the k-th entry of the flat table, as the env's P names it
+    def entry(k: int) -> str:  # the k-th entry of the flat table, as the env's P names it (numpy's as plain)
         s, a = divmod(int(np.searchsorted(offsets, k, side="right")) - 1, n_actions)
-        return f"P[{s}][{a}] has the entry {flat[k]!r}"
+        shown = tuple(value.item() if isinstance(value, np.generic) else value for value in flat[k])
+        return f"P[{s}][{a}] has the entry {shown!r}"
 
     bad = ~np.isfinite(data).all(axis=1)
     if bad.any():

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import re
 import tempfile
+import zipfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -583,12 +585,24 @@ def test_a_file_of_another_algorithm_is_refused_by_name(tmp_path):
         SARSA.load(stream)
     assert QLearning.load(stream).q_tables.shape == (1, 16, 4)  # the stream, read from where it was
 
-    class MyQ(QLearning):  # a user's subclass loads the files of the algorithm it extends, and its own
+    class _TestsOwnQ(QLearning):  # a user's subclass loads the files of the algorithm it extends, and its own
         pass
 
-    assert type(MyQ.load(tmp_path / "q.zip")) is MyQ
-    MyQ("TabularPolicy", frozenlake()).save(tmp_path / "myq.zip")
-    assert type(QLearning.load(tmp_path / "myq.zip")) is QLearning
+    assert type(_TestsOwnQ.load(tmp_path / "q.zip")) is _TestsOwnQ
+    _TestsOwnQ("TabularPolicy", frozenlake()).save(tmp_path / "own.zip")
+    assert type(QLearning.load(tmp_path / "own.zip")) is QLearning  # known here, with Q-learning's target
+
+    def rewritten(name: str, data: object) -> Path:
+        with zipfile.ZipFile(tmp_path / "q.zip") as source, zipfile.ZipFile(tmp_path / name, "w") as target:
+            for info in source.infolist():
+                target.writestr(info, json.dumps(data) if info.filename == "data" else source.read(info.filename))
+        return tmp_path / name
+
+    with pytest.raises(ValueError, match=r"unknown.zip holds a NotLoadedHereQ model, not a QLearning one: load it "
+                       r"with NotLoadedHereQ.load$"):  # fmt: skip
+        QLearning.load(rewritten("unknown.zip", {"algorithm": "NotLoadedHereQ"}))
+    with pytest.raises(ValueError, match=r"list.zip is not a model saved by rltab \(its data names no algorithm\)"):
+        QLearning.load(rewritten("list.zip", [1, 2]))
     DQN("MlpPolicy", "CartPole-v1").save(tmp_path / "dqn.zip")
     with pytest.raises(ValueError, match=r"dqn.zip is not a model saved by rltab \(its data names no algorithm\)$"):
         QLearning.load(tmp_path / "dqn.zip")
@@ -684,3 +698,14 @@ def test_an_env_of_another_kind_of_observation_is_refused_both_ways_by_set_env_a
         QLearning.load(tmp_path / "blackjack.zip", env=frozenlake())
     lake.set_env(frozenlake(map_name="4x4"))  # the same kind: fine
     assert QLearning.load(tmp_path / "blackjack.zip", env=gym.make("Blackjack-v1")).state_index is not None
+
+
+def test_an_env_rltab_indexed_already_is_taken_back_by_load_and_set_env(tmp_path):
+    """SB3's model.get_env() of an indexed model: its observation space is Discrete(rows), its index is the
+    model's, and that is the kind of env the model was trained on."""
+    model = QLearning("TabularPolicy", "Blackjack-v1", seed=0).learn(2000)
+    model.save(tmp_path / "bj.zip")
+    loaded = QLearning.load(tmp_path / "bj.zip", env=model.get_env())
+    assert np.array_equal(loaded.q_tables, model.q_tables) and loaded.state_index.n_states == model.q_tables.shape[1]
+    model.set_env(model.get_env())
+    model.learn(500, reset_num_timesteps=False)

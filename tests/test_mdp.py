@@ -366,9 +366,9 @@ def test_a_state_the_start_reaches_and_no_policy_leaves_is_refused_without_a_tim
         with pytest.raises(ConfigError) as info:
             check_episodes_end(model, "trap.yaml")
         assert str(info.value) == (
-            "trap.yaml: env.max_episode_steps: TabularMDP has no time limit, and from state 1 (one of 1 the start "
-            "can reach) no actions lead to the end of an episode, so a training episode that gets there would "
-            "never end; give env.max_episode_steps"
+            "trap.yaml: env.max_episode_steps: TabularMDP has no time limit, and no actions lead to the end of an "
+            "episode from state 1, which the start can reach (1 such state(s)), so a training episode that gets "
+            "there would never end; give env.max_episode_steps"
         )
     else:
         check_episodes_end(model, "trap.yaml")
@@ -382,5 +382,19 @@ def test_rltab_train_refuses_a_trap_with_one_line_and_no_run_dir(tmp_path):
         encoding="utf-8",
     )
     result = run_here("train", str(config), "--out", str(tmp_path / "run"))
-    assert result.returncode == 2 and result.stderr.count("\n") == 1 and "from state 1 (one of 1" in result.stderr
+    assert (
+        result.returncode == 2 and result.stderr.count("\n") == 1 and "from state 1, which the start" in result.stderr
+    )
     assert not (tmp_path / "run").exists()
+
+
+def test_a_loop_whose_probabilities_fall_short_of_1_by_rounding_is_still_a_trap():
+    """Rows are accepted within 1e-9 of 1; the missing 1e-10 is not a way out of the loop."""
+    from rltab.envs.factory import stuck_states
+
+    third = 0.3333333333
+    P = np.array([[[0, third, third, third, 0], [0, third, third, third, 0], [0, third, third, third, 0],
+                   [0, third, third, third, 0], [0, 0, 0, 0, 1]], [[0] * 4 + [1]] + [[0, third, third, third, 0]] * 3
+                  + [[0, 0, 0, 0, 1]]])  # fmt: skip
+    model = from_env(TabularMDP(P, np.zeros(5), terminal=[4]))
+    assert np.flatnonzero(stuck_states(model)).tolist() == [1, 2, 3]

@@ -311,3 +311,18 @@ def test_rltab_train_saves_the_run_so_far_when_the_env_raises(tmp_path, capsys, 
     assert saved == ["config.yaml", "model.zip", "progress.csv", "recording.rrd", "summary.json"]
     model = rltab.QLearning.load(run / "model.zip")
     assert model.num_timesteps == timesteps and model.q_table[0].any()  # what was learned, kept
+
+
+def test_a_rare_success_the_model_makes_unlikely_but_possible_is_chance_not_a_warning():
+    """One success in 1000 episodes at an exact rate of 5e-6 happens once in 200 runs: six normal standard
+    deviations, but not beyond chance. The binomial tail decides."""
+    import warnings
+
+    from rltab.evaluation import _check_agreement
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _check_agreement(0.001, 5e-6, 1000, "rare")
+        _check_agreement(0.999, 1 - 5e-6, 1000, "almost sure")
+    with pytest.warns(UserWarning, match="^never: 3 of 1000 sampled episodes succeeded"):
+        _check_agreement(0.003, 0.0, 1000, "never")

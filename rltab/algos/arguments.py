@@ -6,11 +6,12 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, Literal, get_args
 
 from rltab.model import MASK_SOURCES
 
-ENGINE_NAMES = ("auto", "python", "compiled")
+Engine = Literal["auto", "python", "compiled"]
+ENGINE_NAMES = get_args(Engine)
 COUNTS = ("chunk_episodes", "max_states")
 
 
@@ -33,6 +34,7 @@ def count(name: str, value: Any) -> int:
 
 
 def choice(name: str, value: Any, allowed: Iterable[str]) -> None:
+    """``value`` is one of ``allowed``; else ``ValueError`` listing them."""
     allowed = tuple(allowed)
     if value not in allowed:
         raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")

@@ -15,7 +15,7 @@ import os
 import sys
 import time
 import warnings
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -30,6 +30,7 @@ from rltab import planning
 from rltab.algos import saved
 from rltab.algos.arguments import (
     ENGINE_NAMES,
+    Engine,
     check_given,
     check_hyperparameters,
     check_loaded,
@@ -57,7 +58,6 @@ from rltab.spaces import (
     space_from_data,
 )
 
-Engine = Literal["auto", "python", "compiled"]  # arguments.ENGINE_NAMES
 MAX_STATES = 100_000  # default cap of the growing state index (observations that are not finite)
 ENGINES = {engine.name: engine for engine in (PythonEngine(), CompiledEngine())}
 
@@ -231,8 +231,8 @@ class TabularAlgorithm(BaseAlgorithm):
             check_loaded(data, {**custom, **kwargs}, HYPERPARAMETERS)
         if env is not None and data is not None:
             index_state = data.get("index_state")
-            _same_kind(index_state is not None, env.observation_space, _file_space(data))
-            if index_state is not None:
+            _same_kind(index_state is not None, env, _file_space(data))
+            if index_state is not None and needs_index(env.observation_space):  # (an indexed VecEnv is as it is)
                 index = index_from_state(env.observation_space, index_state)
                 env = cls._indexed(env, data.get("max_states", MAX_STATES), index)
         model = super().load(path, env=env, **kwargs)
@@ -241,17 +241,18 @@ class TabularAlgorithm(BaseAlgorithm):
         return model
 
     @classmethod
-    def _check_file(cls, data: dict[str, Any], path: Any) -> None:
-        """A file's algorithm is this class, a subclass's or one with the same TD target; else ``ValueError``."""
-        name = data.get("algorithm")
+    def _check_file(cls, data: Any, path: Any) -> None:
+        """A file's algorithm is this class, or one known here with the same TD target (a user's subclass);
+        else ``ValueError``."""
+        name = data.get("algorithm") if isinstance(data, dict) else None
         if not isinstance(name, str):
             raise ValueError(f"{saved.shown(path)} is not a model saved by rltab (its data names no algorithm)")
-        known = {c.__name__: c for c in _subclasses(TabularAlgorithm)}
-        other = known.get(name)
-        if other is not None and other.target is not cls.target:
+        other = {c.__name__: c for c in _subclasses(TabularAlgorithm)}.get(name)
+        if name != cls.__name__ and (other is None or other.target is not cls.target):
+            ours = other is not None and other.__module__.startswith("rltab.")
+            picks = ", or rltab.algos.load_model, which picks the class" if ours else ""
             raise ValueError(
-                f"{saved.shown(path)} holds a {name} model, not a {cls.__name__} one: load it with {name}.load, "
-                "or rltab.algos.load_model, which picks the class"
+                f"{saved.shown(path)} holds a {name} model, not a {cls.__name__} one: load it with {name}.load{picks}"
             )
 
     @staticmethod
@@ -321,7 +322,7 @@ class TabularAlgorithm(BaseAlgorithm):
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         index = self.state_index
-        _same_kind(index is not None, env.observation_space, index.space if index else self.observation_space)
+        _same_kind(index is not None, env, index.space if index else self.observation_space)
         env = self._indexed(env, self.max_states, self.state_index)
         check_tabular(env, type(self).__name__)
         super().set_env(env, force_reset)
@@ -617,10 +618,13 @@ def _file_space(data: dict[str, Any]) -> str:
     return f"Discrete({n})" if n is not None else "Discrete states"
 
 
-def _same_kind(indexed: bool, space: gym.Space, trained_on: Any) -> None:
+def _same_kind(indexed: bool, env: GymEnv, trained_on: Any) -> None:
     """A model whose rows are a ``Discrete`` env's states takes envs of such states; one whose rows index other
-    observations takes envs of those (not SB3's "Discrete(16) != Discrete(100000)")."""
-    if indexed == needs_index(space):
+    observations takes envs of those, or a ``TabularVecEnv`` that indexes them (not SB3's "Discrete(16) !=
+    Discrete(100000)")."""
+    index = env.index if isinstance(env, TabularVecEnv) else None
+    space = index.space if index is not None else env.observation_space
+    if indexed == (index is not None or needs_index(space)):
         return
     raise ValueError(
         f"the model was trained on observations of {trained_on}, and the env observes {space}: give it an env of "

@@ -13,9 +13,9 @@ import numpy as np
 from stable_baselines3.common.save_util import open_path
 
 
-def read_data(path: Any) -> dict[str, Any] | None:
-    """A model file's ``data`` entry as JSON (a path, or a stream left where it was); None where the file is not
-    a zip with a JSON ``data`` entry, which SB3's own load then reports."""
+def read_data(path: Any) -> Any:
+    """A model file's ``data`` entry as parsed JSON (a path, or a stream left where it was); None where the file
+    is not a zip with a JSON ``data`` entry, which SB3's own load then reports."""
     try:
         file = open_path(path, "r", verbose=0, suffix="zip")
     except (OSError, ValueError):
@@ -31,7 +31,7 @@ def read_data(path: Any) -> dict[str, Any] | None:
             file.seek(start)
         else:
             file.close()
-    return data if isinstance(data, dict) else None
+    return data
 
 
 def shown(path: Any) -> str:

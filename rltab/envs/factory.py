@@ -210,28 +210,40 @@ def check_episodes_end(model: TabularModel, source: str) -> None:
         raise ConfigError(
             source,
             "env.max_episode_steps",
-            f"{model.env_id} has no time limit, and from state {int(stuck[0])} (one of {stuck.size} the start can "
-            "reach) no actions lead to the end of an episode, so a training episode that gets there would never "
-            "end; give env.max_episode_steps",
+            f"{model.env_id} has no time limit, and no actions lead to the end of an episode from state "
+            f"{int(stuck[0])}, which the start can reach ({stuck.size} such state(s)), so a training episode that "
+            "gets there would never end; give env.max_episode_steps",
         )
 
 
 def stuck_states(model: TabularModel) -> np.ndarray:
     """The states (S,) bool that some policy reaches from the start and from which no policy ends the episode:
-    two graph searches, each a matrix-vector product per step over the non-terminating transitions."""
-    shape, allowed, continuing = (model.n_states, model.n_actions), model.allowed, model.continuing
-    ends = (1.0 - np.asarray(continuing.sum(axis=1)).ravel()).reshape(shape) > 1e-12
-    can_end = (ends & allowed).any(axis=1)
-    while True:  # backwards: a state can end where one of its actions may lead to a state that can
-        grown = can_end | ((np.asarray(continuing @ can_end.astype(float)).reshape(shape) > 0) & allowed).any(axis=1)
-        if (grown == can_end).all():
-            break
-        can_end = grown
-    reached = model.start > 0
-    while True:  # forwards: every state an allowed action may lead to, without the episode ending
-        weights = (reached[:, None] & allowed).ravel().astype(float)
-        grown = reached | (np.asarray(continuing.T @ weights).ravel() > 0)
-        if (grown == reached).all():
-            break
-        reached = grown
+    two searches over the graph of allowed transitions, forwards from the start states and backwards from the
+    states with an ending transition, each edge looked at once."""
+    n_actions = model.n_actions
+    pair = np.repeat(np.arange(model.n_states * n_actions), np.diff(model.offsets))  # each transition's (s, a)
+    state = pair // n_actions
+    possible = model.allowed.ravel()[pair] & (model.probs > 0)
+    ending = np.zeros(model.n_states, dtype=bool)
+    ending[state[possible & model.terminated]] = True
+    going = possible & ~model.terminated
+    sources, targets = state[going], model.next_states[going]
+    reached = _reachable(model.start > 0, sources, targets)
+    can_end = _reachable(ending, targets, sources)  # along the transitions backwards
     return reached & ~can_end
+
+
+def _reachable(seeds: np.ndarray, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Every node reachable from ``seeds`` (bool) along the edges ``sources[i] -> targets[i]``, layer by layer."""
+    n = len(seeds)
+    order = np.argsort(sources, kind="stable")
+    heads, ends = np.searchsorted(sources[order], np.arange(n)), np.searchsorted(sources[order], np.arange(n), "right")
+    targets = targets[order]
+    seen, frontier = seeds.copy(), np.flatnonzero(seeds)
+    while frontier.size:
+        lengths = ends[frontier] - heads[frontier]
+        starts = np.repeat(heads[frontier] - np.cumsum(lengths) + lengths, lengths)
+        following = targets[starts + np.arange(int(lengths.sum()))]
+        frontier = np.unique(following[~seen[following]])
+        seen[frontier] = True
+    return seen

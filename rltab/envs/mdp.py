@@ -66,7 +66,7 @@ def check_arrays(
         bad = np.argwhere((raw != 0) & (raw != 1))
         if len(bad):
             where = _where("mask", tuple(bad[0]))
-            raise ValueError(f"mask must hold 0/1 or booleans; {where} is {float(raw[tuple(bad[0])]):g}")
+            raise ValueError(f"mask must hold 0/1 or booleans; {where} is {_shown(raw[tuple(bad[0])])}")
         mask_array = raw.astype(bool)
         empty = np.flatnonzero(~mask_array.any(axis=1) & ~ends)
         if len(empty):
@@ -131,7 +131,7 @@ def states(name: str, value: Any, n_states: int) -> np.ndarray:
     if len(bad):
         raise ValueError(
             f"{name} must list states in 0..{n_states - 1} (or be booleans of shape (S,)); "
-            f"{name}[{int(bad[0])}] is {float(indices[bad[0]]):g}"
+            f"{name}[{int(bad[0])}] is {_shown(indices[bad[0]])}"
         )
     unique, counts = np.unique(indices, return_counts=True)
     if (counts > 1).any():
@@ -251,3 +251,9 @@ class TabularMDP(gym.Env):
         if self.render_mode != "ansi":
             return None
         return f"state {self.s}\n"
+
+
+def _shown(value: Any) -> str:
+    """A number as the user wrote it: 5 for a whole one, else its repr."""
+    number = float(value)
+    return str(int(number)) if number.is_integer() else repr(number)

@@ -32,6 +32,7 @@ def _env_config(spec: object, source: str, action_mask: object) -> EnvConfig:
 
 
 def _registered(env_id: object) -> bool:
+    """Whether gymnasium knows the id already (gymnasium is imported only once an eval needs it)."""
     import gymnasium as gym
 
     return isinstance(env_id, str) and env_id in gym.registry
