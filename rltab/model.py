@@ -19,6 +19,7 @@ from rltab.errors import RltabError
 BOOKKEEPING_WRAPPERS = {"TimeLimit", "OrderEnforcing", "PassiveEnvChecker"}
 # Envs whose step() is exactly a sample from their P table (any other env can say so: ``follows_p_table``).
 P_TABLE_ENVS = {"FrozenLakeEnv", "CliffWalkingEnv", "TaxiEnv", "GridWorld"}
+START_PROBES = 16  # resets that find the start state of an env without an initial_state_distrib
 DENSE_LIMIT = 2_000_000  # entries of the (S*A, S) matrix below which a dense array is faster than sparse
 
 # Arrows for each action by its meaning, per environment family (the unwrapped class name).
@@ -322,13 +323,20 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: str = "auto")
     terminated = data[:, 3].astype(bool)
 
     start = np.asarray(getattr(unwrapped, "initial_state_distrib", np.zeros(0)), dtype=np.float64).ravel()
-    if start.shape != (n_states,):  # no distribution given: take a reset's state, from a fresh copy if we can
+    if start.shape != (n_states,):  # no distribution given: the state resets start in, from a fresh copy if we can
         spec = getattr(env, "spec", None)
         probe = gym.make(spec) if spec is not None else env
-        start = np.zeros(n_states)
-        start[int(probe.reset(seed=0)[0])] = 1.0
+        seen = sorted({int(probe.reset(seed=seed)[0]) for seed in range(START_PROBES)})
         if probe is not env:
             probe.close()
+        if len(seen) > 1:  # a random start: one state taken for it would make every exact figure wrong
+            shown = ", ".join(map(str, seen[:8])) + (", ..." if len(seen) > 8 else "")
+            raise RltabError(
+                f"{name}: resets start in different states ({shown} in {START_PROBES} resets), and the env gives "
+                "no initial_state_distrib (an array of S probabilities) to tell the model where"
+            )
+        start = np.zeros(n_states)
+        start[seen[0]] = 1.0
     cells = _cells(unwrapped, n_states)
     declared = getattr(unwrapped, "goal_states", None)  # rltab/MDP-v0's goal array
     if declared is not None:

@@ -306,3 +306,22 @@ def test_a_map_without_goal_cells_has_no_goals():
     env = gym.make("rltab/GridWorld-v0", layout=["S.H", "..."], terminal="H", rewards={"H": -1.0})
     model = from_env(env)
     assert not model.has_goals and not model.goal.any()
+
+
+def test_an_env_that_starts_at_random_without_saying_where_is_refused():
+    """Its model took one reset's state as the start: exact figures, the stuck-state search and the check that
+    step follows P were all about another env."""
+
+    class RandomStart(gym.Env):
+        observation_space, action_space = spaces.Discrete(4), spaces.Discrete(1)
+        P = {s: {0: [(1.0, s, 0.0, True)]} for s in range(4)}
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return int(self.np_random.integers(4)), {}
+
+    with pytest.raises(RltabError, match=r"^random: resets start in different states \(0, 1, 2, 3 in 16 resets\)"):
+        from_env(RandomStart(), "random")
+    told = RandomStart()
+    told.initial_state_distrib = np.full(4, 0.25)
+    assert from_env(told, "told").start.tolist() == [0.25] * 4
