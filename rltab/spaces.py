@@ -347,9 +347,20 @@ def index_from_state(space: spaces.Space | None, state: dict[str, Any]) -> State
     if kind == "growing":
         return GrowingIndex(space, n_states, [bytes.fromhex(key) for key in state.get("keys", [])])
     index = make_index(space, max(n_states, 1))
-    if index.kind != kind or index.n_states != n_states:
+    if index.kind != kind or index.n_states != n_states or not _same_space(state.get("space"), space):
         raise RltabError(f"the saved state index ({kind}, {n_states} states) does not fit the space {space}")
     return index
+
+
+def _same_space(saved: Any, space: spaces.Space) -> bool:
+    """Whether a saved space (None where it could not be saved) is this one: Discrete(3, start=10)'s rows are
+    not those of Discrete(3, start=5)."""
+    if saved is None:
+        return True
+    try:
+        return space_from_data(saved) == space
+    except (RltabError, KeyError, TypeError, ValueError):
+        return False
 
 
 def space_to_data(space: spaces.Space) -> dict[str, Any]:

@@ -233,3 +233,11 @@ def test_a_tuple_observation_given_as_a_list_is_one_observation():
         )
         assert model.predict(list(observation), deterministic=True)[0].shape == ()
     assert not is_single(spaces.Tuple((spaces.Discrete(2), spaces.Discrete(2))), [0, 1, 0])  # wrong length
+
+
+def test_a_saved_index_belongs_to_its_own_space_only():
+    """Discrete(3, start=10) and Discrete(3, start=5) index alike in kind and size; their rows are other states."""
+    saved = make_index(spaces.Discrete(3, start=10), 100).state()
+    assert index_from_state(spaces.Discrete(3, start=10), saved).start == 10
+    with pytest.raises(RltabError, match=r"does not fit the space Discrete\(3, start=5\)"):
+        index_from_state(spaces.Discrete(3, start=5), saved)
