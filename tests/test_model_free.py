@@ -74,11 +74,12 @@ def test_the_saved_model_keeps_its_index_and_its_run_evaluates(grid_run):
     assert f"Exact success and return: {UNAVAILABLE}" in result.stdout
 
 
-def test_a_bare_model_file_of_a_users_env_names_the_module_that_registers_it(grid_run):
+def test_a_bare_model_file_of_a_users_env_names_the_module_that_registers_it(grid_run, monkeypatch):
     """A fresh process has no such id: the model's entry point says which module registers it, imported only
     with --allow-import (the run directory's config.yaml says so through env.import)."""
     _, out = grid_run
-    refused = run_rltab("eval", str(out / "model.zip"), "--episodes", "20")
+    monkeypatch.delitem(gym.registry, PLAIN_GRID_ID)  # as in a process that never imported tests.envs
+    refused = run_here("eval", str(out / "model.zip"), "--episodes", "20")
     assert refused.returncode == 2 and refused.stderr == (
         f"rltab: error: {out / 'model.zip'}: env.import: names the module 'tests.envs.plain_grid' to import; rltab "
         "imports no module named by a run or model file unless you pass --allow-import (only for files you trust)\n"
