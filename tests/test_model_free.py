@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import itertools
 import json
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -239,3 +240,26 @@ def test_a_policy_over_discrete_states_from_a_start_prints_as_one_line():
     env = gym.make("FrozenLake-v1")  # any env: the labels come from its action count alone
     lines = _policy_lines(None, Stub(), np.array([1, 0, 1]), DiscreteIndex(spaces.Discrete(3, start=10)), env)
     assert lines == ["  1 0 1"]  # it said "(3 states seen, not a map ...)"
+
+
+def test_a_model_of_an_env_no_module_registers_evaluates_from_its_entry_point(tmp_path, monkeypatch, request):
+    """Registered by the training script itself (or a sibling module): importing the entry point's module does
+    not register the id, so eval registers it from the entry point, once the user trusts the file."""
+    from rltab import QLearning
+
+    (tmp_path / "unregistered_lake.py").write_text(
+        "from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv\n\n\nclass Lake(FrozenLakeEnv):\n    pass\n"
+    )
+    monkeypatch.syspath_prepend(tmp_path)
+    request.addfinalizer(lambda: sys.modules.pop("unregistered_lake", None))
+    gym.register("rltab-test/UnregisteredLake-v0", entry_point="unregistered_lake:Lake", max_episode_steps=100)
+    try:
+        QLearning("TabularPolicy", gym.make("rltab-test/UnregisteredLake-v0"), seed=0).save(tmp_path / "m.zip")
+    finally:
+        del gym.registry["rltab-test/UnregisteredLake-v0"]
+    refused = run_here("eval", str(tmp_path / "m.zip"), "--episodes", "5")
+    assert refused.returncode == 2 and "names the module 'unregistered_lake'" in refused.stderr
+    request.addfinalizer(lambda: gym.registry.pop("rltab-test/UnregisteredLake-v0", None))
+    result = run_here("eval", str(tmp_path / "m.zip"), "--episodes", "5", "--allow-import")
+    assert result.returncode == 0, result.stderr
+    assert "Exact success within 100 steps: " in result.stdout

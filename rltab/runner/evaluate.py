@@ -15,8 +15,10 @@ from rltab.rundir import is_incomplete
 from rltab.spaces import needs_index
 
 
-def _env_config(spec: object, source: str, action_mask: object) -> EnvConfig:
-    """The env a model file names, checked like a config's ``env`` section (a tampered spec is one line)."""
+def _env_config(spec: object, source: str, action_mask: object, trusted: bool) -> EnvConfig:
+    """The env a model file names, checked like a config's ``env`` section (a tampered spec is one line). A
+    user's env that this process has not registered comes from the module of its saved entry point: imported
+    only when ``trusted``, and registered from the entry point where importing it did not register the id."""
     if not isinstance(spec, dict):
         raise RltabError(f"{source}: the model's env spec is not a mapping")
     fields = {key: spec.get(key) for key in ("id", "kwargs", "max_episode_steps")}
@@ -24,7 +26,17 @@ def _env_config(spec: object, source: str, action_mask: object) -> EnvConfig:
     entry_point = spec.get("entry_point")
     env_id = fields["id"]
     if isinstance(entry_point, str) and ":" in entry_point and ":" not in str(env_id) and not _registered(env_id):
-        fields["import"] = [entry_point.partition(":")[0]]  # a user's env: its module registers it (--allow-import)
+        module = entry_point.partition(":")[0]
+        if not trusted:
+            fields["import"] = [module]  # refused by make_model with the line that asks for --allow-import
+        else:
+            import gymnasium as gym
+
+            from rltab.envs.factory import import_env_modules
+
+            import_env_modules([module], source, "env_spec.entry_point", trusted=True)
+            if not _registered(env_id):
+                gym.register(id=str(env_id), entry_point=entry_point)
     try:
         return check(fields, EnvConfig, source)
     except ConfigError as exc:
@@ -73,7 +85,8 @@ def run_eval(target: str, episodes: int, seed: int = 0, allow_import: bool = Fal
         spec, action_mask = saved_env(path)
         if spec is None:
             raise RltabError(f"{path}: the model does not say which environment it was trained on; pass its run dir")
-        env_config, source, horizon = _env_config(spec, str(path), action_mask), str(path), EvalConfig().horizon
+        env_config = _env_config(spec, str(path), action_mask, allow_import)
+        source, horizon = str(path), EvalConfig().horizon
     env, model = make_model(env_config, source, required=False, trusted=allow_import)
     # The env first: a model of indexed observations (MiniGrid's, whose mission text is no plain data) keeps no
     # observation space in its file, so it loads with the env that gives it one.
