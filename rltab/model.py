@@ -315,6 +315,9 @@ def from_env(env: gym.Env, env_id: str | None = None, action_mask: str = "auto")
         raise RltabError(
             f"{name}: {entry(int(np.argmax(bad)))}; a probability must be >= 0 and a next state in 0..{n_states - 1}"
         )
+    bad = (data[:, 3] != 0) & (data[:, 3] != 1)
+    if bad.any():
+        raise RltabError(f"{name}: {entry(int(np.argmax(bad)))}; terminated must be True or False")
     sums = np.add.reduceat(probs, offsets[:-1])
     worst = int(np.argmax(np.abs(sums - 1.0)))
     if abs(sums[worst] - 1.0) > 1e-9:

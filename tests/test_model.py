@@ -196,6 +196,8 @@ def test_refuses_a_table_that_is_not_a_distribution():
         ((1.0, 1, float("inf"), False), r"P\[1\]\[1\] has the entry \(1.0, 1, inf, False\), with a value that is not"),
         ((1.0, 99, 0.0, False), r"P\[1\]\[1\] has the entry \(1.0, 99, 0.0, False\); a probability must be >= 0 and"),
         ((1.0, 1.5, 0.0, False), r"P\[1\]\[1\] has the entry \(1.0, 1.5, 0.0, False\); a probability must be"),
+        ((1.0, 1, 0.0, 0.5), r"P\[1\]\[1\] has the entry \(1.0, 1, 0.0, 0.5\); terminated must be True or False"),
+        ((np.float64(1.0), np.int64(1), 0.0, 2), r"P\[1\]\[1\] has the entry \(1.0, 1, 0.0, 2\); terminated must"),
     ],
 )
 def test_a_bad_entry_of_a_table_is_named(entry, message):
