@@ -1,11 +1,10 @@
 """Tabular TD control on SB3's BaseAlgorithm: the config names map to the classes here."""
 
-import json
 import zipfile
 from pathlib import Path
 from typing import Any
 
-from rltab.algos import model_file
+from rltab.algos import model_file, saved
 from rltab.algos.base import TabularAlgorithm
 from rltab.algos.double_q import DoubleQLearning
 from rltab.algos.expected_sarsa import ExpectedSARSA
@@ -40,8 +39,7 @@ def saved_env(path: str | Path) -> tuple[Any, Any]:
     be a model rltab wrote: what ``rltab eval`` builds the env from before loading the model with it."""
     path = _model_path(path)
     _checked(path)
-    with zipfile.ZipFile(path) as archive:
-        data = json.loads(archive.read("data"))
+    data = saved.read_data(path)
     return data.get("env_spec"), data.get("action_mask", "auto")
 
 

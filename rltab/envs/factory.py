@@ -235,13 +235,12 @@ def stuck_states(model: TabularModel) -> np.ndarray:
 
 def _reachable(seeds: np.ndarray, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Every node reachable from ``seeds`` (bool) along the edges ``sources[i] -> targets[i]``, layer by layer."""
-    n = len(seeds)
     order = np.argsort(sources, kind="stable")
-    heads, ends = np.searchsorted(sources[order], np.arange(n)), np.searchsorted(sources[order], np.arange(n), "right")
-    targets = targets[order]
+    bounds = np.searchsorted(sources[order], np.arange(len(seeds) + 1))  # node u's edges: bounds[u]..bounds[u+1]
+    heads, targets = bounds[:-1], targets[order]
     seen, frontier = seeds.copy(), np.flatnonzero(seeds)
     while frontier.size:
-        lengths = ends[frontier] - heads[frontier]
+        lengths = bounds[frontier + 1] - heads[frontier]
         starts = np.repeat(heads[frontier] - np.cumsum(lengths) + lengths, lengths)
         following = targets[starts + np.arange(int(lengths.sum()))]
         frontier = np.unique(following[~seen[following]])
